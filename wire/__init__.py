@@ -1,0 +1,34 @@
+"""The wire: what every Flywheel process speaks.
+
+messages (typed, frozen, self-validating), codec (binary, versioned, never pickle), keys (every
+Zenoh key expression), bus (the Zenoh configuration and publishing rules), episode_file (the MCAP
+layout of one episode). docs/PROTOCOL.md is the normative description.
+"""
+
+from wire.bus import BusConfig, declare_data_publisher, open_session, put_data
+from wire.codec import CODEC_VERSION, decode, encode, peek_kind
+from wire.errors import WireError
+from wire.keys import Keys
+from wire.messages import (
+    Ack,
+    AckStatus,
+    Actor,
+    EndReason,
+    EpisodeEnd,
+    EpisodeStart,
+    EpisodeType,
+    Error,
+    Message,
+    PolicyWeights,
+    StepBatch,
+    StepType,
+    StreamSpec,
+    check_batch_matches_start,
+)
+
+__all__ = [
+    "Ack", "AckStatus", "Actor", "BusConfig", "CODEC_VERSION", "EndReason", "EpisodeEnd", "EpisodeStart",
+    "EpisodeType", "Error", "Keys", "Message", "PolicyWeights", "StepBatch", "StepType", "StreamSpec",
+    "WireError", "check_batch_matches_start", "declare_data_publisher", "decode", "encode", "open_session",
+    "peek_kind", "put_data",
+]

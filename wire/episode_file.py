@@ -1,0 +1,221 @@
+"""The MCAP layout of one episode: written by actors (`--record`) and by storage, read by everyone.
+
+One file per episode; chunked, zstd-compressed, CRCs on. Channels:
+  /camera/<name>   foxglove.RawImage (protobuf, rgb8) — Rerun and Foxglove show these as video
+  /obs/<name>      every non-camera observation stream
+  /step_type /reward /discount /action /acted_by /progress /env_success
+Non-camera channels carry one step's value as raw little-endian bytes (message encoding
+`flywheel.ndarray`); their schema record (encoding `flywheel.ndarray`) is JSON naming dtype and
+per-step shape. Message t of every channel is time step t: log_time = start_time_ns + t * control
+period, sequence = t. Metadata records `flywheel.episode_start` and `flywheel.episode_end` hold the
+two messages' fields (JSON under the key "json"). Files are written under a temporary name,
+fsynced and renamed, so a reader never sees half a file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+from mcap_protobuf.schema import register_schema
+
+from wire import codec
+from wire.errors import WireError
+from wire.messages import EpisodeEnd, EpisodeStart, StepBatch, StreamSpec, check_batch_matches_start
+
+NDARRAY_ENCODING = "flywheel.ndarray"
+META_START = "flywheel.episode_start"
+META_END = "flywheel.episode_end"
+PROFILE = "flywheel"
+STEP_TOPICS = codec.STEP_ARRAYS  # per-step scalars and the action, in wire order
+
+
+def _meta_json(msg: EpisodeStart | EpisodeEnd) -> dict[str, str]:
+    return {"json": json.dumps(codec.scalar_fields(msg), sort_keys=True)}
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+class EpisodeFileWriter:
+    """Streams one episode into `<path>.tmp`; `finish()` makes it `<path>`, durable.
+
+    Usage: w = EpisodeFileWriter(path, start); w.add_batch(b) ...; w.finish(end).
+    `abort()` (or garbage collection without finish) deletes the temporary file.
+    """
+
+    def __init__(self, path: str | os.PathLike, start: EpisodeStart, *, chunk_size: int = 4 * 1024 * 1024) -> None:
+        self.path = Path(path)
+        self.tmp_path = self.path.with_name(self.path.name + ".tmp")
+        self.start = start
+        self.next_step = 0
+        self.num_batches = 0
+        self._file = open(self.tmp_path, "wb")
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD, enable_crcs=True)
+        self._writer.start(profile=PROFILE, library="flywheel")
+        self._writer.add_metadata(META_START, _meta_json(start))
+        self._period_ns = round(start.control_period_s * 1e9)
+        image_schema = register_schema(self._writer, RawImage)
+        self._channels: dict[str, int] = {}
+        for s in start.streams:
+            if s.kind == "camera":
+                self._channels["obs/" + s.name] = self._writer.register_channel(f"/camera/{s.name}", "protobuf", image_schema)
+            else:
+                self._channels["obs/" + s.name] = self._ndarray_channel(f"/obs/{s.name}", s.dtype, s.shape, s.kind)
+        step_dtypes = {"step_type": "uint8", "acted_by": "uint8", "env_success": "uint8"}
+        for name in STEP_TOPICS:
+            shape = (start.action_dim,) if name == "action" else ()
+            self._channels[name] = self._ndarray_channel(f"/{name}", step_dtypes.get(name, "float32"), shape, "step")
+
+    def _ndarray_channel(self, topic: str, dtype: str, shape: tuple[int, ...], kind: str) -> int:
+        schema = json.dumps({"dtype": np.dtype(dtype).newbyteorder("<").str, "shape": list(shape), "kind": kind})
+        schema_id = self._writer.register_schema(f"flywheel.ndarray:{topic}", NDARRAY_ENCODING, schema.encode())
+        return self._writer.register_channel(topic, NDARRAY_ENCODING, schema_id)
+
+    def add_batch(self, batch: StepBatch) -> None:
+        check_batch_matches_start(self.start, batch)
+        if batch.first_step != self.next_step:
+            raise WireError("first_step", f"expected step {self.next_step}, got {batch.first_step}")
+        cameras = {s.name for s in self.start.cameras}
+        for row in range(batch.num_steps):
+            t = batch.first_step + row
+            log_time = self.start.start_time_ns + t * self._period_ns
+            for name in STEP_TOPICS:
+                self._add(name, log_time, t, getattr(batch, name)[row].tobytes())
+            for name, arr in batch.observations.items():
+                frame = arr[row]
+                if name in cameras:
+                    h, w, _ = frame.shape
+                    image = RawImage(frame_id=name, width=w, height=h, encoding="rgb8", step=w * 3, data=frame.tobytes())
+                    image.timestamp.FromNanoseconds(log_time)
+                    payload = image.SerializeToString()
+                else:
+                    payload = frame.tobytes()
+                self._add("obs/" + name, log_time, t, payload)
+        self.next_step += batch.num_steps
+        self.num_batches += 1
+
+    def _add(self, channel: str, log_time: int, t: int, payload: bytes) -> None:
+        self._writer.add_message(self._channels[channel], log_time=log_time, data=payload, publish_time=log_time, sequence=t)
+
+    def finish(self, end: EpisodeEnd) -> Path:
+        if end.num_steps != self.next_step:
+            raise WireError("num_steps", f"end says {end.num_steps} steps, {self.next_step} were written")
+        self._writer.add_metadata(META_END, _meta_json(end))
+        self._writer.finish()
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._file.close()
+        os.replace(self.tmp_path, self.path)
+        _fsync_dir(self.path.parent)
+        return self.path
+
+    def abort(self) -> None:
+        if not self._file.closed:
+            self._file.close()
+        self.tmp_path.unlink(missing_ok=True)
+
+
+def write_episode_file(path: str | os.PathLike, start: EpisodeStart, batches: Iterable[StepBatch], end: EpisodeEnd) -> Path:
+    """Write a whole episode atomically; returns the final path."""
+    writer = EpisodeFileWriter(path, start)
+    try:
+        for batch in batches:
+            writer.add_batch(batch)
+        return writer.finish(end)
+    except BaseException:
+        writer.abort()
+        raise
+
+
+@dataclass(frozen=True)
+class EpisodeData:
+    """An episode read back from its file: the start and end messages and every step as one batch."""
+
+    start: EpisodeStart
+    end: EpisodeEnd | None
+    steps: StepBatch | None  # all steps concatenated (batch_index 0); None if the file holds none
+
+
+def _message_from_meta(cls, records: dict[str, dict[str, str]], name: str):
+    if name not in records:
+        return None
+    values = json.loads(records[name]["json"])
+    if cls is EpisodeStart:
+        values["streams"] = [StreamSpec(s["name"], s["kind"], s["dtype"], tuple(s["shape"])) for s in values["streams"]]
+    return cls(**values)
+
+
+def read_episode_file(path: str | os.PathLike) -> EpisodeData:
+    """Read and validate an episode file written by EpisodeFileWriter."""
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        records = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        start = _message_from_meta(EpisodeStart, records, META_START)
+        if start is None:
+            raise WireError("file", f"{path} has no {META_START} metadata: not a flywheel episode")
+        end = _message_from_meta(EpisodeEnd, records, META_END)
+        columns: dict[str, list[bytes]] = {}
+        topic_to_name: dict[str, str] = {}
+        shapes: dict[str, tuple[str, tuple[int, ...]]] = {}
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            name = topic_to_name.get(channel.topic)
+            if name is None:
+                name = channel.topic.removeprefix("/camera/").removeprefix("/obs/").removeprefix("/")
+                name = name if channel.topic.startswith(("/camera/", "/obs/")) else "step:" + name
+                topic_to_name[channel.topic] = name
+                if schema.encoding == NDARRAY_ENCODING:
+                    spec = json.loads(schema.data)
+                    shapes[name] = (spec["dtype"], tuple(spec["shape"]))
+            if schema.encoding == "protobuf":
+                image = RawImage.FromString(message.data)
+                payload = image.data
+                shapes.setdefault(name, ("|u1", (image.height, image.width, 3)))
+            else:
+                payload = message.data
+            column = columns.setdefault(name, [])
+            if message.sequence != len(column):
+                raise WireError(channel.topic, f"message {message.sequence} out of order (expected {len(column)})")
+            column.append(payload)
+    if not columns:
+        return EpisodeData(start, end, None)
+
+    def stack(name: str) -> np.ndarray:
+        dtype, shape = shapes[name]
+        return np.frombuffer(b"".join(columns[name]), dtype=dtype).reshape((-1, *shape))
+
+    steps = StepBatch(
+        episode_id=start.episode_id,
+        batch_index=0,
+        first_step=0,
+        observations={s.name: stack(s.name) for s in start.streams},
+        **{name: stack("step:" + name) for name in STEP_TOPICS},
+    )
+    return EpisodeData(start, end, steps)
+
+
+def concat_batches(batches: Iterable[StepBatch]) -> StepBatch:
+    """Join consecutive batches of one episode into one (batch_index 0), e.g. to compare with a file."""
+    batches = list(batches)
+    if not batches:
+        raise ValueError("no batches to join")
+    join = lambda arrays: np.concatenate(arrays, axis=0)  # noqa: E731
+    return StepBatch(
+        episode_id=batches[0].episode_id,
+        batch_index=0,
+        first_step=batches[0].first_step,
+        observations={k: join([b.observations[k] for b in batches]) for k in batches[0].observations},
+        **{name: join([getattr(b, name) for b in batches]) for name in STEP_TOPICS},
+    )

@@ -1,0 +1,456 @@
+"""Typed, frozen messages for everything that crosses a process boundary.
+
+Every message validates itself on construction, so an invalid message can be neither sent nor
+received: the codec's decode path builds messages through the same constructors.
+
+Time steps follow dm_env. Row t of a `StepBatch` holds time step t — its step type, the reward and
+discount received on arriving there, the observation — and the action then taken from it. On a
+FIRST row reward is 0 and discount 1; on a LAST row the action is all zeros (nothing was taken).
+Discount 0 on LAST marks a true terminal; discount 1 on LAST marks a time-limit or safety cut.
+"""
+
+from __future__ import annotations
+
+import enum
+import hashlib
+import json
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+
+import numpy as np
+
+from wire.errors import WireError
+
+IDENTIFIER_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+EPISODE_ID_RE = re.compile(r"^[0-9a-f]{32}$")
+SHA256_RE = re.compile(r"^[0-9a-f]{64}$")
+
+# dtypes allowed in observation streams (numpy dtype names; little-endian on the wire).
+OBSERVATION_DTYPES = ("uint8", "int32", "int64", "float32", "float64")
+STREAM_KINDS = ("camera", "proprio", "privileged", "other")
+MAX_STREAMS = 32
+MAX_TEXT_CHARS = 4096
+MAX_CONFIG_CHARS = 65536
+
+
+class StepType(enum.IntEnum):
+    FIRST = 0
+    MID = 1
+    LAST = 2
+
+
+class EpisodeType(enum.StrEnum):
+    TELEOPERATION = "teleoperation"
+    SCRIPTED = "scripted"
+    RANDOM_WATCHER = "random_watcher"
+    AGENT = "agent"
+    INTERVENTION = "intervention"
+    EVALUATION = "evaluation"
+
+
+class EndReason(enum.StrEnum):
+    TIME_LIMIT = "time_limit"  # truncation: discount 1 on LAST
+    TERMINAL = "terminal"  # true terminal: discount 0 on LAST
+    SAFETY = "safety"  # cut short for safety: discount 1 on LAST
+    ABORTED = "aborted"  # the actor gave up on the episode; its steps are incomplete
+
+
+class AckStatus(enum.StrEnum):
+    STORED = "stored"  # durable now
+    DUPLICATE = "duplicate"  # was already durable; nothing new written
+    REJECTED = "rejected"  # will never be stored; `detail` says why
+
+
+class Actor(enum.IntEnum):
+    """Who chose the action of a step."""
+
+    POLICY = 0
+    HUMAN = 1
+
+
+# ---------------------------------------------------------------------------------------------
+# field checks shared by the message constructors
+
+
+def check_identifier(name: str, value: object) -> str:
+    if not isinstance(value, str) or not IDENTIFIER_RE.match(value):
+        raise WireError(name, f"must be 1-64 characters of [A-Za-z0-9_.-], got {value!r}")
+    return value
+
+
+def check_episode_id(name: str, value: object) -> str:
+    if not isinstance(value, str) or not EPISODE_ID_RE.match(value):
+        raise WireError(name, f"must be 32 lowercase hex characters, got {value!r}")
+    return value
+
+
+def check_int(name: str, value: object, lo: int = 0, hi: int = 2**63 - 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise WireError(name, f"must be an integer, got {type(value).__name__}")
+    if not lo <= int(value) <= hi:
+        raise WireError(name, f"must be in [{lo}, {hi}], got {value}")
+    return int(value)
+
+
+def check_float(name: str, value: object, lo: float = -np.inf, hi: float = np.inf) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise WireError(name, f"must be a number, got {type(value).__name__}")
+    v = float(value)
+    if not np.isfinite(v) or not lo <= v <= hi:
+        raise WireError(name, f"must be finite and in [{lo}, {hi}], got {value}")
+    return v
+
+
+def check_bool(name: str, value: object) -> bool:
+    if not isinstance(value, (bool, np.bool_)):
+        raise WireError(name, f"must be a boolean, got {type(value).__name__}")
+    return bool(value)
+
+
+def check_text(name: str, value: object, max_chars: int = MAX_TEXT_CHARS) -> str:
+    if not isinstance(value, str):
+        raise WireError(name, f"must be a string, got {type(value).__name__}")
+    if len(value) > max_chars:
+        raise WireError(name, f"longer than {max_chars} characters")
+    return value
+
+
+def check_enum(name: str, value: object, enum_type: type[enum.Enum]):
+    try:
+        return enum_type(value)
+    except ValueError:
+        allowed = ", ".join(str(m.value) for m in enum_type)
+        raise WireError(name, f"must be one of {allowed}; got {value!r}") from None
+
+
+def check_shape(name: str, value: object, max_ndim: int = 4) -> tuple[int, ...]:
+    if not isinstance(value, (tuple, list)) or len(value) > max_ndim:
+        raise WireError(name, f"must be a list of at most {max_ndim} dimensions, got {value!r}")
+    return tuple(check_int(f"{name}[{i}]", d, 1, 2**20) for i, d in enumerate(value))
+
+
+def frozen_array(
+    name: str,
+    value: object,
+    dtype: str,
+    ndim: int,
+    *,
+    finite: bool = True,
+) -> np.ndarray:
+    """A read-only C-contiguous array of exactly `dtype` and `ndim`, or a WireError naming `name`.
+
+    Accepts any array-like of exactly that dtype (no silent casts: a float64 action is a bug).
+    """
+    if not isinstance(value, np.ndarray):
+        raise WireError(name, f"must be a numpy array, got {type(value).__name__}")
+    if value.dtype != np.dtype(dtype):
+        raise WireError(name, f"dtype must be {dtype}, got {value.dtype}")
+    if value.ndim != ndim:
+        raise WireError(name, f"must have {ndim} dimensions, got shape {value.shape}")
+    if finite and value.dtype.kind == "f" and not np.isfinite(value).all():
+        raise WireError(name, "contains NaN or infinity")
+    if value.flags.writeable or not value.flags.c_contiguous:
+        value = np.ascontiguousarray(value).copy()
+        value.flags.writeable = False
+    return value
+
+
+# ---------------------------------------------------------------------------------------------
+# messages
+
+
+@dataclass(frozen=True)
+class StreamSpec:
+    """One observation stream: its name, what it is, and the shape of one step's value."""
+
+    name: str
+    kind: str
+    dtype: str
+    shape: tuple[int, ...]
+
+    def __post_init__(self) -> None:
+        check_identifier("stream.name", self.name)
+        if self.kind not in STREAM_KINDS:
+            raise WireError(f"stream.{self.name}.kind", f"must be one of {STREAM_KINDS}, got {self.kind!r}")
+        if self.dtype not in OBSERVATION_DTYPES:
+            raise WireError(f"stream.{self.name}.dtype", f"must be one of {OBSERVATION_DTYPES}, got {self.dtype!r}")
+        object.__setattr__(self, "shape", check_shape(f"stream.{self.name}.shape", self.shape))
+        if self.kind == "camera" and (self.dtype != "uint8" or len(self.shape) != 3 or self.shape[2] != 3):
+            raise WireError(f"stream.{self.name}", "a camera stream must be uint8 (H, W, 3)")
+
+
+@dataclass(frozen=True)
+class EpisodeStart:
+    """Everything known about an episode before its first step."""
+
+    episode_id: str
+    actor_id: str
+    task: str
+    episode_type: EpisodeType
+    policy_name: str
+    policy_version: int
+    seed: int
+    env_name: str
+    env_config_hash: str
+    env_config_json: str  # the full initial-condition config, canonical JSON
+    condition: str  # "train", or the evaluation set: "normal", "hard", "unseen"
+    start_time_ns: int
+    control_period_s: float
+    max_steps: int
+    action_dim: int
+    streams: tuple[StreamSpec, ...]
+
+    def __post_init__(self) -> None:
+        check_episode_id("episode_id", self.episode_id)
+        check_identifier("actor_id", self.actor_id)
+        check_identifier("task", self.task)
+        object.__setattr__(self, "episode_type", check_enum("episode_type", self.episode_type, EpisodeType))
+        check_identifier("policy_name", self.policy_name)
+        check_int("policy_version", self.policy_version)
+        check_int("seed", self.seed, 0, 2**63 - 1)
+        check_identifier("env_name", self.env_name)
+        if not isinstance(self.env_config_hash, str) or not SHA256_RE.match(self.env_config_hash):
+            raise WireError("env_config_hash", "must be 64 lowercase hex characters (sha256)")
+        check_text("env_config_json", self.env_config_json, MAX_CONFIG_CHARS)
+        try:
+            json.loads(self.env_config_json)
+        except json.JSONDecodeError as e:
+            raise WireError("env_config_json", f"is not valid JSON: {e.msg}") from None
+        check_identifier("condition", self.condition)
+        check_int("start_time_ns", self.start_time_ns)
+        check_float("control_period_s", self.control_period_s, 1e-6, 3600.0)
+        check_int("max_steps", self.max_steps, 1, 1_000_000)
+        check_int("action_dim", self.action_dim, 1, 256)
+        if not isinstance(self.streams, (tuple, list)):
+            raise WireError("streams", "must be a list of stream specs")
+        streams = tuple(self.streams)
+        if not 1 <= len(streams) <= MAX_STREAMS:
+            raise WireError("streams", f"must hold 1 to {MAX_STREAMS} streams, got {len(streams)}")
+        for s in streams:
+            if not isinstance(s, StreamSpec):
+                raise WireError("streams", f"entries must be StreamSpec, got {type(s).__name__}")
+        names = [s.name for s in streams]
+        if len(set(names)) != len(names):
+            raise WireError("streams", f"duplicate stream names in {names}")
+        object.__setattr__(self, "streams", streams)
+
+    def stream(self, name: str) -> StreamSpec:
+        for s in self.streams:
+            if s.name == name:
+                return s
+        raise KeyError(name)
+
+    @property
+    def cameras(self) -> tuple[StreamSpec, ...]:
+        return tuple(s for s in self.streams if s.kind == "camera")
+
+
+@dataclass(frozen=True, eq=False)
+class StepBatch:
+    """Consecutive time steps `first_step .. first_step + T - 1` of one episode.
+
+    Shapes (T = number of steps in the batch, A = action dimension):
+      step_type (T,) uint8, reward (T,) float32, discount (T,) float32 in [0, 1],
+      action (T, A) float32, acted_by (T,) uint8 (`Actor`), progress (T,) float32 (the task's
+      progress measure in [0, 1], NaN where the environment has none), env_success (T,) uint8,
+      observations[name] (T, *stream.shape) of the stream's dtype.
+    """
+
+    episode_id: str
+    batch_index: int
+    first_step: int
+    step_type: np.ndarray
+    reward: np.ndarray
+    discount: np.ndarray
+    action: np.ndarray
+    acted_by: np.ndarray
+    progress: np.ndarray
+    env_success: np.ndarray
+    observations: Mapping[str, np.ndarray] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        check_episode_id("episode_id", self.episode_id)
+        check_int("batch_index", self.batch_index, 0, 1_000_000)
+        check_int("first_step", self.first_step, 0, 1_000_000)
+        put = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731 (frozen)
+        put("step_type", frozen_array("step_type", self.step_type, "uint8", 1))
+        n = len(self.step_type)
+        if n == 0:
+            raise WireError("step_type", "a batch holds at least one step")
+        put("reward", frozen_array("reward", self.reward, "float32", 1))
+        put("discount", frozen_array("discount", self.discount, "float32", 1))
+        put("action", frozen_array("action", self.action, "float32", 2))
+        put("acted_by", frozen_array("acted_by", self.acted_by, "uint8", 1))
+        put("progress", frozen_array("progress", self.progress, "float32", 1, finite=False))
+        put("env_success", frozen_array("env_success", self.env_success, "uint8", 1))
+        for name in ("reward", "discount", "action", "acted_by", "progress", "env_success"):
+            if len(getattr(self, name)) != n:
+                raise WireError(name, f"has {len(getattr(self, name))} steps, step_type has {n}")
+        if self.step_type.max() > StepType.LAST:
+            raise WireError("step_type", "values must be 0 (FIRST), 1 (MID) or 2 (LAST)")
+        first_rows = np.flatnonzero(self.step_type == StepType.FIRST)
+        expected_first = [0] if self.first_step == 0 else []
+        if first_rows.tolist() != expected_first:
+            raise WireError("step_type", "FIRST must be exactly the episode's step 0")
+        last_rows = np.flatnonzero(self.step_type == StepType.LAST)
+        if len(last_rows) > 1 or (len(last_rows) == 1 and last_rows[0] != n - 1):
+            raise WireError("step_type", "LAST may only be the batch's final row")
+        if ((self.discount < 0) | (self.discount > 1)).any():
+            raise WireError("discount", "values must lie in [0, 1]")
+        if self.acted_by.max() > max(Actor):
+            raise WireError("acted_by", "values must be 0 (policy) or 1 (human)")
+        if self.env_success.max() > 1:
+            raise WireError("env_success", "values must be 0 or 1")
+        finite_progress = self.progress[np.isfinite(self.progress)]
+        if np.isinf(self.progress).any() or ((finite_progress < 0) | (finite_progress > 1)).any():
+            raise WireError("progress", "values must lie in [0, 1] or be NaN")
+        if not isinstance(self.observations, Mapping) or not 1 <= len(self.observations) <= MAX_STREAMS:
+            raise WireError("observations", f"must map 1 to {MAX_STREAMS} stream names to arrays")
+        observations = {}
+        for name, value in self.observations.items():
+            check_identifier("observations", name)
+            if not isinstance(value, np.ndarray) or value.dtype.name not in OBSERVATION_DTYPES:
+                raise WireError(f"observations.{name}", f"must be an array of one of {OBSERVATION_DTYPES}")
+            arr = frozen_array(f"observations.{name}", value, value.dtype.name, max(value.ndim, 1))
+            if arr.ndim < 1 or arr.shape[0] != n:
+                raise WireError(f"observations.{name}", f"has leading dimension {arr.shape[:1]}, expected {n}")
+            observations[name] = arr
+        put("observations", MappingProxyType(observations))
+
+    @property
+    def num_steps(self) -> int:
+        return len(self.step_type)
+
+    @property
+    def is_last(self) -> bool:
+        return bool(self.step_type[-1] == StepType.LAST)
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, StepBatch):
+            return NotImplemented
+        arrays = ("step_type", "reward", "discount", "action", "acted_by", "progress", "env_success")
+        same_arrays = all(_same_array(getattr(self, a), getattr(other, a)) for a in arrays)
+        return (
+            (self.episode_id, self.batch_index, self.first_step) == (other.episode_id, other.batch_index, other.first_step)
+            and same_arrays
+            and self.observations.keys() == other.observations.keys()
+            and all(_same_array(v, other.observations[k]) for k, v in self.observations.items())
+        )
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+def _same_array(a: np.ndarray, b: np.ndarray) -> bool:
+    # Bit-for-bit: dtype, shape and bytes (NaN progress compares equal to NaN).
+    return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+def check_batch_matches_start(start: EpisodeStart, batch: StepBatch) -> None:
+    """Raise WireError unless `batch` belongs to `start`'s episode and fits its declared streams."""
+    if batch.episode_id != start.episode_id:
+        raise WireError("episode_id", f"batch of {batch.episode_id} does not belong to episode {start.episode_id}")
+    if batch.action.shape[1] != start.action_dim:
+        raise WireError("action", f"has dimension {batch.action.shape[1]}, episode declares {start.action_dim}")
+    if batch.first_step + batch.num_steps > start.max_steps + 1:
+        raise WireError("first_step", f"steps run past max_steps {start.max_steps} (+1 for the FIRST step)")
+    declared = {s.name: s for s in start.streams}
+    if set(batch.observations) != set(declared):
+        raise WireError("observations", f"streams {sorted(batch.observations)} differ from declared {sorted(declared)}")
+    for name, arr in batch.observations.items():
+        spec = declared[name]
+        if arr.dtype.name != spec.dtype or arr.shape[1:] != spec.shape:
+            raise WireError(
+                f"observations.{name}",
+                f"is {arr.dtype}{list(arr.shape[1:])} per step, declared {spec.dtype}{list(spec.shape)}",
+            )
+
+
+@dataclass(frozen=True)
+class EpisodeEnd:
+    """Sent after the last batch: how many steps and batches the episode has, and how it ended."""
+
+    episode_id: str
+    num_steps: int  # time steps including FIRST and LAST
+    num_batches: int
+    end_reason: EndReason
+    env_success: bool  # the task's success predicate held at some step
+    total_reward: float
+    end_time_ns: int
+
+    def __post_init__(self) -> None:
+        check_episode_id("episode_id", self.episode_id)
+        check_int("num_steps", self.num_steps, 0, 1_000_001)
+        check_int("num_batches", self.num_batches, 0, 1_000_000)
+        object.__setattr__(self, "end_reason", check_enum("end_reason", self.end_reason, EndReason))
+        check_bool("env_success", self.env_success)
+        check_float("total_reward", self.total_reward)
+        check_int("end_time_ns", self.end_time_ns)
+
+
+@dataclass(frozen=True)
+class Ack:
+    """Storage's answer for one episode. Sent only once the episode is durable (or never will be)."""
+
+    episode_id: str
+    status: AckStatus
+    detail: str = ""
+    stored_time_ns: int = 0
+
+    def __post_init__(self) -> None:
+        check_episode_id("episode_id", self.episode_id)
+        object.__setattr__(self, "status", check_enum("status", self.status, AckStatus))
+        check_text("detail", self.detail)
+        check_int("stored_time_ns", self.stored_time_ns)
+
+
+@dataclass(frozen=True)
+class PolicyWeights:
+    """One version of a policy's parameters, as a safetensors file's bytes."""
+
+    name: str
+    version: int
+    learner_step: int
+    sha256: str  # of `safetensors`
+    safetensors: bytes
+    created_time_ns: int = 0
+
+    def __post_init__(self) -> None:
+        check_identifier("name", self.name)
+        check_int("version", self.version)
+        check_int("learner_step", self.learner_step)
+        if not isinstance(self.safetensors, (bytes, bytearray, memoryview)) or len(self.safetensors) < 8:
+            raise WireError("safetensors", "must be the bytes of a safetensors file")
+        object.__setattr__(self, "safetensors", bytes(self.safetensors))
+        if not isinstance(self.sha256, str) or not SHA256_RE.match(self.sha256):
+            raise WireError("sha256", "must be 64 lowercase hex characters")
+        if hashlib.sha256(self.safetensors).hexdigest() != self.sha256:
+            raise WireError("sha256", "does not match the safetensors bytes")
+        check_int("created_time_ns", self.created_time_ns)
+
+    @classmethod
+    def from_bytes(cls, name: str, version: int, learner_step: int, data: bytes, created_time_ns: int = 0):
+        return cls(name, version, learner_step, hashlib.sha256(data).hexdigest(), data, created_time_ns)
+
+
+@dataclass(frozen=True)
+class Error:
+    """A reply or report that something was refused: which message, which field, why."""
+
+    code: str  # e.g. "decode", "validation", "duplicate", "internal"
+    message: str
+    field: str = ""
+    key: str = ""
+    episode_id: str = ""
+
+    def __post_init__(self) -> None:
+        check_identifier("code", self.code)
+        check_text("message", self.message)
+        check_text("field", self.field, 256)
+        check_text("key", self.key, 1024)
+        if self.episode_id:
+            check_episode_id("episode_id", self.episode_id)
+
+
+Message = EpisodeStart | StepBatch | EpisodeEnd | Ack | PolicyWeights | Error
