@@ -10,13 +10,17 @@ import sys
 
 def build_parser() -> argparse.ArgumentParser:
     from actors import bench, episodes
+    from actors import main as actor_main
     from deploy import up
+    from storage_service import main as storage_main
 
     parser = argparse.ArgumentParser(prog="flywheel", description="Flywheel: a data flywheel for robot learning.")
     parser.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
     sub = parser.add_subparsers(dest="command", required=True)
     up.add_parser(sub)
     episodes.add_parser(sub)
+    actor_main.add_parser(sub)
+    storage_main.add_parser(sub)
     bench.add_parser(sub)
     return parser
 

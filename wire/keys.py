@@ -109,6 +109,13 @@ class Keys:
     def all_alive(self) -> str:
         return f"{self.prefix}/alive/**"
 
+    def status(self, role: str, process_id: str) -> str:
+        """Queryable of a process's counters (JSON)."""
+        return f"{self.prefix}/status/{_segment('role', role, ROLE_RE)}/{_segment('process id', process_id)}"
+
+    def all_status(self) -> str:
+        return f"{self.prefix}/status/**"
+
     def errors(self, role: str, process_id: str) -> str:
         return f"{self.prefix}/errors/{_segment('role', role, ROLE_RE)}/{_segment('process id', process_id)}"
 

@@ -1,0 +1,57 @@
+"""Configuration of one actor process."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from wire.bus import BusConfig
+from wire.messages import check_identifier
+
+ALL_CAMERAS = ("front_left", "back_left", "wrist")
+
+
+@dataclass(frozen=True)
+class ActorConfig:
+    bus: BusConfig
+    """How to reach the bus (storage listens; actors usually connect)."""
+    actor_id: str = "actor-0"
+    """Unique per actor process: names its keys and its spool folder."""
+    task: str = "lift_green"
+    """Cage task the actor runs."""
+    policy: str = "random_watcher"
+    """Policy name (see actors.policies.POLICY_NAMES)."""
+    episodes: int | None = None
+    """Episodes to produce; None runs until stopped."""
+    seed: int = 0
+    """Seed of the first episode; episode i uses seed + i."""
+    cameras: tuple[str, ...] = ALL_CAMERAS
+    """Cameras rendered and sent; () for state only."""
+    condition: str = "train"
+    """"train", or an evaluation set whose 10 conditions are cycled."""
+    spool_dir: Path = Path("data/spool")
+    """Unacknowledged episodes live in <spool_dir>/<actor_id>/."""
+    record_dir: Path | None = None
+    """Also write each produced episode as <record_dir>/<episode_id>.mcap (a local copy)."""
+    batch_steps: int = 10
+    """Time steps per StepBatch message (10 = one per second of robot time)."""
+    resend_after_s: float = 30.0
+    """Resend an episode storage has not acknowledged after this long."""
+    drain_timeout_s: float = 60.0
+    """After the last episode, wait this long for acknowledgements before exiting."""
+    stop_drain_timeout_s: float = 3.0
+    """On a stop request, wait only this long (the spool keeps the rest for the next run)."""
+
+    def __post_init__(self) -> None:
+        check_identifier("actor_id", self.actor_id)
+        if self.episodes is not None and self.episodes < 0:
+            raise ValueError("episodes must be >= 0 or None (forever)")
+        if not 1 <= self.batch_steps <= 1000:
+            raise ValueError("batch_steps must be in [1, 1000]")
+        unknown = set(self.cameras) - set(ALL_CAMERAS)
+        if unknown:
+            raise ValueError(f"unknown cameras {sorted(unknown)}")
+        for name in ("resend_after_s", "drain_timeout_s", "stop_drain_timeout_s"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive")
+        object.__setattr__(self, "spool_dir", Path(self.spool_dir))

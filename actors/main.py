@@ -1,0 +1,52 @@
+"""`flywheel actor`: one actor process streaming its episodes to storage."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+from actors.cage import TASKS
+from actors.config import ActorConfig
+from actors.episodes import CONDITIONS, parse_cameras
+from actors.policies import POLICY_NAMES
+from actors.service import ActorService
+from deploy.common import add_bus_arguments, bus_config, stop_event_on_signals
+from wire.bus import open_session
+
+log = logging.getLogger(__name__)
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("actor", help="run an actor process that streams every episode to storage")
+    p.add_argument("--actor-id", default="actor-0")
+    p.add_argument("--task", choices=sorted(TASKS), default="lift_green")
+    p.add_argument("--policy", choices=POLICY_NAMES, default="random_watcher")
+    p.add_argument("--episodes", default="forever", help="number of episodes, or 'forever' (default)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--set", dest="condition", choices=CONDITIONS, default="train")
+    p.add_argument("--cameras", type=parse_cameras, default=parse_cameras("all"))
+    p.add_argument("--spool-dir", default="data/spool", help="unacknowledged episodes are kept here")
+    p.add_argument("--record", metavar="DIR", help="also keep a local MCAP copy of each episode in DIR")
+    p.add_argument("--resend-after-s", type=float, default=30.0)
+    p.add_argument("--drain-timeout-s", type=float, default=60.0)
+    add_bus_arguments(p, listen_by_default=False)
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    episodes = None if args.episodes == "forever" else int(args.episodes)
+    config = ActorConfig(
+        bus=bus_config(args), actor_id=args.actor_id, task=args.task, policy=args.policy, episodes=episodes,
+        seed=args.seed, cameras=args.cameras, condition=args.condition, spool_dir=args.spool_dir,
+        record_dir=args.record, resend_after_s=args.resend_after_s, drain_timeout_s=args.drain_timeout_s,
+    )
+    stop = stop_event_on_signals()
+    with open_session(config.bus) as session:
+        service = ActorService(config, session)
+        try:
+            left = service.run(stop)
+        finally:
+            service.close()
+    print(f"actor {config.actor_id}: {service.episodes_done} episodes produced, {service.acked} acknowledged, "
+          f"{left} left in spool")
+    return 0 if left == 0 or stop.is_set() else 3

@@ -1,0 +1,170 @@
+"""The actor process: runs episodes in the cage and streams every one of them to storage over Zenoh.
+
+Delivery is certain: each message is appended to the spool before it is published, an episode
+leaves the spool only when storage acknowledges it, and unacknowledged episodes are resent whole —
+when storage (re)appears on the bus, after `resend_after_s` without an answer, and on restart.
+
+    with open_session(config.bus) as session:
+        ActorService(config, session).run(stop_event)
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Iterator
+
+import zenoh
+
+from actors.cage import CageEnv
+from actors.config import ActorConfig
+from actors.policies import make_policy
+from actors.runner import run_episode
+from actors.sinks import McapDirectorySink
+from actors.spool import Spool
+from wire import codec
+from wire.bus import put_data
+from wire.errors import WireError
+from wire.keys import Keys
+from wire.messages import Ack, AckStatus, EpisodeEnd, EpisodeStart, Message, StepBatch
+
+log = logging.getLogger(__name__)
+
+
+class ActorService:
+    def __init__(self, config: ActorConfig, session: zenoh.Session) -> None:
+        self.config = config
+        self.session = session
+        self.keys = Keys(config.bus.namespace)
+        self.spool = Spool(config.spool_dir / config.actor_id)
+        self.recovered = self.spool.recover()
+        self.episodes_done = 0
+        self.acked = 0
+        self.resent = 0
+        self._acks: queue.SimpleQueue[str] = queue.SimpleQueue()
+        self._storage_appeared = threading.Event()
+        self._last_sent: dict[str, float] = {}  # episode id -> monotonic time of its last (re)send
+        self._ack_sub = session.declare_subscriber(self.keys.acks_for(config.actor_id), self._on_ack)
+        self._storage_watch = session.liveliness().declare_subscriber(
+            f"{self.keys.prefix}/alive/storage/*", self._on_storage_liveliness, history=True
+        )
+        self._token = session.liveliness().declare_token(self.keys.alive("actor", config.actor_id))
+        self._env = CageEnv(task=config.task, cameras=config.cameras, condition=config.condition)
+        self._policy = make_policy(config.policy, config.task, config.seed)
+        self._copy = McapDirectorySink(config.record_dir) if config.record_dir else None
+
+    # --- bus callbacks (Zenoh threads): hand over to the actor loop ---------------------------
+    def _on_ack(self, sample: zenoh.Sample) -> None:
+        try:
+            ack = codec.decode(sample.payload.to_bytes())
+        except WireError as e:
+            log.warning("actor %s: bad ack on %s: %s", self.config.actor_id, sample.key_expr, e)
+            return
+        if isinstance(ack, Ack) and ack.status in (AckStatus.STORED, AckStatus.DUPLICATE):
+            self._acks.put(ack.episode_id)
+        elif isinstance(ack, Ack):
+            log.error("actor %s: storage rejected episode %s: %s", self.config.actor_id, ack.episode_id, ack.detail)
+
+    def _on_storage_liveliness(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._storage_appeared.set()
+
+    # --- publishing ------------------------------------------------------------------------------
+    def _key(self, msg: Message) -> str:
+        if isinstance(msg, EpisodeStart):
+            return self.keys.episode_start(self.config.actor_id, msg.episode_id)
+        if isinstance(msg, StepBatch):
+            return self.keys.episode_steps(self.config.actor_id, msg.episode_id, msg.batch_index)
+        return self.keys.episode_end(self.config.actor_id, msg.episode_id)
+
+    def _publish(self, msg: Message, payload: bytes) -> None:
+        put_data(self.session, self._key(msg), payload)
+
+    def _resend(self, episode_id: str) -> None:
+        for frame in self.spool.frames(episode_id):
+            self._publish(codec.decode(frame), frame)
+        self._last_sent[episode_id] = time.monotonic()
+        self.resent += 1
+
+    def service_spool(self) -> None:
+        """Apply acknowledgements; resend what storage has not confirmed."""
+        while True:
+            try:
+                episode_id = self._acks.get_nowait()
+            except queue.Empty:
+                break
+            if self.spool.acknowledge(episode_id):
+                self.acked += 1
+            self._last_sent.pop(episode_id, None)
+        resend_all = self._storage_appeared.is_set()
+        self._storage_appeared.clear()
+        now = time.monotonic()
+        for episode_id in self.spool.pending():
+            last = self._last_sent.get(episode_id)
+            if resend_all or last is None or now - last >= self.config.resend_after_s:
+                self._resend(episode_id)
+
+    # --- the loop ------------------------------------------------------------------------------------
+    def episodes(self, stop: threading.Event) -> Iterator[int]:
+        i = self.episodes_done
+        while not stop.is_set() and (self.config.episodes is None or i < self.config.episodes):
+            yield i
+            i += 1
+
+    def run_one_episode(self, index: int, stop: threading.Event) -> bool:
+        """Stream one episode; False if stopped mid-way (the spool then seals it as aborted)."""
+        seed = self.config.seed + index
+        options = None if self.config.condition == "train" else {"eval_set": self.config.condition, "index": index % 10}
+        for msg in run_episode(self._env, self._policy, actor_id=self.config.actor_id, seed=seed,
+                               condition=self.config.condition, reset_options=options,
+                               batch_steps=self.config.batch_steps):
+            payload = self.spool.append(msg)
+            self._publish(msg, payload)
+            if self._copy is not None:
+                self._copy.send(msg)
+            if isinstance(msg, EpisodeEnd):
+                self._last_sent[msg.episode_id] = time.monotonic()
+            else:
+                self.service_spool()
+            if stop.is_set() and not isinstance(msg, EpisodeEnd):
+                if self._copy is not None:
+                    self._copy.close()
+                self.spool.close()
+                self.spool.recover()
+                return False
+        self.episodes_done += 1
+        return True
+
+    def drain(self, timeout_s: float) -> bool:
+        """Wait up to `timeout_s` for every spooled episode to be acknowledged."""
+        deadline = time.monotonic() + timeout_s
+        while len(self.spool) and (remaining := deadline - time.monotonic()) > 0:
+            try:  # wake on the next acknowledgement (or every 0.5 s to check resend timers)
+                self._acks.put(self._acks.get(timeout=min(0.5, remaining)))
+            except queue.Empty:
+                pass
+            self.service_spool()
+        return len(self.spool) == 0
+
+    def run(self, stop: threading.Event) -> int:
+        """Produce the configured episodes, then drain the spool. Returns the episodes left unacknowledged."""
+        self.service_spool()  # resend what a previous run left
+        for index in self.episodes(stop):
+            if not self.run_one_episode(index, stop):
+                break
+        drained = self.drain(self.config.stop_drain_timeout_s if stop.is_set() else self.config.drain_timeout_s)
+        left = len(self.spool)
+        log.info("actor %s: %d episodes, %d acknowledged, %d resends, %d left in spool%s", self.config.actor_id,
+                 self.episodes_done, self.acked, self.resent, left, "" if drained else " (storage did not confirm)")
+        return left
+
+    def close(self) -> None:
+        if self._copy is not None:
+            self._copy.close()
+        self.spool.close()
+        self._env.close()
+        self._token.undeclare()
+        self._storage_watch.undeclare()
+        self._ack_sub.undeclare()

@@ -1,0 +1,47 @@
+"""Pieces every service's `main()` shares: bus flags, signal handling."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import threading
+
+from wire.bus import BusConfig
+
+DEFAULT_PORT = 7447
+
+
+def add_bus_arguments(p: argparse.ArgumentParser, *, listen_by_default: bool) -> None:
+    g = p.add_argument_group("bus")
+    g.add_argument("--namespace", default="default", help="cluster namespace (keys flywheel/<ns>/...)")
+    g.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                   help=f"Zenoh endpoint to listen on (default: tcp/127.0.0.1:{DEFAULT_PORT} for this service)"
+                   if listen_by_default else "Zenoh endpoint to listen on")
+    g.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to" + ("" if listen_by_default else f" (default tcp/127.0.0.1:{DEFAULT_PORT})"))
+    g.add_argument("--mode", default="peer", choices=("peer", "client", "router"))
+    g.add_argument("--multicast-scouting", action="store_true", help="find peers by multicast (off by default)")
+    g.add_argument("--max-message-bytes", type=int, default=64 * 1024 * 1024,
+                   help="largest message accepted (default 64 MiB)")
+    p.set_defaults(listen_by_default=listen_by_default)
+
+
+def bus_config(args: argparse.Namespace) -> BusConfig:
+    listen, connect = args.listen or [], args.connect or []
+    if not listen and not connect and not args.multicast_scouting:
+        endpoint = [f"tcp/127.0.0.1:{DEFAULT_PORT}"]
+        listen, connect = (endpoint, []) if args.listen_by_default else ([], endpoint)
+    return BusConfig(namespace=args.namespace, mode=args.mode, listen=tuple(listen), connect=tuple(connect),
+                     multicast_scouting=args.multicast_scouting, max_message_bytes=args.max_message_bytes)
+
+
+def stop_event_on_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM, so a service loop can finish its step and exit cleanly."""
+    stop = threading.Event()
+
+    def handler(signum, frame):
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return stop

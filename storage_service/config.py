@@ -1,0 +1,41 @@
+"""Configuration of the storage service (the NeverEnding Storage)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from wire.bus import BusConfig
+from wire.messages import check_identifier
+
+
+@dataclass(frozen=True)
+class StorageConfig:
+    bus: BusConfig
+    """How to join the bus; storage usually listens and actors connect."""
+    data_dir: Path = Path("data")
+    """Episode files go to <data_dir>/episodes/, SQLite metadata to <data_dir>/nes.sqlite3."""
+    db_url: str | None = None
+    """Metadata database: None for SQLite under data_dir, or postgresql://user@host:port/db."""
+    storage_id: str = "storage-0"
+    """Names this process on the bus (liveliness, status, errors)."""
+    incomplete_after_s: float = 120.0
+    """A partial episode not heard of for this long is recorded as incomplete."""
+    queue_size: int = 1024
+    """Messages buffered between Zenoh and the ingest loop; when full, publishers block."""
+    poll_timeout_s: float = 0.2
+    """Longest a loop step waits for a message, so a stop request is noticed."""
+
+    def __post_init__(self) -> None:
+        check_identifier("storage_id", self.storage_id)
+        object.__setattr__(self, "data_dir", Path(self.data_dir))
+        if self.incomplete_after_s <= 0 or self.poll_timeout_s <= 0:
+            raise ValueError("incomplete_after_s and poll_timeout_s must be positive")
+        if self.queue_size < 1:
+            raise ValueError("queue_size must be >= 1")
+        if self.db_url is not None and not self.db_url.startswith(("sqlite:///", "postgresql://", "postgres://")):
+            raise ValueError(f"db_url must be sqlite:///PATH or postgresql://..., got {self.db_url!r}")
+
+    @property
+    def episodes_dir(self) -> Path:
+        return self.data_dir / "episodes"

@@ -1,0 +1,46 @@
+"""`flywheel storage`: the NeverEnding Storage service."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+from deploy.common import add_bus_arguments, bus_config, stop_event_on_signals
+from storage_service.config import StorageConfig
+from storage_service.metadata import open_metadata
+from storage_service.service import StorageService
+from wire.bus import open_session
+
+log = logging.getLogger(__name__)
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("storage", help="run the storage service: every episode on the bus made durable")
+    p.add_argument("--data-dir", default="data", help="episode files and the SQLite metadata (default ./data)")
+    p.add_argument("--db", default=None, metavar="URL", help="metadata database URL (default SQLite in the data dir; "
+                   "postgresql://user@host:port/db for PostgreSQL)")
+    p.add_argument("--storage-id", default="storage-0")
+    p.add_argument("--incomplete-after-s", type=float, default=120.0,
+                   help="record an episode whose actor went quiet this long as incomplete")
+    add_bus_arguments(p, listen_by_default=True)
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    config = StorageConfig(bus=bus_config(args), data_dir=args.data_dir, db_url=args.db, storage_id=args.storage_id,
+                           incomplete_after_s=args.incomplete_after_s)
+    stop = stop_event_on_signals()
+    metadata = open_metadata(config.db_url, config.data_dir)
+    try:
+        with open_session(config.bus) as session:
+            service = StorageService(config, session, metadata)
+            print(f"storage {config.storage_id}: ready on {', '.join(config.bus.listen or config.bus.connect)}; "
+                  f"data in {config.data_dir}", flush=True)
+            try:
+                service.run(stop)
+            finally:
+                service.close()
+    finally:
+        metadata.close()
+    print(f"storage {config.storage_id}: stopped; {dict(service.stats)}", flush=True)
+    return 0

@@ -1,0 +1,248 @@
+"""The storage service: makes every episode durable, once, and says so.
+
+For each episode: all of its messages arrive (strictly decoded, checked against their key and their
+episode's start) -> the MCAP file is written under a temporary name, fsynced, renamed -> its metadata
+row is committed -> the Ack goes out. A crash anywhere before the Ack loses nothing the actor still
+needs to resend; a resend of a stored episode only earns a `duplicate` Ack.
+
+    with open_session(config.bus) as session:
+        StorageService(config, session, open_metadata(config.db_url, config.data_dir)).run(stop)
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import os
+import queue
+import signal
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+from storage_service.assembler import EpisodeAssembler, ReadyEpisode
+from storage_service.config import StorageConfig
+from storage_service.metadata import EpisodeRow, MetadataStore
+from wire import codec
+from wire.bus import put_data
+from wire.episode_file import EpisodeFileWriter
+from wire.errors import WireError
+from wire.keys import Keys
+from wire.messages import Ack, AckStatus, EpisodeEnd, EpisodeStart, Error, StepBatch
+
+log = logging.getLogger(__name__)
+
+PART_TYPES = {"start": EpisodeStart, "steps": StepBatch, "end": EpisodeEnd}
+MAX_QUERY_ROWS = 100_000
+RECENT_IDS = 4096  # episode ids known complete, kept in memory to answer resends without a query
+
+
+def _json_value(value):
+    return value.hex() if isinstance(value, (bytes, bytearray, memoryview)) else str(value)
+
+
+def episode_path(episodes_dir: Path, episode_id: str) -> Path:
+    """Where an episode's file lives: sharded by the id's first two hex digits."""
+    return episodes_dir / episode_id[:2] / f"{episode_id}.mcap"
+
+
+def remove_temporary_files(episodes_dir: Path) -> int:
+    """Delete files a crash left half-written (never visible as episodes)."""
+    removed = 0
+    for tmp in episodes_dir.glob("*/*.tmp"):
+        tmp.unlink(missing_ok=True)
+        removed += 1
+    return removed
+
+
+class StorageService:
+    def __init__(self, config: StorageConfig, session: zenoh.Session, metadata: MetadataStore) -> None:
+        self.config = config
+        self.session = session
+        self.metadata = metadata
+        self.keys = Keys(config.bus.namespace)
+        self.assembler = EpisodeAssembler()
+        self.stats: collections.Counter[str] = collections.Counter()
+        self.rejections: collections.Counter[str] = collections.Counter()
+        self._recent: collections.OrderedDict[str, None] = collections.OrderedDict()
+        self._inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize=config.queue_size)
+        kill_at = os.environ.get("FLYWHEEL_STORAGE_KILL_AT")
+        self._kill_at = (kill_at.split(":")[0], int(kill_at.split(":")[1])) if kill_at else None
+        self._fault_hits = 0
+        config.episodes_dir.mkdir(parents=True, exist_ok=True)
+        removed = remove_temporary_files(config.episodes_dir)
+        if removed:
+            log.warning("storage: removed %d half-written files left by a crash", removed)
+        self._sub = session.declare_subscriber(self.keys.all_episodes(), self._on_sample)
+        self._status = session.declare_queryable(self.keys.status("storage", config.storage_id), self._on_status)
+        self._nes_query = session.declare_queryable(self.keys.nes_query(), self._on_nes_query)
+        # Declared last: actors resend unacknowledged episodes when they see this token.
+        self._token = session.liveliness().declare_token(self.keys.alive("storage", config.storage_id))
+
+    # --- Zenoh threads -------------------------------------------------------------------------------
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        # Blocks when the inbox is full: back-pressure reaches the publishers through BLOCK.
+        self._inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
+
+    def _on_status(self, query: zenoh.Query) -> None:
+        query.reply(query.key_expr, json.dumps(self.status()).encode())
+
+    def _on_nes_query(self, query: zenoh.Query) -> None:
+        """Read-only SQL for remote tools: JSON {"sql", "params", "max_rows"} in, {"columns", "rows"} out."""
+        try:
+            request = json.loads(query.payload.to_bytes()) if query.payload is not None else None
+            if not isinstance(request, dict) or not isinstance(request.get("sql"), str):
+                raise ValueError('the query payload must be JSON {"sql": "...", "params": [...]}')
+            params = request.get("params", [])
+            max_rows = request.get("max_rows", 10_000)
+            if not isinstance(params, list) or not isinstance(max_rows, int) or not 1 <= max_rows <= MAX_QUERY_ROWS:
+                raise ValueError(f"params must be a list and max_rows an integer in [1, {MAX_QUERY_ROWS}]")
+            result = self.metadata.query(request["sql"], params, max_rows=max_rows)
+            body = {"columns": list(result.columns), "rows": [list(r) for r in result.rows]}
+            query.reply(query.key_expr, json.dumps(body, default=_json_value).encode())
+        except Exception as e:  # every failure becomes the reply, never a dead queryable
+            self.stats["queries_refused"] += 1
+            query.reply_err(f"{type(e).__name__}: {e}".encode())
+
+    def status(self) -> dict:
+        return {**self.stats, "rejected_by_reason": dict(self.rejections), "partial_episodes": len(self.assembler),
+                "inbox": self._inbox.qsize()}
+
+    # --- the ingest loop ------------------------------------------------------------------------------
+    def step(self) -> bool:
+        """Handle one message (waiting at most poll_timeout_s); False if none came."""
+        try:
+            key, payload = self._inbox.get(timeout=self.config.poll_timeout_s)
+        except queue.Empty:
+            self.expire_stale()
+            return False
+        self.handle(key, payload)
+        return True
+
+    def run(self, stop: threading.Event) -> None:
+        last_expiry = time.monotonic()
+        while not stop.is_set():
+            self.step()
+            if time.monotonic() - last_expiry > 1.0:
+                self.expire_stale()
+                last_expiry = time.monotonic()
+
+    def handle(self, key: str, payload: bytes) -> None:
+        self.stats["received"] += 1
+        try:
+            where = self.keys.parse_episode_key(key)
+            msg = codec.decode(payload, max_bytes=self.config.bus.max_message_bytes)
+            if not isinstance(msg, PART_TYPES[where.part]):
+                raise WireError("header.kind", f"a {type(msg).__name__} on a '{where.part}' key")
+            if msg.episode_id != where.episode_id:
+                raise WireError("episode_id", f"message is for {msg.episode_id}, key says {where.episode_id}")
+            if where.batch_index is not None and msg.batch_index != where.batch_index:
+                raise WireError("batch_index", f"message says {msg.batch_index}, key says {where.batch_index}")
+        except WireError as e:
+            self._reject(key, e, payload)
+            return
+        if self._already_complete(where.episode_id):
+            self.assembler.discard(where.episode_id)
+            if isinstance(msg, EpisodeEnd):
+                self.stats["duplicates"] += 1
+                self._ack(where.actor_id, msg.episode_id, AckStatus.DUPLICATE)
+            return
+        try:
+            ready = self.assembler.add(where.actor_id, msg, len(payload))
+        except WireError as e:
+            self._reject(key, e, payload, episode_id=where.episode_id)
+            self.assembler.discard(where.episode_id)
+            return
+        if ready is not None:
+            self._commit(where.actor_id, ready)
+
+    def _already_complete(self, episode_id: str) -> bool:
+        if episode_id in self._recent:
+            return True
+        if episode_id in self.assembler:  # arriving now: the store cannot have it complete
+            return False
+        if self.metadata.has_complete_episode(episode_id):
+            self._remember(episode_id)
+            return True
+        return False
+
+    def _remember(self, episode_id: str) -> None:
+        self._recent[episode_id] = None
+        while len(self._recent) > RECENT_IDS:
+            self._recent.popitem(last=False)
+
+    def _commit(self, actor_id: str, ready: ReadyEpisode) -> None:
+        """The commit protocol: file durable, then row committed, then Ack."""
+        episode_id = ready.start.episode_id
+        path = episode_path(self.config.episodes_dir, episode_id)
+        path.parent.mkdir(exist_ok=True)
+        writer = EpisodeFileWriter(path, ready.start)
+        try:
+            for i, batch in enumerate(ready.batches):
+                writer.add_batch(batch)
+                if i == 0:
+                    self._fault("mid_write")
+            writer.finish(ready.end)
+        except WireError as e:  # inconsistent episode: nothing written
+            writer.abort()
+            self._reject(self.keys.episode_end(actor_id, episode_id), e, b"", episode_id=episode_id)
+            return
+        self._fault("after_file")
+        row = EpisodeRow.from_messages(
+            ready.start, ready.end, file_path=str(path.relative_to(self.config.data_dir)),
+            file_bytes=path.stat().st_size, complete=ready.complete, stored_time_ns=time.time_ns(),
+        )
+        inserted = self.metadata.record_episode(row)
+        self._fault("after_row")
+        if ready.complete:
+            self._remember(episode_id)
+        self.stats["stored" if ready.complete else "stored_incomplete"] += 1
+        self.stats["steps_stored"] += ready.end.num_steps
+        self.stats["bytes_stored"] += row.file_bytes
+        self._ack(actor_id, episode_id, AckStatus.STORED if inserted else AckStatus.DUPLICATE)
+
+    def _fault(self, point: str) -> None:
+        """Test hook: FLYWHEEL_STORAGE_KILL_AT=<point>:<n> SIGKILLs this process the n-th time it
+        reaches `point` (mid_write, after_file, after_row), to test the commit protocol's crash safety."""
+        if self._kill_at is None or self._kill_at[0] != point:
+            return
+        self._fault_hits += 1
+        if self._fault_hits == self._kill_at[1]:
+            log.warning("storage: fault injection: SIGKILL at %s", point)
+            os.kill(os.getpid(), signal.SIGKILL)
+
+    def _ack(self, actor_id: str, episode_id: str, status: AckStatus) -> None:
+        ack = Ack(episode_id=episode_id, status=status, stored_time_ns=time.time_ns())
+        put_data(self.session, self.keys.ack(actor_id, episode_id), codec.encode(ack))
+
+    def _reject(self, key: str, error: WireError, payload: bytes, episode_id: str = "") -> None:
+        self.stats["rejected"] += 1
+        self.rejections[error.field] += 1
+        log.warning("storage: rejected %d bytes on %s: %s", len(payload), key[:200], error)
+        report = Error(code="validation", message=str(error)[:4096], field=error.field[:256], key=key[:1024],
+                       episode_id=episode_id)
+        put_data(self.session, self.keys.errors("storage", self.config.storage_id), codec.encode(report))
+
+    def expire_stale(self) -> None:
+        """Record partial episodes whose actor went quiet as incomplete (a later resend completes them)."""
+        for partial in self.assembler.stale(self.config.incomplete_after_s):
+            if partial.start is None:
+                log.warning("storage: dropping %d batches of episode %s: its start never arrived",
+                            len(partial.batches), partial.episode_id)
+                self.stats["dropped_partials"] += 1
+                continue
+            row = EpisodeRow.from_messages(partial.start, None, file_path="", file_bytes=0, complete=False,
+                                           stored_time_ns=time.time_ns())
+            self.metadata.record_episode(row)
+            self.stats["recorded_incomplete"] += 1
+            log.warning("storage: episode %s went quiet with %d batches; recorded incomplete",
+                        partial.episode_id, len(partial.batches))
+
+    def close(self) -> None:
+        self._token.undeclare()
+        self._sub.undeclare()
+        self._status.undeclare()
+        self._nes_query.undeclare()

@@ -1,0 +1,88 @@
+"""Episode assembly from messages in any order, with resends and gaps."""
+
+from __future__ import annotations
+
+import pytest
+
+from storage_service.assembler import EpisodeAssembler
+from tests import samples
+from wire.errors import WireError
+from wire.messages import EndReason
+
+
+def _messages(eid, n_batches=3, end_reason=EndReason.TIME_LIMIT):
+    start = samples.start(eid=eid)
+    batches = [samples.batch(eid=eid, first_step=4 * i, n=4, last=i == n_batches - 1) for i in range(n_batches)]
+    end = samples.end(eid=eid, num_steps=4 * n_batches, num_batches=n_batches, end_reason=end_reason)
+    return start, batches, end
+
+
+def test_in_order_episode_is_ready_at_its_end():
+    a, eid = EpisodeAssembler(), samples.episode_id(1)
+    start, batches, end = _messages(eid)
+    assert a.add("actor-0", start) is None
+    assert all(a.add("actor-0", b) is None for b in batches)
+    ready = a.add("actor-0", end)
+    assert ready.complete and ready.batches == tuple(batches) and len(a) == 0
+
+
+def test_out_of_order_and_resent_messages():
+    a, eid = EpisodeAssembler(), samples.episode_id(2)
+    start, batches, end = _messages(eid)
+    assert a.add("actor-0", batches[2]) is None
+    assert a.add("actor-0", end) is None  # start and batches missing
+    assert a.add("actor-0", batches[0]) is None
+    assert a.add("actor-0", batches[0]) is None  # resent
+    assert a.add("actor-0", start) is None
+    ready = a.add("actor-0", batches[1])
+    assert ready.complete and [b.batch_index for b in ready.batches] == [0, 1, 2]
+
+
+def test_aborted_end_is_never_complete():
+    a, eid = EpisodeAssembler(), samples.episode_id(3)
+    start, batches, _ = _messages(eid)
+    a.add("actor-0", start)
+    a.add("actor-0", batches[0])
+    aborted = samples.end(eid=eid, num_steps=4, num_batches=1, end_reason=EndReason.ABORTED)
+    ready = a.add("actor-0", aborted)
+    assert ready is not None and not ready.complete
+
+
+def test_end_must_agree_with_batches():
+    a, eid = EpisodeAssembler(), samples.episode_id(4)
+    start, batches, _ = _messages(eid, n_batches=2)
+    a.add("actor-0", start)
+    a.add("actor-0", batches[0])
+    a.add("actor-0", batches[1])
+    with pytest.raises(WireError) as info:
+        a.add("actor-0", samples.end(eid=eid, num_steps=9, num_batches=2))
+    assert info.value.field == "num_steps"
+
+
+def test_an_episode_belongs_to_one_actor():
+    a, eid = EpisodeAssembler(), samples.episode_id(5)
+    a.add("actor-0", samples.start(eid=eid))
+    with pytest.raises(WireError):
+        a.add("actor-1", samples.batch(eid=eid))
+    with pytest.raises(WireError):
+        EpisodeAssembler().add("actor-9", samples.start(eid=eid))  # start names actor-0
+
+
+def test_batch_not_matching_start_is_refused():
+    a, eid = EpisodeAssembler(), samples.episode_id(6)
+    a.add("actor-0", samples.start(eid=eid, action_dim=6))
+    with pytest.raises(WireError) as info:
+        a.add("actor-0", samples.batch(eid=eid))
+    assert info.value.field == "action"
+
+
+def test_stale_partials_expire_oldest_first():
+    now = [0.0]
+    a = EpisodeAssembler(max_partials=2, clock=lambda: now[0])
+    for i in range(4):
+        now[0] = float(i)
+        a.add("actor-0", samples.start(eid=samples.episode_id(10 + i)))
+    expired = a.stale(older_than_s=100)  # none is old, but two exceed capacity
+    assert [p.episode_id for p in expired] == [samples.episode_id(10), samples.episode_id(11)]
+    now[0] = 200.0
+    assert len(a.stale(older_than_s=100)) == 2 and len(a) == 0
