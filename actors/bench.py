@@ -88,10 +88,8 @@ def measure(task: str, cameras: tuple[str, ...], steps: int, rounds: int, seed: 
     }
 
 
-def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("bench", help="benchmarks; each prints one JSON object as its last line")
-    which = p.add_subparsers(dest="bench", required=True)
-    sim = which.add_parser("sim", help="actor env steps/s vs a bare MuJoCo step+render loop of the same scene")
+def add_parser(bench_subparsers) -> None:
+    sim = bench_subparsers.add_parser("sim", help="actor env steps/s vs a bare MuJoCo step+render loop of the same scene")
     sim.add_argument("--task", default="lift_green")
     sim.add_argument("--steps", type=int, default=100, help="control steps per round and loop (default 100)")
     sim.add_argument("--rounds", type=int, default=3, help="interleaved rounds (default 3)")

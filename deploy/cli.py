@@ -12,6 +12,7 @@ def build_parser() -> argparse.ArgumentParser:
     from actors import bench, episodes
     from actors import main as actor_main
     from deploy import up
+    from storage_service import bench_ingest, bench_query, query_cli
     from storage_service import main as storage_main
 
     parser = argparse.ArgumentParser(prog="flywheel", description="Flywheel: a data flywheel for robot learning.")
@@ -21,7 +22,12 @@ def build_parser() -> argparse.ArgumentParser:
     episodes.add_parser(sub)
     actor_main.add_parser(sub)
     storage_main.add_parser(sub)
-    bench.add_parser(sub)
+    query_cli.add_parsers(sub)
+    benches = sub.add_parser("bench", help="benchmarks; each prints one JSON object as its last line")
+    which = benches.add_subparsers(dest="bench", required=True)
+    bench.add_parser(which)
+    bench_ingest.add_parser(which)
+    bench_query.add_parser(which)
     return parser
 
 

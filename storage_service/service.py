@@ -66,6 +66,7 @@ class StorageService:
         self.keys = Keys(config.bus.namespace)
         self.assembler = EpisodeAssembler()
         self.stats: collections.Counter[str] = collections.Counter()
+        self._stats_lock = threading.Lock()
         self.rejections: collections.Counter[str] = collections.Counter()
         self._recent: collections.OrderedDict[str, None] = collections.OrderedDict()
         self._inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize=config.queue_size)
@@ -76,6 +77,12 @@ class StorageService:
         removed = remove_temporary_files(config.episodes_dir)
         if removed:
             log.warning("storage: removed %d half-written files left by a crash", removed)
+        # Ready episodes are made durable on a second thread, so receiving the next episode overlaps
+        # with compressing and fsyncing this one. Bounded: when it is full, ingest waits.
+        self._commits: queue.Queue[tuple[str, ReadyEpisode] | None] = queue.Queue(maxsize=4)
+        self._in_commit: set[str] = set()  # handed to the commit thread, not yet recorded
+        self._committer = threading.Thread(target=self._commit_loop, name="storage-commit", daemon=True)
+        self._committer.start()
         self._sub = session.declare_subscriber(self.keys.all_episodes(), self._on_sample)
         self._status = session.declare_queryable(self.keys.status("storage", config.storage_id), self._on_status)
         self._nes_query = session.declare_queryable(self.keys.nes_query(), self._on_nes_query)
@@ -104,11 +111,18 @@ class StorageService:
             body = {"columns": list(result.columns), "rows": [list(r) for r in result.rows]}
             query.reply(query.key_expr, json.dumps(body, default=_json_value).encode())
         except Exception as e:  # every failure becomes the reply, never a dead queryable
-            self.stats["queries_refused"] += 1
+            self._count("queries_refused", 1)
             query.reply_err(f"{type(e).__name__}: {e}".encode())
 
+    def _count(self, name: str, n: int = 1) -> None:
+        with self._stats_lock:  # counted from the ingest thread, the commit thread and Zenoh's
+            self.stats[name] += n
+
     def status(self) -> dict:
-        return {**self.stats, "rejected_by_reason": dict(self.rejections), "partial_episodes": len(self.assembler),
+        with self._stats_lock:
+            stats = dict(self.stats)
+            rejections = dict(self.rejections)
+        return {**stats, "rejected_by_reason": rejections, "partial_episodes": len(self.assembler),
                 "inbox": self._inbox.qsize()}
 
     # --- the ingest loop ------------------------------------------------------------------------------
@@ -129,9 +143,31 @@ class StorageService:
             if time.monotonic() - last_expiry > 1.0:
                 self.expire_stale()
                 last_expiry = time.monotonic()
+        self.flush()
+
+    def flush(self) -> None:
+        """Wait until every episode handed to the commit thread is durable and acknowledged."""
+        self._commits.join()
+
+    def _commit_loop(self) -> None:
+        while True:
+            item = self._commits.get()
+            try:
+                if item is None:
+                    return
+                actor_id, ready = item
+                try:
+                    self._commit(actor_id, ready)
+                except Exception:  # a failed commit is never acknowledged: the actor resends it
+                    log.exception("storage: could not make episode %s durable", ready.start.episode_id)
+                    self._count("commit_failures")
+                finally:
+                    self._in_commit.discard(ready.start.episode_id)
+            finally:
+                self._commits.task_done()
 
     def handle(self, key: str, payload: bytes) -> None:
-        self.stats["received"] += 1
+        self._count("received", 1)
         try:
             where = self.keys.parse_episode_key(key)
             msg = codec.decode(payload, max_bytes=self.config.bus.max_message_bytes)
@@ -144,10 +180,12 @@ class StorageService:
         except WireError as e:
             self._reject(key, e, payload)
             return
+        if where.episode_id in self._in_commit:
+            return  # a resend of what is being committed now: that commit sends the Ack
         if self._already_complete(where.episode_id):
             self.assembler.discard(where.episode_id)
             if isinstance(msg, EpisodeEnd):
-                self.stats["duplicates"] += 1
+                self._count("duplicates", 1)
                 self._ack(where.actor_id, msg.episode_id, AckStatus.DUPLICATE)
             return
         try:
@@ -157,7 +195,8 @@ class StorageService:
             self.assembler.discard(where.episode_id)
             return
         if ready is not None:
-            self._commit(where.actor_id, ready)
+            self._in_commit.add(ready.start.episode_id)
+            self._commits.put((where.actor_id, ready))
 
     def _already_complete(self, episode_id: str) -> bool:
         if episode_id in self._recent:
@@ -199,9 +238,9 @@ class StorageService:
         self._fault("after_row")
         if ready.complete:
             self._remember(episode_id)
-        self.stats["stored" if ready.complete else "stored_incomplete"] += 1
-        self.stats["steps_stored"] += ready.end.num_steps
-        self.stats["bytes_stored"] += row.file_bytes
+        self._count("stored" if ready.complete else "stored_incomplete", 1)
+        self._count("steps_stored", ready.end.num_steps)
+        self._count("bytes_stored", row.file_bytes)
         self._ack(actor_id, episode_id, AckStatus.STORED if inserted else AckStatus.DUPLICATE)
 
     def _fault(self, point: str) -> None:
@@ -219,8 +258,9 @@ class StorageService:
         put_data(self.session, self.keys.ack(actor_id, episode_id), codec.encode(ack))
 
     def _reject(self, key: str, error: WireError, payload: bytes, episode_id: str = "") -> None:
-        self.stats["rejected"] += 1
-        self.rejections[error.field] += 1
+        self._count("rejected", 1)
+        with self._stats_lock:
+            self.rejections[error.field] += 1
         log.warning("storage: rejected %d bytes on %s: %s", len(payload), key[:200], error)
         report = Error(code="validation", message=str(error)[:4096], field=error.field[:256], key=key[:1024],
                        episode_id=episode_id)
@@ -232,16 +272,18 @@ class StorageService:
             if partial.start is None:
                 log.warning("storage: dropping %d batches of episode %s: its start never arrived",
                             len(partial.batches), partial.episode_id)
-                self.stats["dropped_partials"] += 1
+                self._count("dropped_partials", 1)
                 continue
             row = EpisodeRow.from_messages(partial.start, None, file_path="", file_bytes=0, complete=False,
                                            stored_time_ns=time.time_ns())
             self.metadata.record_episode(row)
-            self.stats["recorded_incomplete"] += 1
+            self._count("recorded_incomplete", 1)
             log.warning("storage: episode %s went quiet with %d batches; recorded incomplete",
                         partial.episode_id, len(partial.batches))
 
     def close(self) -> None:
+        self._commits.put(None)
+        self._committer.join(timeout=60)
         self._token.undeclare()
         self._sub.undeclare()
         self._status.undeclare()

@@ -1,0 +1,243 @@
+"""Scripted experts: state machines over proprio + privileged observations, P-control to waypoints.
+
+They stand in for teleoperated demonstrations, so they are deliberately imperfect: Gaussian action
+noise on every step, and with `sloppy_probability` an episode's demonstrator misjudges the object's
+(or target's) position by a few centimetres for the whole attempt. A failed grasp is noticed (the
+fingers close on nothing) and retried, up to `max_attempts` times.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from actors.cage.configs import WORKSPACE_HIGH, WORKSPACE_LOW
+from actors.cage.env import ROTATION_LIMITS_RAD, quat_to_euler, unpack_privileged, unpack_proprio
+from actors.cage.tasks import vertical_half_extent
+from actors.policies.base import servo_action, wrap_angle
+
+_Z_MIN = WORKSPACE_LOW[2]
+_Z_MAX = WORKSPACE_HIGH[2]
+_EMPTY_GRASP_WIDTH_M = 0.004
+"""Finger gap below which the gripper has closed on nothing."""
+
+
+def grasp_yaw(object_quat: np.ndarray, half_extents: np.ndarray, current_yaw: float) -> float:
+    """Gripper yaw that closes the fingers (gripper x) across the object's narrower horizontal side,
+    folded into the gripper's yaw range; symmetric objects keep the yaw nearest the current one."""
+    object_yaw = float(quat_to_euler(object_quat)[2])
+    hx, hy = float(half_extents[0]), float(half_extents[1])
+    if abs(hx - hy) < 0.003:
+        candidates = [object_yaw + k * math.pi / 2 for k in range(4)]
+    else:
+        base = object_yaw if hx <= hy else object_yaw + math.pi / 2
+        candidates = [base, base + math.pi]
+    limit = ROTATION_LIMITS_RAD[2]
+    folded = [wrap_angle(c) for c in candidates]
+    folded = [c for c in folded if abs(c) <= limit] or [float(np.clip(folded[0], -limit, limit))]
+    return min(folded, key=lambda c: abs(wrap_angle(c - current_yaw)))
+
+
+class _Expert:
+    """Shared machinery: per-episode rng, noise, sloppiness, waypoint servoing."""
+
+    name = "expert"
+    task = ""
+
+    def __init__(
+        self,
+        seed: int = 0,
+        action_noise: float = 0.15,
+        sloppy_probability: float = 0.3,
+        sloppy_offset_m: tuple[float, float] = (0.03, 0.05),
+        max_attempts: int = 1,
+    ) -> None:
+        self.action_noise = action_noise
+        self.sloppy_probability = sloppy_probability
+        self.sloppy_offset_m = sloppy_offset_m
+        self.max_attempts = max_attempts
+        self.reset(seed)
+
+    def reset(self, seed: int) -> None:
+        self._rng = np.random.default_rng(seed)
+        self._phase = "approach"
+        self._phase_steps = 0
+        self._attempts = 1
+        self._new_attempt_bias()
+
+    def _new_attempt_bias(self) -> None:
+        """A sloppy attempt aims off the object by a fixed horizontal offset."""
+        self._bias = np.zeros(3)
+        if self._rng.random() < self.sloppy_probability:
+            angle = self._rng.uniform(0, 2 * math.pi)
+            r = self._rng.uniform(*self.sloppy_offset_m)
+            self._bias[:2] = r * math.cos(angle), r * math.sin(angle)
+
+    def _goto(self, phase: str) -> None:
+        self._phase, self._phase_steps = phase, 0
+
+    def _servo(self, p: dict, target: np.ndarray, yaw: float, close: bool, gain: float = 0.8) -> np.ndarray:
+        target = np.clip(target, WORKSPACE_LOW, WORKSPACE_HIGH)
+        action = servo_action(p["pinch_pos"], p["pinch_euler"], target, yaw, close, gain)
+        action[:6] += self._rng.normal(0.0, self.action_noise, 6).astype(np.float32)
+        return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+    def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        p = unpack_proprio(observation["proprio"])
+        s = unpack_privileged(observation["privileged"])
+        self._phase_steps += 1
+        return self._act(p, s)
+
+    def _act(self, p: dict, s: dict) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+class _PickExpert(_Expert):
+    """Approach above an object, descend, close, lift; subclasses say what to do once lifted."""
+
+    obj = "green"
+    hover_m = 0.05
+    lift_z = _Z_MAX
+
+    def _grasp_point(self, s: dict) -> np.ndarray:
+        pos = s[f"{self.obj}_pos"].astype(np.float64)
+        return np.array([pos[0], pos[1], max(_Z_MIN, pos[2])]) + self._bias
+
+    def _yaw(self, p: dict, s: dict) -> float:
+        return grasp_yaw(s[f"{self.obj}_quat"], s[f"{self.obj}_half_extents"], float(p["pinch_euler"][2]))
+
+    def _pick(self, p: dict, s: dict) -> np.ndarray | None:
+        """Actions until the object is held and lifted; None once the caller should take over."""
+        grasp = self._grasp_point(s)
+        top = float(s[f"{self.obj}_pos"][2] + s[f"{self.obj}_half_extents"][2])
+        pos = p["pinch_pos"]
+        if self._phase == "approach":
+            self._yaw_target = self._yaw(p, s)
+            hover = np.array([grasp[0], grasp[1], max(top + self.hover_m, 0.08)])
+            xy_error = np.linalg.norm(pos[:2] - hover[:2])
+            yaw_error = abs(wrap_angle(self._yaw_target - float(p["pinch_euler"][2])))
+            if (xy_error < 0.008 and yaw_error < 0.08) or self._phase_steps > 40:
+                self._goto("descend")
+            return self._servo(p, hover, self._yaw_target, close=False)
+        if self._phase == "descend":
+            if abs(pos[2] - grasp[2]) < 0.006 or self._phase_steps > 25:
+                self._goto("close")
+            return self._servo(p, grasp, self._yaw_target, close=False)
+        if self._phase == "close":
+            if self._phase_steps > 5:
+                self._goto("lift")
+            return self._servo(p, grasp, self._yaw_target, close=True)
+        if self._phase == "lift":
+            if p["finger_width"][0] < _EMPTY_GRASP_WIDTH_M and self._attempts < self.max_attempts:
+                self._attempts += 1
+                self._new_attempt_bias()
+                self._goto("approach")
+                return self._servo(p, pos + [0, 0, 0.03], self._yaw_target, close=False)
+            return None
+        return None
+
+
+class LiftExpert(_PickExpert):
+    task = "lift_green"
+
+    def _act(self, p: dict, s: dict) -> np.ndarray:
+        action = self._pick(p, s)
+        if action is not None:
+            return action
+        target = np.array([*p["pinch_pos"][:2], self.lift_z])
+        return self._servo(p, target, self._yaw_target, close=True)
+
+
+class StackExpert(_PickExpert):
+    task = "stack_green_on_red"
+
+    def _act(self, p: dict, s: dict) -> np.ndarray:
+        if self._phase not in ("carry", "lower", "release", "retreat"):
+            action = self._pick(p, s)
+            if action is not None:
+                return action
+            self._goto("carry")
+        pos = p["pinch_pos"].astype(np.float64)
+        green, red = s["green_pos"].astype(np.float64), s["red_pos"].astype(np.float64)
+        red_top = float(red[2]) + vertical_half_extent(s["red_quat"], s["red_half_extents"])
+        green_drop = float(green[2] - (pos[2]))  # green origin relative to the pinch point
+        green_half = vertical_half_extent(s["green_quat"], s["green_half_extents"])
+        place_z = red_top + green_half + 0.006 - green_drop
+        # move so that green (not the pinch point) ends above red
+        over_red = pos[:2] + (red[:2] - green[:2])
+        if self._phase == "carry":
+            carry_z = min(_Z_MAX, place_z + 0.04)
+            if pos[2] < carry_z - 0.01:  # first rise straight up
+                return self._servo(p, np.array([*pos[:2], carry_z]), self._yaw_target, close=True)
+            if np.linalg.norm(green[:2] - red[:2]) < 0.006 or self._phase_steps > 60:
+                self._goto("lower")
+            return self._servo(p, np.array([*over_red, carry_z]), self._yaw_target, close=True)
+        if self._phase == "lower":
+            if pos[2] < place_z + 0.004 or self._phase_steps > 25:
+                self._goto("release")
+            return self._servo(p, np.array([*over_red, place_z]), self._yaw_target, close=True, gain=0.5)
+        if self._phase == "release":
+            if self._phase_steps > 4:
+                self._goto("retreat")
+            return self._servo(p, pos, self._yaw_target, close=False)
+        return self._servo(p, np.array([*pos[:2], _Z_MAX]), self._yaw_target, close=False)
+
+
+class ClothExpert(_PickExpert):
+    """Pinch the cloth against the floor near its centroid and lift it."""
+
+    task = "lift_cloth"
+
+    def _new_attempt_bias(self) -> None:
+        """A sloppy cloth attempt misjudges the height and closes above the cloth."""
+        super()._new_attempt_bias()
+        if np.any(self._bias):
+            self._bias = np.array([0.0, 0.0, self._rng.uniform(0.012, 0.025)])
+
+    def _grasp_point(self, s: dict) -> np.ndarray:
+        c = s["cloth_points"][4].astype(np.float64)
+        return np.array([c[0], c[1], _Z_MIN]) + self._bias
+
+    def _yaw(self, p: dict, s: dict) -> float:
+        corners = s["cloth_points"][:2].astype(np.float64)
+        edge = corners[1] - corners[0]
+        cloth_yaw = math.atan2(edge[1], edge[0])
+        return grasp_yaw(np.array([math.cos(cloth_yaw / 2), 0, 0, math.sin(cloth_yaw / 2)]), np.ones(3), float(p["pinch_euler"][2]))
+
+    def _act(self, p: dict, s: dict) -> np.ndarray:
+        action = self._pick(p, s)
+        if action is not None:
+            return action
+        target = np.array([*p["pinch_pos"][:2], self.lift_z])
+        return self._servo(p, target, self._yaw_target, close=True)
+
+
+class ReachExpert(_Expert):
+    """Servo to the marker. A sloppy demonstrator misjudges the marker's position sideways of its
+    line of approach, so its straight path passes outside the success radius."""
+
+    task = "reach"
+
+    def __init__(self, seed: int = 0, **kwargs) -> None:
+        kwargs.setdefault("sloppy_offset_m", (0.05, 0.08))
+        kwargs.setdefault("sloppy_probability", 0.2)
+        super().__init__(seed, **kwargs)
+
+    def reset(self, seed: int) -> None:
+        super().reset(seed)
+        self._aim: np.ndarray | None = None
+
+    def _act(self, p: dict, s: dict) -> np.ndarray:
+        target = s["target"].astype(np.float64)
+        if self._aim is None:
+            self._aim = target
+            offset = float(np.linalg.norm(self._bias))
+            if offset > 0:
+                approach = target - p["pinch_pos"]
+                side = np.cross(approach, self._rng.normal(size=3))
+                self._aim = target + offset * side / max(1e-9, float(np.linalg.norm(side)))
+        return self._servo(p, self._aim, 0.0, close=False)
+
+
+EXPERTS = {cls.task: cls for cls in (LiftExpert, StackExpert, ClothExpert, ReachExpert)}

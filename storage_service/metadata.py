@@ -1,0 +1,539 @@
+"""NES metadata: one SQL store of episodes, tags, reward sketches, reward models, annotations, policies.
+
+    store = open_metadata(None, Path("data"))          # SQLite at data/nes.sqlite3
+    store = open_metadata("postgresql://host/nes", data_dir)
+    if store.record_episode(EpisodeRow.from_messages(start, end, file_path=..., file_bytes=...,
+                                                     complete=True, stored_time_ns=time.time_ns())):
+        ...  # newly durable: acknowledge
+    store.query("SELECT task, count(*) FROM episodes GROUP BY task")   # read-only, enforced
+
+Every write is one transaction, committed durably before the method returns (SQLite: WAL with
+synchronous=FULL, so a returned call survives SIGKILL and power loss). SQL passed in by callers
+(`query`, `count_episodes`) uses `?` parameter markers on both backends. Per-step value arrays are
+stored as little-endian float32 blobs (`step_values`; VALUES is a reserved word in SQL).
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
+from dataclasses import astuple, dataclass, fields
+from pathlib import Path
+from urllib.parse import quote
+
+import numpy as np
+
+from storage_service.readonly import (
+    PostgresReader,
+    QueryError,
+    QueryResult,
+    QueryTimeout,
+    ReadOnlyViolation,
+    SqliteReader,
+    check_query,
+)
+from storage_service.schema import (
+    MIGRATIONS,
+    POSTGRES,
+    SCHEMA_VERSION,
+    SQLITE,
+    Dialect,
+    Execute,
+    MetadataError,
+    Migration,
+    SchemaTooNewError,
+    current_version,
+    migrate,
+)
+from wire.messages import EPISODE_ID_RE, EpisodeEnd, EpisodeStart, EpisodeType
+
+__all__ = [
+    "EpisodeRow", "MetadataStore", "MetadataError", "QueryError", "QueryResult", "QueryTimeout", "ReadOnlyViolation",
+    "RewardModelRow", "SchemaTooNewError", "SketchRow", "PolicyRow", "UnknownEpisodeError", "open_metadata",
+    "SCHEMA_VERSION", "SQLITE_FILENAME", "MIGRATIONS", "current_version", "sqlite_url", "with_search_path",
+]
+
+SQLITE_FILENAME = "nes.sqlite3"
+
+
+class UnknownEpisodeError(MetadataError, KeyError):
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0]) if self.args else "unknown episode"
+
+
+# ---------------------------------------------------------------------------------------------
+# rows
+
+
+@dataclass(frozen=True)
+class EpisodeRow:
+    """One row of `episodes`. End-of-episode fields are None while no EpisodeEnd was received."""
+
+    episode_id: str
+    task: str
+    episode_type: str  # an `EpisodeType` value
+    policy_name: str
+    policy_version: int
+    actor_id: str
+    seed: int
+    env_name: str
+    env_config_hash: str
+    condition: str
+    start_time_ns: int
+    end_time_ns: int | None
+    num_steps: int | None
+    env_success: bool | None
+    total_reward: float | None
+    end_reason: str | None
+    complete: bool
+    file_path: str  # relative to the data directory
+    file_bytes: int
+    stored_time_ns: int
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.episode_id, str) or not EPISODE_ID_RE.match(self.episode_id):
+            raise ValueError(f"episode_id must be 32 lowercase hex characters, got {self.episode_id!r}")
+        object.__setattr__(self, "episode_type", str(EpisodeType(self.episode_type)))
+        if self.end_reason is not None:
+            object.__setattr__(self, "end_reason", str(self.end_reason))
+        object.__setattr__(self, "complete", bool(self.complete))
+        if self.env_success is not None:
+            object.__setattr__(self, "env_success", bool(self.env_success))
+        path = Path(self.file_path)
+        if path.is_absolute() or ".." in path.parts:
+            raise ValueError(f"file_path must be relative to the data directory, got {self.file_path!r}")
+
+    @classmethod
+    def from_messages(
+        cls, start: EpisodeStart, end: EpisodeEnd | None, *, file_path: str, file_bytes: int, complete: bool,
+        stored_time_ns: int, num_steps: int | None = None,
+    ) -> EpisodeRow:
+        """The row for an episode stored from `start` (and `end`, when it arrived).
+
+        `num_steps` defaults to the end's count; pass the steps actually stored for an episode without one.
+        """
+        if end is not None and end.episode_id != start.episode_id:
+            raise ValueError(f"end of {end.episode_id} does not belong to episode {start.episode_id}")
+        return cls(
+            episode_id=start.episode_id, task=start.task, episode_type=str(start.episode_type),
+            policy_name=start.policy_name, policy_version=start.policy_version, actor_id=start.actor_id,
+            seed=start.seed, env_name=start.env_name, env_config_hash=start.env_config_hash,
+            condition=start.condition, start_time_ns=start.start_time_ns,
+            end_time_ns=end.end_time_ns if end else None,
+            num_steps=num_steps if num_steps is not None else (end.num_steps if end else None),
+            env_success=end.env_success if end else None,
+            total_reward=end.total_reward if end else None,
+            end_reason=str(end.end_reason) if end else None,
+            complete=complete, file_path=str(file_path), file_bytes=int(file_bytes), stored_time_ns=int(stored_time_ns),
+        )
+
+
+EPISODE_COLUMNS = tuple(f.name for f in fields(EpisodeRow))
+
+
+@dataclass(frozen=True, eq=False)
+class SketchRow:
+    id: int
+    episode_id: str
+    annotator: str
+    task: str
+    values: np.ndarray  # (T,) float32 in [0, 1]
+    created_time_ns: int
+
+
+@dataclass(frozen=True)
+class RewardModelRow:
+    task: str
+    version: int
+    num_sketches: int
+    metrics: dict
+    created_time_ns: int
+
+
+@dataclass(frozen=True)
+class PolicyRow:
+    name: str
+    version: int
+    learner_step: int
+    sha256: str
+    created_time_ns: int
+
+
+def _pack(values: np.ndarray, name: str, *, unit_interval: bool) -> bytes:
+    arr = np.asarray(values, dtype=np.float64)
+    if arr.ndim != 1 or len(arr) == 0:
+        raise ValueError(f"{name} must be a non-empty 1-D array of per-step values, got shape {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name} contains NaN or infinity")
+    if unit_interval and ((arr < 0) | (arr > 1)).any():
+        raise ValueError(f"{name} must lie in [0, 1]")
+    return arr.astype("<f4").tobytes()
+
+
+def _unpack(blob: bytes) -> np.ndarray:
+    return np.frombuffer(bytes(blob), dtype="<f4").copy()
+
+
+# ---------------------------------------------------------------------------------------------
+# backends: how to open a transaction and a read-only query session; all SQL is in MetadataStore
+
+
+class _SqliteBackend:
+    dialect = SQLITE
+
+    def __init__(self, path: Path, *, busy_timeout_ms: int, query_timeout_s: float):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self.busy_timeout_ms = busy_timeout_ms
+        self.query_timeout_s = query_timeout_s
+        self.conn = sqlite3.connect(path, isolation_level=None, check_same_thread=False, timeout=busy_timeout_ms / 1e3)
+        self.conn.execute(f"PRAGMA busy_timeout = {int(busy_timeout_ms)}")
+        if self.conn.execute("PRAGMA journal_mode = WAL").fetchone()[0].lower() != "wal":
+            raise MetadataError(f"cannot put {path} in WAL mode")
+        self.conn.execute("PRAGMA synchronous = FULL")  # fsync the WAL on every commit
+        self.conn.execute("PRAGMA foreign_keys = ON")
+        self.lock = threading.Lock()
+        self.reader_lock = threading.Lock()
+        self._reader: SqliteReader | None = None
+
+    @contextmanager
+    def transaction(self, exclusive: bool = False) -> Iterator[Execute]:
+        with self.lock:
+            self.conn.execute("BEGIN IMMEDIATE")  # take the write lock now, not on first write
+            try:
+                yield lambda sql, params=(): self.conn.execute(sql, params)
+            except BaseException:
+                self.conn.execute("ROLLBACK")
+                raise
+            self.conn.execute("COMMIT")
+
+    @contextmanager
+    def reading(self) -> Iterator[Execute]:
+        """Autocommit reads of our own tables on the writer connection (each statement sees the latest commit)."""
+        with self.lock:
+            yield lambda sql, params=(): self.conn.execute(sql, params)
+
+    def executemany(self, sql: str, rows: list[tuple]) -> None:
+        with self.transaction():
+            self.conn.executemany(sql, rows)
+
+    def read(self, sql: str, params: tuple, max_rows: int) -> QueryResult:
+        with self.reader_lock:  # its own connection: queries do not hold up episode commits
+            if self._reader is None:
+                self._reader = SqliteReader(self.path, self.query_timeout_s, self.busy_timeout_ms)
+            return self._reader.execute(sql, params, max_rows)
+
+    def optimize(self) -> None:
+        with self.lock:
+            self.conn.execute("ANALYZE")
+
+    def integrity_check(self) -> bool:
+        with self.lock:
+            rows = self.conn.execute("PRAGMA integrity_check").fetchall()
+        return rows == [("ok",)]
+
+    def close(self) -> None:
+        with self.reader_lock:
+            if self._reader is not None:
+                self._reader.close()
+        with self.lock:
+            self.conn.close()
+
+
+class _PostgresBackend:
+    dialect = POSTGRES
+
+    def __init__(self, url: str, *, query_url: str | None, query_timeout_s: float, connect_timeout_s: float = 5.0):
+        import psycopg
+
+        try:
+            self.conn = psycopg.connect(url, autocommit=True, connect_timeout=max(1, round(connect_timeout_s)))
+        except psycopg.OperationalError as e:
+            raise MetadataError(f"cannot connect to PostgreSQL: {str(e).strip().splitlines()[0]}") from None
+        self.lock = threading.Lock()
+        self.reader = PostgresReader(query_url or url, query_timeout_s, connect_timeout_s)
+        self.reader_lock = threading.Lock()
+
+    @contextmanager
+    def transaction(self, exclusive: bool = False) -> Iterator[Execute]:
+        with self.lock, self.conn.transaction():
+            cursor = self.conn.cursor()
+            if exclusive:  # serialise migrations of this schema across processes
+                cursor.execute("SELECT pg_advisory_xact_lock(1852142451, hashtext(current_schema()))")
+
+            def execute(sql: str, params: tuple = ()):
+                cursor.execute(POSTGRES.sql(sql), tuple(params) if params else None)
+                return cursor
+
+            yield execute
+
+    @contextmanager
+    def reading(self) -> Iterator[Execute]:
+        with self.lock, self.conn.cursor() as cursor:
+            def execute(sql: str, params: tuple = ()):
+                cursor.execute(POSTGRES.sql(sql), tuple(params) if params else None)
+                return cursor
+
+            yield execute
+
+    def executemany(self, sql: str, rows: list[tuple]) -> None:
+        with self.lock, self.conn.transaction(), self.conn.cursor() as cursor:
+            cursor.executemany(POSTGRES.sql(sql), rows)
+
+    def read(self, sql: str, params: tuple, max_rows: int) -> QueryResult:
+        with self.reader_lock:
+            return self.reader.execute(sql, params, max_rows)
+
+    def optimize(self) -> None:
+        with self.lock:  # autocommit connection: VACUUM cannot run inside a transaction
+            for table in ("episodes", "tags", "reward_sketches", "reward_annotations"):
+                self.conn.execute(f"VACUUM ANALYZE {table}")
+
+    def integrity_check(self) -> bool:
+        with self.lock:
+            row = self.conn.execute("SELECT count(*) FROM schema_version").fetchone()
+        return row is not None and row[0] >= 1
+
+    def close(self) -> None:
+        with self.reader_lock:
+            self.reader.close()
+        with self.lock:
+            self.conn.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# the store
+
+
+class MetadataStore:
+    """The NES metadata API, the same on every backend. Thread-safe; open with `open_metadata`."""
+
+    def __init__(self, backend, migrations: tuple[Migration, ...] = MIGRATIONS):
+        self._db = backend
+        try:
+            self.schema_version = migrate(backend, migrations)
+        except BaseException:
+            backend.close()
+            raise
+
+    @property
+    def dialect(self) -> Dialect:
+        return self._db.dialect
+
+    def __enter__(self) -> MetadataStore:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- episodes
+
+    def record_episode(self, row: EpisodeRow) -> bool:
+        """Insert `row` durably; True if it was written.
+
+        False, and nothing changes, if a complete row for the episode exists already. An existing
+        incomplete row is replaced (its tags, sketches and annotations are kept).
+        """
+        columns = ", ".join(EPISODE_COLUMNS)
+        updates = ", ".join(f"{c} = excluded.{c}" for c in EPISODE_COLUMNS[1:])
+        sql = (f"INSERT INTO episodes ({columns}) VALUES ({', '.join('?' * len(EPISODE_COLUMNS))}) "
+               f"ON CONFLICT (episode_id) DO UPDATE SET {updates} WHERE NOT episodes.complete RETURNING episode_id")
+        with self._db.transaction() as ex:
+            return ex(sql, astuple(row)).fetchone() is not None
+
+    def record_episodes(self, rows: Iterable[EpisodeRow]) -> None:
+        """Bulk insert of new episodes in one transaction (imports, benchmarks); any existing id is an error."""
+        sql = f"INSERT INTO episodes ({', '.join(EPISODE_COLUMNS)}) VALUES ({', '.join('?' * len(EPISODE_COLUMNS))})"
+        self._db.executemany(sql, [astuple(r) for r in rows])
+
+    def get_episode(self, episode_id: str) -> EpisodeRow | None:
+        with self._db.reading() as ex:
+            row = ex(f"SELECT {', '.join(EPISODE_COLUMNS)} FROM episodes WHERE episode_id = ?", (episode_id,)).fetchone()
+        return EpisodeRow(*row) if row else None
+
+    def has_complete_episode(self, episode_id: str) -> bool:
+        with self._db.reading() as ex:
+            row = ex("SELECT complete FROM episodes WHERE episode_id = ?", (episode_id,)).fetchone()
+        return bool(row and row[0])
+
+    def count_episodes(self, where_sql: str = "", params: tuple = ()) -> int:
+        """Episodes matching `where_sql` (a read-only SQL condition with `?` markers; empty: all)."""
+        sql = "SELECT count(*) FROM episodes" + (f" WHERE {where_sql}" if where_sql.strip() else "")
+        return int(self.query(sql, params).rows[0][0])
+
+    # -- tags
+
+    def _require_episode(self, ex: Execute, episode_id: str) -> None:
+        if ex("SELECT 1 FROM episodes WHERE episode_id = ?", (episode_id,)).fetchone() is None:
+            raise UnknownEpisodeError(f"no episode {episode_id!r} in the store")
+
+    def add_tag(self, episode_id: str, tag: str) -> bool:
+        """Label an episode; False if it had the tag already."""
+        tag = _check_tag(tag)
+        with self._db.transaction() as ex:
+            self._require_episode(ex, episode_id)
+            cursor = ex("INSERT INTO tags (episode_id, tag, created_time_ns) VALUES (?, ?, ?) "
+                        "ON CONFLICT (episode_id, tag) DO NOTHING RETURNING tag", (episode_id, tag, time.time_ns()))
+            return cursor.fetchone() is not None
+
+    def tag_episodes(self, episode_ids: Iterable[str], tag: str) -> None:
+        """Give many episodes one tag in one transaction (e.g. a query's result); unknown ids are skipped."""
+        tag = _check_tag(tag)
+        now = time.time_ns()
+        self._db.executemany("INSERT INTO tags (episode_id, tag, created_time_ns) SELECT episode_id, ?, ? FROM episodes "
+                             "WHERE episode_id = ? ON CONFLICT (episode_id, tag) DO NOTHING",
+                             [(tag, now, eid) for eid in episode_ids])
+
+    def remove_tag(self, episode_id: str, tag: str) -> bool:
+        """False if the episode did not have the tag."""
+        with self._db.transaction() as ex:
+            self._require_episode(ex, episode_id)
+            return ex("DELETE FROM tags WHERE episode_id = ? AND tag = ? RETURNING tag", (episode_id, tag)).fetchone() is not None
+
+    def tags(self, episode_id: str) -> list[str]:
+        with self._db.reading() as ex:
+            self._require_episode(ex, episode_id)
+            return [r[0] for r in ex("SELECT tag FROM tags WHERE episode_id = ? ORDER BY tag", (episode_id,)).fetchall()]
+
+    # -- reward sketches, models, annotations
+
+    def add_sketch(self, episode_id: str, annotator: str, task: str, values: np.ndarray) -> int:
+        """Store one person's per-step reward sketch (values in [0, 1]); returns its id."""
+        blob = _pack(values, "sketch values", unit_interval=True)
+        with self._db.transaction() as ex:
+            self._require_episode(ex, episode_id)
+            cursor = ex("INSERT INTO reward_sketches (episode_id, annotator, task, step_values, created_time_ns) "
+                        "VALUES (?, ?, ?, ?, ?) RETURNING id", (episode_id, annotator, task, blob, time.time_ns()))
+            return int(cursor.fetchone()[0])
+
+    def sketches(self, episode_id: str) -> list[SketchRow]:
+        with self._db.reading() as ex:
+            rows = ex("SELECT id, episode_id, annotator, task, step_values, created_time_ns FROM reward_sketches "
+                      "WHERE episode_id = ? ORDER BY id", (episode_id,)).fetchall()
+        return [SketchRow(r[0], r[1], r[2], r[3], _unpack(r[4]), r[5]) for r in rows]
+
+    def add_reward_model(self, task: str, version: int, num_sketches: int, metrics: dict) -> bool:
+        """Register a trained reward model; False (nothing changes) if (task, version) exists."""
+        metrics_json = json.dumps(metrics, sort_keys=True, allow_nan=False)
+        with self._db.transaction() as ex:
+            cursor = ex("INSERT INTO reward_models (task, version, num_sketches, metrics_json, created_time_ns) "
+                        "VALUES (?, ?, ?, ?, ?) ON CONFLICT (task, version) DO NOTHING RETURNING version",
+                        (task, int(version), int(num_sketches), metrics_json, time.time_ns()))
+            return cursor.fetchone() is not None
+
+    def latest_reward_model(self, task: str) -> RewardModelRow | None:
+        with self._db.reading() as ex:
+            r = ex("SELECT task, version, num_sketches, metrics_json, created_time_ns FROM reward_models "
+                   "WHERE task = ? ORDER BY version DESC LIMIT 1", (task,)).fetchone()
+        return RewardModelRow(r[0], int(r[1]), int(r[2]), json.loads(r[3]), int(r[4])) if r else None
+
+    def add_annotation(self, episode_id: str, task: str, version: int, values: np.ndarray) -> bool:
+        """Store a reward model's per-step rewards for an episode; False if that version annotated it already."""
+        blob = _pack(values, "annotation values", unit_interval=False)
+        with self._db.transaction() as ex:
+            self._require_episode(ex, episode_id)
+            if ex("SELECT 1 FROM reward_models WHERE task = ? AND version = ?", (task, int(version))).fetchone() is None:
+                raise MetadataError(f"no reward model {task!r} version {version} in the store")
+            cursor = ex("INSERT INTO reward_annotations (episode_id, task, version, step_values, created_time_ns) "
+                        "VALUES (?, ?, ?, ?, ?) ON CONFLICT (episode_id, task, version) DO NOTHING RETURNING version",
+                        (episode_id, task, int(version), blob, time.time_ns()))
+            return cursor.fetchone() is not None
+
+    def annotation(self, episode_id: str, task: str, version: int) -> np.ndarray | None:
+        with self._db.reading() as ex:
+            r = ex("SELECT step_values FROM reward_annotations WHERE episode_id = ? AND task = ? AND version = ?",
+                   (episode_id, task, int(version))).fetchone()
+        return _unpack(r[0]) if r else None
+
+    def unannotated_episodes(self, task: str, version: int, limit: int = 1000) -> list[str]:
+        """Complete episodes that reward model (task, version) has not annotated yet, oldest first."""
+        with self._db.reading() as ex:
+            rows = ex("SELECT e.episode_id FROM episodes e WHERE e.complete AND NOT EXISTS ("
+                      "SELECT 1 FROM reward_annotations a WHERE a.episode_id = e.episode_id AND a.task = ? AND a.version = ?) "
+                      "ORDER BY e.start_time_ns, e.episode_id LIMIT ?", (task, int(version), int(limit))).fetchall()
+        return [r[0] for r in rows]
+
+    # -- policies
+
+    def add_policy(self, name: str, version: int, learner_step: int, sha256: str) -> bool:
+        """Register a policy version; False if it is registered already with the same hash, error if another."""
+        with self._db.transaction() as ex:
+            cursor = ex("INSERT INTO policies (name, version, learner_step, sha256, created_time_ns) VALUES (?, ?, ?, ?, ?) "
+                        "ON CONFLICT (name, version) DO NOTHING RETURNING version",
+                        (name, int(version), int(learner_step), sha256, time.time_ns()))
+            if cursor.fetchone() is not None:
+                return True
+            existing = ex("SELECT sha256 FROM policies WHERE name = ? AND version = ?", (name, int(version))).fetchone()[0]
+        if existing != sha256:
+            raise MetadataError(f"policy {name!r} version {version} is registered with another sha256 ({existing})")
+        return False
+
+    def latest_policy(self, name: str) -> PolicyRow | None:
+        with self._db.reading() as ex:
+            r = ex("SELECT name, version, learner_step, sha256, created_time_ns FROM policies WHERE name = ? "
+                   "ORDER BY version DESC LIMIT 1", (name,)).fetchone()
+        return PolicyRow(r[0], int(r[1]), int(r[2]), r[3], int(r[4])) if r else None
+
+    # -- queries and upkeep
+
+    def query(self, sql: str, params: tuple = (), max_rows: int = 10_000) -> QueryResult:
+        """Run one read-only statement (`?` markers); at most `max_rows` rows come back.
+
+        Raises ReadOnlyViolation for anything that would write, QueryError for bad SQL, QueryTimeout.
+        """
+        if max_rows < 0:
+            raise ValueError("max_rows must be >= 0")
+        return self._db.read(check_query(sql), tuple(params), max_rows)
+
+    def integrity_check(self) -> bool:
+        return self._db.integrity_check()
+
+    def optimize(self) -> None:
+        """Refresh the planner's statistics (after a bulk load; SQLite ANALYZE, PostgreSQL VACUUM ANALYZE)."""
+        self._db.optimize()
+
+    def close(self) -> None:
+        self._db.close()
+
+
+def _check_tag(tag: str) -> str:
+    if not isinstance(tag, str) or not tag.strip() or len(tag) > 256 or tag != tag.strip():
+        raise ValueError(f"a tag is 1-256 characters without surrounding whitespace, got {tag!r}")
+    return tag
+
+
+def sqlite_url(path: Path) -> str:
+    return f"sqlite:///{Path(path).resolve()}"
+
+
+def open_metadata(
+    url: str | None, data_dir: Path, *, query_url: str | None = None, query_timeout_s: float = 10.0,
+    busy_timeout_ms: int = 5000, migrations: tuple[Migration, ...] = MIGRATIONS,
+) -> MetadataStore:
+    """Open (creating and migrating as needed) the metadata store.
+
+    url: None for SQLite at `<data_dir>/nes.sqlite3`; `sqlite:///abs/path`; or `postgresql://...`
+    (a `?options=-csearch_path%3Dname` parameter picks the schema). query_url: PostgreSQL only, an
+    optional URL of a SELECT-only role for `query()`.
+    """
+    if url is None:
+        url = sqlite_url(Path(data_dir) / SQLITE_FILENAME)
+    if url.startswith("sqlite:///"):
+        path = Path(url.removeprefix("sqlite:///"))
+        if not path.is_absolute():
+            path = Path("/") / path  # sqlite:///abs/path names /abs/path
+        return MetadataStore(_SqliteBackend(path, busy_timeout_ms=busy_timeout_ms, query_timeout_s=query_timeout_s), migrations)
+    if url.startswith(("postgresql://", "postgres://")):
+        return MetadataStore(_PostgresBackend(url, query_url=query_url, query_timeout_s=query_timeout_s), migrations)
+    raise MetadataError(f"unsupported metadata URL {url!r}: use sqlite:///ABSOLUTE/PATH or postgresql://...")
+
+
+def with_search_path(url: str, schema: str) -> str:
+    """`url` (postgresql://...) with its sessions' search_path set to `schema` (tests, benchmarks)."""
+    sep = "&" if "?" in url else "?"
+    return f"{url}{sep}options={quote(f'-csearch_path={schema}')}"
+

@@ -1,0 +1,132 @@
+"""`flywheel query` (read-only SQL over NES metadata) and `flywheel tag` (label episodes).
+
+    flywheel query "SELECT task, count(*) FROM episodes GROUP BY task" --data-dir data --format csv
+    flywheel tag add 0123...cdef hard --data-dir data
+    flywheel tag list 0123...cdef
+
+Errors (bad SQL, a write attempt, an unknown episode) print one line to stderr and exit 1; a
+missing SQLite database exits 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import sys
+from pathlib import Path
+from typing import TextIO
+
+from storage_service.metadata import SQLITE_FILENAME, MetadataError, MetadataStore, QueryResult, open_metadata
+
+DB_ENV = "FLYWHEEL_NES_DB"  # default for --db
+FORMATS = ("table", "csv", "json")
+
+
+def _add_store_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data-dir", default="data", help="the NES data directory (default ./data)")
+    p.add_argument("--db", default=os.environ.get(DB_ENV), help=f"metadata URL, sqlite:///PATH or postgresql://... "
+                   f"(default ${DB_ENV}, else <data-dir>/{SQLITE_FILENAME})")
+
+
+def add_parsers(subparsers) -> None:
+    q = subparsers.add_parser("query", help="run a read-only SQL query over the NES metadata and print the rows")
+    q.add_argument("sql", help="one SELECT / WITH / VALUES / EXPLAIN statement")
+    _add_store_arguments(q)
+    q.add_argument("--format", choices=FORMATS, default="table", help="output format (default table)")
+    q.add_argument("--max-rows", type=int, default=10_000, help="print at most this many rows (default 10000)")
+    q.set_defaults(func=query_main)
+
+    t = subparsers.add_parser("tag", help="add, remove or list an episode's tags")
+    actions = t.add_subparsers(dest="tag_action", required=True)
+    for action, helptext in (("add", "label an episode"), ("remove", "remove a label")):
+        a = actions.add_parser(action, help=helptext)
+        a.add_argument("episode_id")
+        a.add_argument("tag")
+        _add_store_arguments(a)
+        a.set_defaults(func=tag_main)
+    ls = actions.add_parser("list", help="print an episode's tags, one a line")
+    ls.add_argument("episode_id")
+    _add_store_arguments(ls)
+    ls.set_defaults(func=tag_main)
+
+
+class _NoDatabase(Exception):
+    pass
+
+
+def _open(args: argparse.Namespace) -> MetadataStore:
+    if not args.db:
+        path = Path(args.data_dir) / SQLITE_FILENAME
+        if not path.exists():
+            raise _NoDatabase(f"no NES metadata at {path} (wrong --data-dir?)")
+    return open_metadata(args.db, Path(args.data_dir))
+
+
+def _fail(message: str, code: int = 1) -> int:
+    print(f"error: {message}", file=sys.stderr)
+    return code
+
+
+def query_main(args: argparse.Namespace, out: TextIO | None = None) -> int:
+    out = out or sys.stdout
+    try:
+        with _open(args) as store:
+            result = store.query(args.sql, max_rows=args.max_rows)
+    except _NoDatabase as e:
+        return _fail(str(e), 2)
+    except (MetadataError, ValueError) as e:
+        return _fail(str(e))
+    write_result(result, args.format, out)
+    if result.truncated:
+        print(f"warning: output cut at {args.max_rows} rows (--max-rows)", file=sys.stderr)
+    return 0
+
+
+def tag_main(args: argparse.Namespace, out: TextIO | None = None) -> int:
+    out = out or sys.stdout
+    try:
+        with _open(args) as store:
+            if args.tag_action == "add":
+                changed = store.add_tag(args.episode_id, args.tag)
+                print(f"tagged {args.episode_id} {args.tag!r}" + ("" if changed else " (already)"), file=out)
+            elif args.tag_action == "remove":
+                changed = store.remove_tag(args.episode_id, args.tag)
+                print(f"untagged {args.episode_id} {args.tag!r}" + ("" if changed else " (had no such tag)"), file=out)
+            else:
+                for tag in store.tags(args.episode_id):
+                    print(tag, file=out)
+    except _NoDatabase as e:
+        return _fail(str(e), 2)
+    except (MetadataError, ValueError) as e:
+        return _fail(str(e))
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------
+# output
+
+
+def _cell(value: object) -> object:
+    if isinstance(value, bytes):
+        return value.hex()
+    return value
+
+
+def write_result(result: QueryResult, fmt: str, out: TextIO) -> None:
+    rows = [[_cell(v) for v in row] for row in result.rows]
+    if fmt == "json":
+        out.write(json.dumps([dict(zip(result.columns, row)) for row in rows]) + "\n")  # like sqlite3 -json
+    elif fmt == "csv":
+        writer = csv.writer(out, lineterminator="\n")
+        writer.writerow(result.columns)
+        writer.writerows(["" if v is None else v for v in row] for row in rows)
+    else:
+        text = [[("NULL" if v is None else str(v)) for v in row] for row in rows]
+        widths = [max([len(c)] + [len(r[i]) for r in text]) for i, c in enumerate(result.columns)]
+        out.write("  ".join(c.ljust(w) for c, w in zip(result.columns, widths)).rstrip() + "\n")
+        out.write("  ".join("-" * w for w in widths) + "\n")
+        for r in text:
+            out.write("  ".join(v.ljust(w) for v, w in zip(r, widths)).rstrip() + "\n")
+        out.write(f"({len(rows)} row{'s' if len(rows) != 1 else ''})\n")

@@ -1,0 +1,267 @@
+"""Read-only SQL for NES users: queries that cannot write, by construction, on either backend.
+
+Layers, outermost first (each alone stops a write; the outer ones give the clearer message):
+
+1. `check_query`: one statement only, starting SELECT / WITH / VALUES / TABLE / EXPLAIN, with no
+   data-changing keyword or side-effecting function outside string literals and quoted names.
+2. SQLite (`sqlite_reader`): its own connection opened `mode=ro`, `PRAGMA query_only=ON`, and an
+   authorizer that denies every action except reading tables and calling plain functions, so no
+   ATTACH, PRAGMA, temp table or write is even compiled. A progress handler enforces the timeout.
+3. PostgreSQL (`postgres_reader`): its own connection with `default_transaction_read_only=on` and a
+   statement timeout; every query runs in an explicit READ ONLY transaction that is always rolled
+   back (so even a `set_config` would be undone), as a server-side prepared statement, which the
+   server refuses to hold more than one statement. For a hard guarantee against superuser-only
+   functions, give the store a login role that holds only SELECT (`query_url`, see docs/NES.md).
+"""
+
+from __future__ import annotations
+
+import re
+import sqlite3
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from decimal import Decimal
+from pathlib import Path
+from urllib.parse import quote
+
+from storage_service.schema import MetadataError
+
+
+class QueryError(MetadataError):
+    """The query is not valid SQL, names something that does not exist, or failed while running."""
+
+
+class ReadOnlyViolation(QueryError):
+    """The query would have changed something; nothing was changed."""
+
+
+class QueryTimeout(QueryError):
+    """The query ran past its time limit and was cancelled."""
+
+
+@dataclass(frozen=True)
+class QueryResult:
+    columns: list[str]
+    rows: list[tuple]
+    truncated: bool = False  # more rows existed than `max_rows`; only the first `max_rows` are here
+    elapsed_ms: float = field(default=0.0, compare=False)
+
+
+# ---------------------------------------------------------------------------------------------
+# layer 1: lexical check, shared by both backends
+
+ALLOWED_FIRST_WORDS = ("select", "with", "values", "table", "explain")
+DENIED_KEYWORDS = frozenset(
+    "insert update delete drop create alter truncate grant revoke copy attach detach pragma vacuum "
+    "reindex merge call lock listen notify unlisten into refresh cluster comment security import".split()
+)
+# Functions with side effects (settings, server files, other sessions, sequences, extensions).
+DENIED_FUNCTION_RE = re.compile(
+    r"\b(set_config|load_extension|nextval|setval|pg_terminate_backend|pg_cancel_backend|pg_reload_conf|"
+    r"pg_rotate_logfile|pg_read_file|pg_read_binary_file|pg_ls_\w+|pg_stat_file|pg_switch_wal|pg_promote|"
+    r"pg_create_\w+|pg_drop_\w+|pg_logical_\w+|pg_replication_\w+|pg_advisory\w*|pg_notify|lo_\w+|dblink\w*)\s*\(",
+    re.IGNORECASE,
+)
+_TOKEN_RE = re.compile(
+    r"""(?P<comment>--[^\n]*|/\*.*?(?:\*/|\Z))"""
+    r"""|(?P<estring>[eE]'(?:[^'\\]|\\.|'')*(?:'|\Z))"""
+    r"""|(?P<string>'(?:[^']|'')*(?:'|\Z))"""
+    r"""|(?P<ident>"(?:[^"]|"")*(?:"|\Z)|`[^`]*(?:`|\Z)|\[[^\]]*(?:\]|\Z))"""
+    r"""|(?P<dollar>\$(?P<tag>[A-Za-z_]\w*)?\$.*?(?:\$(?P=tag)?\$|\Z))"""
+    r"""|(?P<code>[^-/'"`\[$eE]+|[-/$eE\[])""",
+    re.DOTALL,
+)
+
+
+def _tokens(sql: str) -> Iterator[tuple[str, str]]:
+    """(kind, text) pieces of `sql`: comment, estring, string, ident, dollar (quoted), or code."""
+    for m in _TOKEN_RE.finditer(sql):
+        yield m.lastgroup if m.lastgroup != "tag" else "dollar", m.group(0)
+
+
+def check_query(sql: str) -> str:
+    """`sql` without its trailing semicolon if it is one read-only statement; else ReadOnlyViolation/QueryError.
+
+    This is the first, friendliest layer; the connection-level layers below enforce the same
+    independently, so a gap here cannot become a write.
+    """
+    if not isinstance(sql, str) or not sql.strip():
+        raise QueryError("empty query")
+    # A comment becomes a space (as the SQL parsers read it: `SELECT/**/1` is `SELECT 1`).
+    pieces = [("code", " ") if kind == "comment" else (kind, text) for kind, text in _tokens(sql)]
+    while pieces and pieces[-1][0] == "code":  # drop trailing whitespace and semicolons
+        tail = pieces[-1][1].rstrip(" \t\r\n;")
+        if tail:
+            pieces[-1] = ("code", tail)
+            break
+        pieces.pop()
+    code = "".join(text if kind == "code" else " " for kind, text in pieces)  # literals and names blanked
+    if ";" in code:
+        raise ReadOnlyViolation("read-only query: only one statement is allowed")
+    words = re.findall(r"[A-Za-z_][A-Za-z0-9_]*", code)
+    if not words or words[0].lower() not in ALLOWED_FIRST_WORDS:
+        first = words[0].upper() if words else "?"
+        raise ReadOnlyViolation(f"read-only query: {first} is not allowed; a query starts with SELECT, WITH, VALUES or EXPLAIN")
+    for word in words:
+        if word.lower() in DENIED_KEYWORDS:
+            raise ReadOnlyViolation(f"read-only query: {word.upper()} is not allowed")
+    m = DENIED_FUNCTION_RE.search(code)
+    if m:
+        raise ReadOnlyViolation(f"read-only query: function {m.group(1)}() is not allowed")
+    return "".join(text for _, text in pieces)
+
+
+def to_pyformat(sql: str) -> str:
+    """`?` markers outside literals as `%s`, literal `%` doubled: psycopg's style when parameters are passed."""
+    out = []
+    for kind, text in _tokens(sql):
+        text = text.replace("%", "%%")
+        out.append(text.replace("?", "%s") if kind == "code" else text)
+    return "".join(out)
+
+
+def _plain(value: object) -> object:
+    """Backend-neutral Python value: numeric as float, memoryview as bytes."""
+    if isinstance(value, Decimal):
+        return float(value)
+    if isinstance(value, memoryview):
+        return bytes(value)
+    return value
+
+
+def _result(cursor, max_rows: int, began: float) -> QueryResult:
+    columns = [d[0] for d in cursor.description] if cursor.description else []
+    rows = cursor.fetchmany(max_rows + 1) if cursor.description else []
+    truncated = len(rows) > max_rows
+    rows = [tuple(_plain(v) for v in r) for r in rows[:max_rows]]
+    return QueryResult(columns, rows, truncated, (time.perf_counter() - began) * 1e3)
+
+
+# ---------------------------------------------------------------------------------------------
+# layer 2: SQLite
+
+# Authorizer action codes that only read. Everything else (writes, DDL, PRAGMA, ATTACH, DETACH,
+# transactions, savepoints, temp objects, ALTER, ANALYZE, virtual tables) is denied.
+_SQLITE_READ_ACTIONS = frozenset({sqlite3.SQLITE_SELECT, sqlite3.SQLITE_READ, sqlite3.SQLITE_FUNCTION, sqlite3.SQLITE_RECURSIVE})
+_SQLITE_ACTION_NAMES = {getattr(sqlite3, n): n.removeprefix("SQLITE_") for n in dir(sqlite3)
+                        if n.startswith("SQLITE_") and isinstance(getattr(sqlite3, n), int) and n not in ("SQLITE_OK", "SQLITE_DENY", "SQLITE_IGNORE")}
+_SQLITE_DENIED_FUNCTIONS = frozenset({"load_extension", "readfile", "writefile", "edit", "fts3_tokenizer"})
+
+
+class SqliteReader:
+    """A read-only connection to the SQLite file at `path` (which must exist)."""
+
+    def __init__(self, path: Path, timeout_s: float, busy_timeout_ms: int = 5000):
+        uri = f"file:{quote(str(Path(path).resolve()))}?mode=ro"
+        self.conn = sqlite3.connect(uri, uri=True, isolation_level=None, check_same_thread=False, timeout=busy_timeout_ms / 1e3)
+        self.conn.execute("PRAGMA query_only = ON")
+        self.conn.execute("PRAGMA trusted_schema = OFF")
+        self.timeout_s = timeout_s
+        self._denied: str | None = None
+        self._deadline = 0.0
+        self.conn.set_authorizer(self._authorize)
+        self.conn.set_progress_handler(self._progress, 10_000)  # called every 10k VM instructions
+
+    def _authorize(self, action: int, arg1, arg2, db_name, trigger) -> int:
+        if action in _SQLITE_READ_ACTIONS and not (action == sqlite3.SQLITE_FUNCTION and (arg2 or "").lower() in _SQLITE_DENIED_FUNCTIONS):
+            return sqlite3.SQLITE_OK
+        self._denied = " ".join(str(a) for a in (_SQLITE_ACTION_NAMES.get(action, action), arg1 or arg2) if a)
+        return sqlite3.SQLITE_DENY
+
+    def _progress(self) -> int:
+        return 1 if time.monotonic() > self._deadline else 0  # nonzero interrupts the statement
+
+    def execute(self, sql: str, params: tuple, max_rows: int) -> QueryResult:
+        """Run one statement (already `check_query`-ed or not: this connection cannot write either way)."""
+        self._denied = None
+        began = time.perf_counter()
+        self._deadline = time.monotonic() + self.timeout_s
+        cursor = self.conn.cursor()
+        try:
+            cursor.execute(sql, tuple(params))
+            return _result(cursor, max_rows, began)
+        except (sqlite3.Warning, sqlite3.DatabaseError) as e:
+            if "one statement" in str(e):
+                raise ReadOnlyViolation("read-only query: only one statement is allowed") from None
+            if self._denied is not None:
+                raise ReadOnlyViolation(f"read-only query: {self._denied} is not allowed") from None
+            msg = str(e)
+            if "interrupted" in msg:
+                raise QueryTimeout(f"query ran past {self.timeout_s:g} s and was cancelled") from None
+            if "readonly" in msg or "read-only" in msg or "query_only" in msg:
+                raise ReadOnlyViolation(f"read-only query: {msg}") from None
+            raise QueryError(msg) from None
+        except (sqlite3.ProgrammingError, ValueError, OverflowError) as e:
+            raise QueryError(str(e)) from None
+        finally:
+            cursor.close()  # ends the read transaction, so WAL checkpoints are not held back
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# layer 2: PostgreSQL
+
+
+class PostgresReader:
+    """A read-only session on the PostgreSQL database at `url` (opened on first use, reopened if lost)."""
+
+    def __init__(self, url: str, timeout_s: float, connect_timeout_s: float = 5.0):
+        self.url = url
+        self.timeout_s = timeout_s
+        self.connect_timeout_s = connect_timeout_s
+        self.conn = None
+
+    def connect(self):
+        import psycopg
+
+        if self.conn is None or self.conn.closed or self.conn.broken:
+            conn = psycopg.connect(self.url, autocommit=True, connect_timeout=max(1, round(self.connect_timeout_s)))
+            conn.execute("SET default_transaction_read_only = on")
+            conn.execute(f"SET statement_timeout = {max(1, int(self.timeout_s * 1000))}")
+            conn.autocommit = False
+            conn.read_only = True  # psycopg begins every transaction READ ONLY
+            self.conn = conn
+        return self.conn
+
+    def execute(self, sql: str, params: tuple, max_rows: int) -> QueryResult:
+        import psycopg
+
+        try:
+            conn = self.connect()
+        except psycopg.Error as e:
+            raise QueryError(f"cannot connect to PostgreSQL: {_first_line(e)}") from None
+        began = time.perf_counter()
+        try:
+            with conn.cursor() as cursor:
+                # prepare=True: the extended protocol, where the server refuses a second statement.
+                cursor.execute(to_pyformat(sql) if params else sql, tuple(params) if params else None, prepare=True)
+                return _result(cursor, max_rows, began)
+        except psycopg.errors.QueryCanceled:
+            raise QueryTimeout(f"query ran past {self.timeout_s:g} s and was cancelled") from None
+        except psycopg.Error as e:
+            state = e.sqlstate or ""
+            if "multiple commands" in str(e):
+                raise ReadOnlyViolation("read-only query: only one statement is allowed") from None
+            # 25xxx: refused by the READ ONLY transaction; 42501: insufficient privilege (a SELECT-only role)
+            if state.startswith("25") or state == "42501":
+                raise ReadOnlyViolation(f"read-only query: {_first_line(e)}") from None
+            raise QueryError(_first_line(e)) from None
+        except (TypeError, ValueError, IndexError) as e:  # wrong number or type of parameters
+            raise QueryError(str(e)) from None
+        finally:
+            if not conn.closed:
+                try:
+                    conn.rollback()  # nothing a query did survives it, settings included
+                except psycopg.Error:
+                    conn.close()
+
+    def close(self) -> None:
+        if self.conn is not None:
+            self.conn.close()
+
+
+def _first_line(e: Exception) -> str:
+    return (str(e).strip().splitlines() or [type(e).__name__])[0]

@@ -1,0 +1,200 @@
+"""NES metadata schema: the SQL dialects, the tables, and the versioned migrations that build them.
+
+The schema is written once, in SQL that SQLite and PostgreSQL both accept; the few places where they
+differ (binary column type, auto-numbered key, parameter placeholder) live in `Dialect`. Migrations
+are an ordered list; each is applied in its own transaction together with the `schema_version` row
+that records it, so a crash mid-migration leaves the database at the previous version, never between.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from contextlib import AbstractContextManager
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+
+class MetadataError(Exception):
+    """Base of every error the metadata store raises on purpose; `str(e)` is a one-line message."""
+
+
+class SchemaTooNewError(MetadataError):
+    """The database was migrated by newer code than this; opening it could corrupt it."""
+
+
+@dataclass(frozen=True)
+class Dialect:
+    """What differs between the SQL backends. Everything else is shared SQL text."""
+
+    name: str
+    blob: str  # binary column type
+    autoid: str  # column definition of an auto-numbered integer primary key
+    placeholder: str  # parameter marker of the driver
+
+    def sql(self, text: str) -> str:
+        """`text` written with `?` markers, in this driver's marker style (our own SQL has no `?` literals)."""
+        return text if self.placeholder == "?" else text.replace("?", self.placeholder)
+
+
+SQLITE = Dialect("sqlite", blob="BLOB", autoid="INTEGER PRIMARY KEY", placeholder="?")
+POSTGRES = Dialect("postgresql", blob="BYTEA", autoid="BIGINT GENERATED ALWAYS AS IDENTITY PRIMARY KEY", placeholder="%s")
+
+
+# ---------------------------------------------------------------------------------------------
+# migrations: append only; never edit a released step (databases in the field already ran it)
+
+_V1_TABLES = """
+CREATE TABLE episodes (
+    episode_id TEXT PRIMARY KEY,
+    task TEXT NOT NULL,
+    episode_type TEXT NOT NULL,
+    policy_name TEXT NOT NULL,
+    policy_version BIGINT NOT NULL,
+    actor_id TEXT NOT NULL,
+    seed BIGINT NOT NULL,
+    env_name TEXT NOT NULL,
+    env_config_hash TEXT NOT NULL,
+    condition TEXT NOT NULL,
+    start_time_ns BIGINT NOT NULL,
+    end_time_ns BIGINT,
+    num_steps BIGINT,
+    env_success BOOLEAN,
+    total_reward DOUBLE PRECISION,
+    end_reason TEXT,
+    complete BOOLEAN NOT NULL,
+    file_path TEXT NOT NULL,
+    file_bytes BIGINT NOT NULL,
+    stored_time_ns BIGINT NOT NULL
+);
+CREATE TABLE tags (
+    episode_id TEXT NOT NULL REFERENCES episodes (episode_id) ON DELETE CASCADE,
+    tag TEXT NOT NULL,
+    created_time_ns BIGINT NOT NULL,
+    PRIMARY KEY (episode_id, tag)
+);
+CREATE TABLE reward_sketches (
+    id {autoid},
+    episode_id TEXT NOT NULL REFERENCES episodes (episode_id) ON DELETE CASCADE,
+    annotator TEXT NOT NULL,
+    task TEXT NOT NULL,
+    step_values {blob} NOT NULL,
+    created_time_ns BIGINT NOT NULL
+);
+CREATE TABLE reward_models (
+    task TEXT NOT NULL,
+    version BIGINT NOT NULL,
+    num_sketches BIGINT NOT NULL,
+    metrics_json TEXT NOT NULL,
+    created_time_ns BIGINT NOT NULL,
+    PRIMARY KEY (task, version)
+);
+CREATE TABLE reward_annotations (
+    episode_id TEXT NOT NULL REFERENCES episodes (episode_id) ON DELETE CASCADE,
+    task TEXT NOT NULL,
+    version BIGINT NOT NULL,
+    step_values {blob} NOT NULL,
+    created_time_ns BIGINT NOT NULL,
+    PRIMARY KEY (episode_id, task, version),
+    FOREIGN KEY (task, version) REFERENCES reward_models (task, version)
+);
+CREATE TABLE policies (
+    name TEXT NOT NULL,
+    version BIGINT NOT NULL,
+    learner_step BIGINT NOT NULL,
+    sha256 TEXT NOT NULL,
+    created_time_ns BIGINT NOT NULL,
+    PRIMARY KEY (name, version)
+)
+"""
+
+# The slices users cut most (see `flywheel bench query`); each index named by the columns it covers.
+_V2_INDEXES = """
+CREATE INDEX episodes_task_time ON episodes (task, start_time_ns);
+CREATE INDEX episodes_type_time ON episodes (episode_type, start_time_ns);
+CREATE INDEX episodes_time ON episodes (start_time_ns);
+CREATE INDEX episodes_task_type_success ON episodes (task, episode_type, env_success);
+CREATE INDEX episodes_incomplete ON episodes (stored_time_ns) WHERE NOT complete;
+CREATE INDEX tags_tag ON tags (tag, episode_id);
+CREATE INDEX reward_sketches_episode ON reward_sketches (episode_id);
+CREATE INDEX reward_sketches_task ON reward_sketches (task, created_time_ns);
+CREATE INDEX reward_annotations_model ON reward_annotations (task, version)
+"""
+
+
+def _statements(script: str) -> Callable[[Dialect], list[str]]:
+    return lambda d: [s.strip().format(blob=d.blob, autoid=d.autoid) for s in script.split(";") if s.strip()]
+
+
+@dataclass(frozen=True)
+class Migration:
+    version: int
+    description: str
+    statements: Callable[[Dialect], list[str]]
+
+
+MIGRATIONS: tuple[Migration, ...] = (
+    Migration(1, "episodes, tags, reward sketches, reward models, reward annotations, policies", _statements(_V1_TABLES)),
+    Migration(2, "indexes for slicing episodes by task, type, time, success, completeness and tag", _statements(_V2_INDEXES)),
+)
+assert [m.version for m in MIGRATIONS] == list(range(1, len(MIGRATIONS) + 1)), "migrations must be numbered 1..N"
+SCHEMA_VERSION = MIGRATIONS[-1].version
+
+
+# ---------------------------------------------------------------------------------------------
+# applying them
+
+
+class Execute(Protocol):
+    """Run one `?`-marked statement inside the current transaction; returns a DB-API cursor."""
+
+    def __call__(self, sql: str, params: tuple = ()) -> Any: ...
+
+
+class Transactional(Protocol):
+    dialect: Dialect
+
+    def transaction(self, exclusive: bool = False) -> AbstractContextManager[Execute]:
+        """A write transaction; `exclusive` also serialises it against every other opener's migrations."""
+        ...
+
+
+def current_version(ex: Execute) -> int:
+    row = ex("SELECT MAX(version) FROM schema_version").fetchone()
+    return int(row[0]) if row and row[0] is not None else 0
+
+
+def _refuse_newer(version: int, known: int) -> None:
+    if version > known:
+        raise SchemaTooNewError(
+            f"metadata database is at schema version {version}, this code knows up to {known}; "
+            "upgrade flywheel before opening it"
+        )
+
+
+def migrate(db: Transactional, migrations: tuple[Migration, ...] = MIGRATIONS) -> int:
+    """Bring the database up to the last of `migrations`; return the version it is at.
+
+    Idempotent: a database already there is left alone. Safe against a concurrent opener, because
+    every step re-reads the version inside its own serialised transaction.
+    """
+    known = migrations[-1].version if migrations else 0
+    with db.transaction(exclusive=True) as ex:
+        ex("CREATE TABLE IF NOT EXISTS schema_version ("
+           "version BIGINT PRIMARY KEY, description TEXT NOT NULL, applied_time_ns BIGINT NOT NULL)")
+        version = current_version(ex)
+    _refuse_newer(version, known)
+    for m in migrations:
+        if m.version <= version:
+            continue
+        with db.transaction(exclusive=True) as ex:
+            version = current_version(ex)
+            _refuse_newer(version, known)
+            if version >= m.version:
+                continue  # another process applied it meanwhile
+            for statement in m.statements(db.dialect):
+                ex(statement)
+            ex("INSERT INTO schema_version (version, description, applied_time_ns) VALUES (?, ?, ?)",
+               (m.version, m.description, time.time_ns()))
+            version = m.version
+    return version
