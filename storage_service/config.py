@@ -23,6 +23,8 @@ class StorageConfig:
     """A partial episode not heard of for this long is recorded as incomplete."""
     queue_size: int = 1024
     """Messages buffered between Zenoh and the ingest loop; when full, publishers block."""
+    commit_threads: int = 2
+    """Threads making ready episodes durable (zstd, file writes and fsync release the GIL)."""
     poll_timeout_s: float = 0.2
     """Longest a loop step waits for a message, so a stop request is noticed."""
 
@@ -31,6 +33,8 @@ class StorageConfig:
         object.__setattr__(self, "data_dir", Path(self.data_dir))
         if self.incomplete_after_s <= 0 or self.poll_timeout_s <= 0:
             raise ValueError("incomplete_after_s and poll_timeout_s must be positive")
+        if not 1 <= self.commit_threads <= 16:
+            raise ValueError("commit_threads must be in [1, 16]")
         if self.queue_size < 1:
             raise ValueError("queue_size must be >= 1")
         if self.db_url is not None and not self.db_url.startswith(("sqlite:///", "postgresql://", "postgres://")):

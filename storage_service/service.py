@@ -79,10 +79,12 @@ class StorageService:
             log.warning("storage: removed %d half-written files left by a crash", removed)
         # Ready episodes are made durable on a second thread, so receiving the next episode overlaps
         # with compressing and fsyncing this one. Bounded: when it is full, ingest waits.
-        self._commits: queue.Queue[tuple[str, ReadyEpisode] | None] = queue.Queue(maxsize=4)
-        self._in_commit: set[str] = set()  # handed to the commit thread, not yet recorded
-        self._committer = threading.Thread(target=self._commit_loop, name="storage-commit", daemon=True)
-        self._committer.start()
+        self._commits: queue.Queue[tuple[str, ReadyEpisode] | None] = queue.Queue(maxsize=2 * config.commit_threads)
+        self._in_commit: set[str] = set()  # handed to a commit thread, not yet recorded
+        self._committers = [threading.Thread(target=self._commit_loop, name=f"storage-commit-{i}", daemon=True)
+                            for i in range(config.commit_threads)]
+        for t in self._committers:
+            t.start()
         self._sub = session.declare_subscriber(self.keys.all_episodes(), self._on_sample)
         self._status = session.declare_queryable(self.keys.status("storage", config.storage_id), self._on_status)
         self._nes_query = session.declare_queryable(self.keys.nes_query(), self._on_nes_query)
@@ -282,8 +284,10 @@ class StorageService:
                         partial.episode_id, len(partial.batches))
 
     def close(self) -> None:
-        self._commits.put(None)
-        self._committer.join(timeout=60)
+        for _ in self._committers:
+            self._commits.put(None)
+        for t in self._committers:
+            t.join(timeout=60)
         self._token.undeclare()
         self._sub.undeclare()
         self._status.undeclare()

@@ -72,31 +72,36 @@ def test_bench_sim_prints_json_last():
 
 
 @pytest.mark.slow
-def test_up_runs_actor_processes_to_completion(tmp_path):
-    out = run("up", "--data-dir", str(tmp_path), "--episodes", "1", "--cameras", "none")
+def test_up_runs_the_cluster_to_completion(tmp_path, port):
+    out = run("up", "--data-dir", str(tmp_path), "--episodes", "1", "--cameras", "none", "--port", str(port))
     assert out.returncode == 0, out.stdout + out.stderr
-    files = list((tmp_path / "episodes").glob("*.mcap"))
+    assert "storage made 2 episodes durable" in out.stdout
+    files = list((tmp_path / "episodes").glob("*/*.mcap"))
     assert len(files) == 2
-    policies = sorted(read_episode_file(f).start.policy_name for f in files)
-    assert policies == ["expert", "random_watcher"]
+    assert sorted(read_episode_file(f).start.policy_name for f in files) == ["expert", "random_watcher"]
+    query = run("query", "--data-dir", str(tmp_path), "--format", "json",
+                "SELECT policy_name, complete FROM episodes ORDER BY policy_name")
+    assert query.returncode == 0, query.stderr
+    assert json.loads(query.stdout) == [{"policy_name": "expert", "complete": 1}, {"policy_name": "random_watcher", "complete": 1}]
+    assert not any((tmp_path / "spool").rglob("*.ep"))  # every episode acknowledged
 
 
 @pytest.mark.slow
-def test_up_stops_cleanly_on_sigterm(tmp_path):
-    proc = subprocess.Popen([*FLYWHEEL, "up", "--data-dir", str(tmp_path), "--episodes", "1000", "--cameras", "none"],
+def test_up_stops_cleanly_on_sigterm(tmp_path, port):
+    proc = subprocess.Popen([*FLYWHEEL, "up", "--data-dir", str(tmp_path), "--episodes", "1000", "--cameras", "none",
+                             "--port", str(port)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     deadline = time.monotonic() + 60
     episodes = tmp_path / "episodes"
-    while not (episodes.exists() and list(episodes.glob("*.mcap"))):  # wait until actors are producing
-        assert time.monotonic() < deadline and proc.poll() is None, "no episode was ever written"
+    while not list(episodes.glob("*/*.mcap")):  # wait until episodes are being stored
+        assert time.monotonic() < deadline and proc.poll() is None, "no episode was ever stored"
         time.sleep(0.1)
     began = time.monotonic()
     proc.send_signal(signal.SIGTERM)
     proc.wait(timeout=15)
     assert time.monotonic() - began < 10
     assert proc.returncode == 130
-    # no child outlives the supervisor
-    leftover = subprocess.run(["pgrep", "-f", f"--record {episodes}"], capture_output=True, text=True)
-    assert leftover.stdout.strip() == ""
-    for f in episodes.glob("*.mcap"):  # whatever was finished is whole
+    leftover = subprocess.run(["pgrep", "-f", str(tmp_path)], capture_output=True, text=True)
+    assert leftover.stdout.strip() == "", "a child process outlived flywheel up"
+    for f in episodes.glob("*/*.mcap"):  # whatever was stored is whole
         read_episode_file(f)

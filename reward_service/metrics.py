@@ -1,0 +1,118 @@
+"""How good a reward model is on episodes with a known progress measure and success predicate.
+
+- Spearman rank correlation between predicted reward and the task's true progress, per episode, then
+  the mean over episodes (episodes whose progress or prediction is constant have no correlation and
+  are left out; their number is reported).
+- Precision and recall of predicted success — reward > tau_r1, the threshold L_success trains
+  successful frames to exceed — against the environment's per-step success, over all steps.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from reward_service.losses import PAPER_CONSTANTS
+from reward_service.networks import RewardNet, predict_rewards
+from wire.episode_file import EpisodeData
+
+
+def average_ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks 1..n of a (n,) array, ties sharing the mean of the ranks they span."""
+    x = np.asarray(x, np.float64)
+    order = np.argsort(x, kind="mergesort")
+    sorted_x = x[order]
+    ranks = np.empty(len(x), np.float64)
+    # boundaries of runs of equal values in sorted order
+    starts = np.flatnonzero(np.concatenate(([True], sorted_x[1:] != sorted_x[:-1])))
+    ends = np.concatenate((starts[1:], [len(x)]))
+    for s, e in zip(starts, ends):
+        ranks[order[s:e]] = (s + 1 + e) / 2.0  # mean of ranks s+1 .. e
+    return ranks
+
+
+def spearman(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman's rho of two (n,) arrays: Pearson correlation of their average ranks; NaN if either is constant."""
+    a, b = np.asarray(a), np.asarray(b)
+    if a.shape != b.shape or a.ndim != 1:
+        raise ValueError(f"need two (n,) arrays of one length, got {a.shape} and {b.shape}")
+    ra, rb = average_ranks(a), average_ranks(b)
+    ra, rb = ra - ra.mean(), rb - rb.mean()
+    denom = math.sqrt(float((ra * ra).sum()) * float((rb * rb).sum()))
+    return float((ra * rb).sum() / denom) if denom > 0 else float("nan")
+
+
+def precision_recall(predicted: np.ndarray, actual: np.ndarray) -> tuple[float, float]:
+    """(precision, recall) of boolean predictions; NaN where the denominator is 0."""
+    predicted, actual = np.asarray(predicted, bool), np.asarray(actual, bool)
+    tp = int((predicted & actual).sum())
+    n_pred, n_true = int(predicted.sum()), int(actual.sum())
+    return (tp / n_pred if n_pred else float("nan"), tp / n_true if n_true else float("nan"))
+
+
+@dataclass(frozen=True)
+class RewardMetrics:
+    spearman_mean: float  # mean per-episode Spearman(predicted reward, true progress)
+    spearman_min: float
+    spearman_episodes: int  # episodes with a defined correlation
+    success_precision: float  # of reward > threshold against env_success, over all steps
+    success_recall: float
+    success_threshold: float
+    episodes: int
+    steps: int
+    success_steps: int  # steps where env_success holds
+    predicted_success_steps: int
+
+    def to_json_dict(self) -> dict:
+        """As a dict, NaN written as None (JSON has no NaN)."""
+        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in asdict(self).items()}
+
+
+def metrics_from_predictions(
+    rewards: Sequence[np.ndarray],
+    progress: Sequence[np.ndarray],
+    success: Sequence[np.ndarray],
+    threshold: float = PAPER_CONSTANTS.tau_r1,
+) -> RewardMetrics:
+    """Metrics from per-episode arrays (T_i,) of predicted reward, true progress and env success."""
+    rhos = [spearman(r, p) for r, p in zip(rewards, progress)]
+    rhos = [x for x in rhos if math.isfinite(x)]
+    all_r = np.concatenate(rewards) if rewards else np.zeros(0)
+    all_s = np.concatenate(success).astype(bool) if success else np.zeros(0, bool)
+    predicted = all_r > threshold
+    precision, recall = precision_recall(predicted, all_s)
+    return RewardMetrics(
+        spearman_mean=float(np.mean(rhos)) if rhos else float("nan"),
+        spearman_min=float(np.min(rhos)) if rhos else float("nan"),
+        spearman_episodes=len(rhos),
+        success_precision=precision,
+        success_recall=recall,
+        success_threshold=threshold,
+        episodes=len(rewards),
+        steps=len(all_r),
+        success_steps=int(all_s.sum()),
+        predicted_success_steps=int(predicted.sum()),
+    )
+
+
+def _episode_arrays(episode: EpisodeData | Mapping) -> tuple[Mapping[str, np.ndarray], np.ndarray, np.ndarray]:
+    """(observations, progress, env_success) of an EpisodeData or a mapping with those three keys."""
+    if isinstance(episode, EpisodeData):
+        if episode.steps is None:
+            raise ValueError(f"episode {episode.start.episode_id} has no steps")
+        return episode.steps.observations, episode.steps.progress, episode.steps.env_success
+    return episode["observations"], np.asarray(episode["progress"]), np.asarray(episode["env_success"])
+
+
+def evaluate(model: RewardNet, episodes: Sequence[EpisodeData | Mapping], threshold: float = PAPER_CONSTANTS.tau_r1) -> RewardMetrics:
+    """Metrics of `model` on episodes (EpisodeData, or {"observations", "progress", "env_success"})."""
+    rewards, progress, success = [], [], []
+    for episode in episodes:
+        obs, prog, succ = _episode_arrays(episode)
+        rewards.append(predict_rewards(model, obs))
+        progress.append(np.asarray(prog, np.float64))
+        success.append(np.asarray(succ))
+    return metrics_from_predictions(rewards, progress, success, threshold)

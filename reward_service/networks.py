@@ -1,0 +1,265 @@
+"""Reward networks (Sec. III, "Reward network architecture", of the sketching paper).
+
+Pixel variant, as the paper: every camera through its own small residual network and a spatial-softmax
+keypoint layer of 64 channels (64 (x, y) keypoints), with U[-0.1, 0.1] noise added to the keypoint
+logits in training only "so that the network learns to concentrate its predictions"; proprioception
+through linear -> layer norm -> tanh; the joint features through an MLP ending in a sigmoid, because
+sketches lie in [0, 1].
+
+State variant (ours, for fast CPU runs): proprioception and privileged object state concatenated,
+through linear -> layer norm -> tanh, an MLP and a sigmoid.
+
+Both standardise their vector inputs with per-feature mean and std buffers that training fits on the
+training set (`fit_input_normalization`); the buffers travel with the weights.
+
+    config = RewardModelConfig(variant="state")
+    model = build_reward_model(config)
+    reward = model({"proprio": p, "privileged": q})          # (B,) in (0, 1)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+VARIANTS = ("state", "pixel")
+CAMERA_NAMES = ("front_left", "back_left", "wrist")
+
+
+@dataclass(frozen=True)
+class RewardModelConfig:
+    """Everything needed to rebuild a reward network (saved as JSON next to its weights)."""
+
+    variant: str = "state"
+    """"state" (proprio + privileged, MLP) or "pixel" (cameras + proprio, ResNet + keypoints)."""
+    cameras: tuple[str, ...] = ("front_left", "wrist")
+    """Cameras the pixel variant encodes (the paper's lift_green/stack reward uses front-left and wrist)."""
+    proprio_dim: int = 24
+    """Length of the "proprio" vector."""
+    privileged_dim: int = 60
+    """Length of the "privileged" vector (state variant only)."""
+    embed_dim: int = 128
+    """Width of the linear -> layer norm -> tanh embedding of the vector inputs."""
+    hidden: tuple[int, ...] = (256, 256)
+    """Hidden widths of the MLP head (ReLU)."""
+    resnet_channels: tuple[int, ...] = (16, 32)
+    """Channels of the per-camera ResNet stages; each stage halves the resolution (pixel variant)."""
+    keypoints: int = 64
+    """Spatial-softmax channels per camera; each gives one (x, y) keypoint."""
+    logit_noise: float = 0.1
+    """Half width of the uniform noise added to the keypoint logits in training mode."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "cameras", tuple(self.cameras))
+        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        object.__setattr__(self, "resnet_channels", tuple(int(c) for c in self.resnet_channels))
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
+        if self.variant == "pixel":
+            if not self.cameras or len(set(self.cameras)) != len(self.cameras):
+                raise ValueError(f"the pixel variant needs distinct cameras, got {self.cameras}")
+            unknown = set(self.cameras) - set(CAMERA_NAMES)
+            if unknown:
+                raise ValueError(f"unknown cameras {sorted(unknown)}; the cage has {CAMERA_NAMES}")
+            if not self.resnet_channels or min(self.resnet_channels) < 1:
+                raise ValueError("resnet_channels must be positive and non-empty")
+        for name in ("proprio_dim", "privileged_dim", "embed_dim", "keypoints"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if min(self.hidden, default=1) < 1:
+            raise ValueError(f"hidden widths must be positive, got {self.hidden}")
+        if not 0 <= self.logit_noise < 10:
+            raise ValueError(f"logit_noise must be in [0, 10), got {self.logit_noise}")
+
+    @property
+    def input_keys(self) -> tuple[str, ...]:
+        """The observation streams forward() reads."""
+        if self.variant == "state":
+            return ("proprio", "privileged")
+        return (*self.cameras, "proprio")
+
+    def to_json_dict(self) -> dict:
+        d = asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+    @classmethod
+    def from_json_dict(cls, d: Mapping) -> RewardModelConfig:
+        known = set(cls.__dataclass_fields__)
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown reward model config fields {sorted(unknown)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
+class Standardize(nn.Module):
+    """(x - mean) / std per feature, with buffers fitted on training data (identity until fitted)."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("std", torch.ones(dim))
+
+    def fit(self, x: torch.Tensor) -> None:
+        """x: (N, dim). Constant features get std 1 so they stay finite."""
+        std = x.std(dim=0)
+        self.mean.copy_(x.mean(dim=0))
+        self.std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.mean) / self.std
+
+
+def vector_embedding(in_dim: int, out_dim: int) -> nn.Sequential:
+    """linear -> layer norm -> tanh, the paper's proprioception embedding."""
+    return nn.Sequential(nn.Linear(in_dim, out_dim), nn.LayerNorm(out_dim), nn.Tanh())
+
+
+def mlp_head(in_dim: int, hidden: tuple[int, ...]) -> nn.Sequential:
+    """ReLU MLP to one logit (the sigmoid is applied by the model)."""
+    layers: list[nn.Module] = []
+    for width in hidden:
+        layers += [nn.Linear(in_dim, width), nn.ReLU()]
+        in_dim = width
+    layers.append(nn.Linear(in_dim, 1))
+    return nn.Sequential(*layers)
+
+
+class ResidualBlock(nn.Module):
+    """Pre-activation residual block: x + conv(relu(conv(relu(x))))."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(channels, channels, 3, padding=1)
+        self.conv2 = nn.Conv2d(channels, channels, 3, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.conv2(torch.relu(self.conv1(torch.relu(x))))
+
+
+class SpatialSoftmax(nn.Module):
+    """Keypoints: softmax over each channel's H x W logits, then the expected (x, y) in [-1, 1].
+
+    (B, C, H, W) logits -> (B, 2C) as (x_0, y_0, x_1, y_1, ...). In training mode U[-noise, noise] is
+    added to the logits first (Sec. III); in eval mode the layer is deterministic.
+    """
+
+    def __init__(self, noise: float) -> None:
+        super().__init__()
+        self.noise = noise
+
+    def forward(self, logits: torch.Tensor) -> torch.Tensor:
+        b, c, h, w = logits.shape
+        if self.training and self.noise > 0:
+            logits = logits + torch.empty_like(logits).uniform_(-self.noise, self.noise)
+        attention = torch.softmax(logits.reshape(b, c, h * w), dim=-1).reshape(b, c, h, w)
+        ys = torch.linspace(-1.0, 1.0, h, device=logits.device, dtype=logits.dtype)
+        xs = torch.linspace(-1.0, 1.0, w, device=logits.device, dtype=logits.dtype)
+        x = (attention.sum(dim=2) * xs).sum(dim=-1)  # (B, C): marginal over rows, then E[x]
+        y = (attention.sum(dim=3) * ys).sum(dim=-1)  # (B, C)
+        return torch.stack((x, y), dim=-1).reshape(b, 2 * c)
+
+
+class CameraEncoder(nn.Module):
+    """uint8 (B, H, W, 3) image -> (B, 2 * keypoints): strided conv stages with residual blocks, keypoints."""
+
+    def __init__(self, channels: tuple[int, ...], keypoints: int, noise: float) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        in_ch = 3
+        for ch in channels:
+            layers += [nn.Conv2d(in_ch, ch, 3, stride=2, padding=1), ResidualBlock(ch)]
+            in_ch = ch
+        layers += [nn.ReLU()]
+        self.trunk = nn.Sequential(*layers)
+        self.keypoint_logits = nn.Conv2d(in_ch, keypoints, 1)
+        self.spatial_softmax = SpatialSoftmax(noise)
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        x = image.permute(0, 3, 1, 2).to(torch.float32) / 255.0  # (B, 3, H, W) in [0, 1]
+        return self.spatial_softmax(self.keypoint_logits(self.trunk(x)))
+
+
+class StateRewardNet(nn.Module):
+    """r(proprio, privileged) in (0, 1): standardise -> linear/LN/tanh -> MLP -> sigmoid."""
+
+    def __init__(self, config: RewardModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        in_dim = config.proprio_dim + config.privileged_dim
+        self.normalize = Standardize(in_dim)
+        self.embed = vector_embedding(in_dim, config.embed_dim)
+        self.head = mlp_head(config.embed_dim, config.hidden)
+
+    def vector_input(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        return torch.cat((obs["proprio"], obs["privileged"]), dim=-1).to(torch.float32)  # (B, P + Q)
+
+    def forward(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """obs: "proprio" (B, 24) and "privileged" (B, 60) float -> reward (B,) in (0, 1)."""
+        x = self.embed(self.normalize(self.vector_input(obs)))
+        return torch.sigmoid(self.head(x).squeeze(-1))
+
+
+class PixelRewardNet(nn.Module):
+    """r(cameras, proprio) in (0, 1): per-camera ResNet + keypoints, proprio linear/LN/tanh, MLP, sigmoid."""
+
+    def __init__(self, config: RewardModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.encoders = nn.ModuleDict(
+            {cam: CameraEncoder(config.resnet_channels, config.keypoints, config.logit_noise) for cam in config.cameras}
+        )
+        self.normalize = Standardize(config.proprio_dim)
+        self.embed = vector_embedding(config.proprio_dim, config.embed_dim)
+        joint = 2 * config.keypoints * len(config.cameras) + config.embed_dim
+        self.head = mlp_head(joint, config.hidden)
+
+    def vector_input(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        return obs["proprio"].to(torch.float32)  # (B, P)
+
+    def forward(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """obs: each camera uint8 (B, H, W, 3), "proprio" (B, 24) float -> reward (B,) in (0, 1)."""
+        keypoints = [self.encoders[cam](obs[cam]) for cam in self.config.cameras]  # each (B, 2K)
+        proprio = self.embed(self.normalize(self.vector_input(obs)))  # (B, embed_dim)
+        return torch.sigmoid(self.head(torch.cat((*keypoints, proprio), dim=-1)).squeeze(-1))
+
+
+RewardNet = StateRewardNet | PixelRewardNet
+
+
+def build_reward_model(config: RewardModelConfig) -> RewardNet:
+    """The reward network `config` describes, with freshly initialised weights."""
+    return StateRewardNet(config) if config.variant == "state" else PixelRewardNet(config)
+
+
+def fit_input_normalization(model: RewardNet, observations: Mapping[str, np.ndarray]) -> None:
+    """Set the model's input standardisation from training observations ((N, ...) arrays per stream)."""
+    obs = {k: torch.as_tensor(np.asarray(observations[k])) for k in ("proprio", "privileged") if k in observations}
+    with torch.no_grad():
+        model.normalize.fit(model.vector_input(obs))
+
+
+def predict_rewards(model: RewardNet, observations: Mapping[str, np.ndarray], batch_size: int = 256) -> np.ndarray:
+    """Rewards of every step of one episode: observations (T, ...) per stream -> float32 (T,).
+
+    Runs in eval mode (no keypoint noise) without gradients; restores the model's previous mode.
+    """
+    keys = model.config.input_keys
+    missing = [k for k in keys if k not in observations]
+    if missing:
+        raise KeyError(f"observations lack streams {missing}; the model reads {keys}")
+    n = len(observations[keys[0]])
+    was_training = model.training
+    model.eval()
+    out = []
+    try:
+        with torch.no_grad():
+            for i in range(0, n, batch_size):
+                chunk = {k: torch.as_tensor(np.asarray(observations[k][i : i + batch_size])) for k in keys}
+                out.append(model(chunk).numpy())
+    finally:
+        model.train(was_training)
+    return np.concatenate(out).astype(np.float32) if out else np.zeros(0, np.float32)

@@ -1,0 +1,73 @@
+"""Storage and an actor as threads in one process, over real Zenoh sessions on loopback."""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+
+from actors.config import ActorConfig
+from actors.service import ActorService
+from storage_service.client import NesReader, RemoteQueryError, query_over_bus
+from storage_service.config import StorageConfig
+from storage_service.metadata import open_metadata
+from storage_service.service import StorageService
+from wire.bus import BusConfig, open_session
+from wire.keys import Keys
+
+
+@pytest.fixture
+def store(tmp_path, port):
+    """A running storage service thread, with an actor that has delivered 2 reach episodes."""
+    storage_bus = BusConfig.loopback(port, namespace="inproc")
+    actor_bus = BusConfig.loopback(port, listen=False, namespace="inproc")
+    config = StorageConfig(bus=storage_bus, data_dir=tmp_path / "nes")
+    stop = threading.Event()
+    with open_session(storage_bus) as storage_session, open_session(actor_bus) as actor_session:
+        metadata = open_metadata(None, config.data_dir)
+        service = StorageService(config, storage_session, metadata)
+        thread = threading.Thread(target=service.run, args=(stop,))
+        thread.start()
+        actor = ActorService(ActorConfig(bus=actor_bus, actor_id="a0", task="reach", policy="expert", episodes=2,
+                                         cameras=(), spool_dir=tmp_path / "spool", drain_timeout_s=30), actor_session)
+        try:
+            assert actor.run(threading.Event()) == 0  # everything acknowledged
+            yield config, actor_session, actor
+        finally:
+            actor.close()
+            stop.set()
+            thread.join(timeout=30)
+            service.close()
+            metadata.close()
+
+
+def test_python_api_returns_metadata_and_decoded_steps(store):
+    config, _, actor = store
+    with NesReader(config.data_dir) as nes:
+        episodes = list(nes.episodes("SELECT episode_id FROM episodes WHERE task = ? ORDER BY start_time_ns", ["reach"]))
+        assert len(episodes) == 2 and actor.acked == 2
+        data = episodes[0].data()
+        assert episodes[0].row.complete and episodes[0].row.num_steps == data.steps.num_steps
+        assert data.start.episode_id == episodes[0].row.episode_id and data.end.end_reason in ("terminal", "time_limit")
+        with pytest.raises(ValueError, match="episode_id"):
+            list(nes.episodes("SELECT task FROM episodes"))
+
+
+def test_queries_over_the_bus_are_read_only(store):
+    _, session, _ = store
+    keys = Keys("inproc")
+    result = query_over_bus(session, keys, "SELECT policy_name, count(*) AS n FROM episodes GROUP BY policy_name")
+    assert result.columns == ["policy_name", "n"] and result.rows == [("expert", 2)]
+    for sql in ("DELETE FROM episodes", "UPDATE episodes SET complete = 0", "DROP TABLE episodes",
+                "SELECT 1; DELETE FROM episodes"):
+        with pytest.raises(RemoteQueryError):
+            query_over_bus(session, keys, sql)
+    assert query_over_bus(session, keys, "SELECT count(*) FROM episodes WHERE complete").rows == [(2,)]
+
+
+def test_malformed_query_requests_get_an_error_reply(store):
+    _, session, _ = store
+    key = Keys("inproc").nes_query()
+    for payload in (b"not json", b"[]", b'{"sql": 5}', b'{"sql": "SELECT 1", "max_rows": 0}'):
+        replies = list(session.get(key, payload=payload, timeout=5.0))
+        assert len(replies) == 1 and replies[0].err is not None, payload
