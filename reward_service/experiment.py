@@ -1,0 +1,306 @@
+"""Experiment: oracle-sketched cage episodes -> reward model -> metrics on held-out episodes.
+
+    python -m reward_service.experiment --task lift_green --episodes 300 --variant state --out runs/rw
+
+Generates `--episodes` training episodes in the cage (a mix of the task's scripted expert and
+random_watcher; state only for the state variant, with cameras for the pixel variant), sketches each
+with oracle annotators, trains a reward model (90/10 split by episode inside), evaluates on
+`--test-episodes` further episodes from disjoint seeds, and writes to `--out`:
+  metrics.json   figures, settings and timings
+  plot.png       4 test episodes: oracle sketch (blue), predicted reward (red), true progress (grey),
+                 env success (green bar at the bottom), tau_s 0.85 (green dashes) and tau_r1 0.9 (red dashes)
+  model/         weights.safetensors + config.json
+
+This is a script, not library code: it imports actors/ to run the cage.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import platform
+import struct
+import sys
+import time
+import zlib
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from reward_service.metrics import evaluate
+from reward_service.networks import RewardModelConfig, predict_rewards
+from reward_service.oracle import oracle_sketch
+from reward_service.training import RewardExample, TrainConfig, save_reward_model, train_reward_model
+from wire.episode_file import EpisodeData, concat_batches
+from wire.messages import EpisodeEnd, EpisodeStart, StepBatch
+
+log = logging.getLogger("reward_service.experiment")
+
+PIXEL_CAMERAS = ("front_left", "wrist")
+TEST_SEED_OFFSET = 1_000_000  # test episodes' seeds never meet the training episodes'
+
+
+# ---------------------------------------------------------------------------------------------
+# data
+
+
+def policy_plan(episodes: int, expert_fraction: float, seed: int) -> list[str]:
+    """Which policy runs each episode: round(expert_fraction * n) experts, the rest random_watcher, shuffled."""
+    n_expert = int(round(expert_fraction * episodes))
+    plan = ["expert"] * n_expert + ["random_watcher"] * (episodes - n_expert)
+    return [plan[i] for i in np.random.default_rng(seed).permutation(episodes)]
+
+
+def generate_episodes(task: str, policies: Sequence[str], first_seed: int, cameras: tuple[str, ...]) -> list[EpisodeData]:
+    """Run one episode per entry of `policies` (seeds first_seed, first_seed + 1, ...) in the cage."""
+    from actors.cage import CageEnv
+    from actors.policies import make_policy
+    from actors.runner import run_episode
+
+    env = CageEnv(task=task, cameras=cameras, condition="train")
+    made = {name: make_policy(name, task, first_seed) for name in set(policies)}
+    episodes = []
+    try:
+        for i, name in enumerate(policies):
+            start, end, batches = None, None, []
+            for msg in run_episode(env, made[name], actor_id="reward-experiment", seed=first_seed + i):
+                if isinstance(msg, EpisodeStart):
+                    start = msg
+                elif isinstance(msg, StepBatch):
+                    batches.append(msg)
+                elif isinstance(msg, EpisodeEnd):
+                    end = msg
+            episodes.append(EpisodeData(start, end, concat_batches(batches)))
+    finally:
+        env.close()
+    return episodes
+
+
+def sketch_episodes(episodes: Sequence[EpisodeData], annotators: int, per_episode: int, seed: int) -> list[RewardExample]:
+    """`per_episode` distinct oracle annotators (of `annotators`) sketch every episode."""
+    rng = np.random.default_rng(seed)
+    examples = []
+    for ep in episodes:
+        for a in rng.choice(annotators, size=min(per_episode, annotators), replace=False):
+            steps = ep.steps
+            sketch = oracle_sketch(steps.progress, ep.start.episode_id, f"oracle-{a}", steps.env_success)
+            examples.append(RewardExample(ep.start.episode_id, steps.observations, sketch, f"oracle-{a}"))
+    return examples
+
+
+# ---------------------------------------------------------------------------------------------
+# a tiny plot renderer (matplotlib is not installed): numpy canvas + zlib PNG writer
+
+
+Colour = tuple[int, int, int]
+
+
+def new_canvas(height: int, width: int, colour: Colour = (255, 255, 255)) -> np.ndarray:
+    """A uint8 (H, W, 3) image filled with `colour`."""
+    canvas = np.empty((height, width, 3), np.uint8)
+    canvas[:] = colour
+    return canvas
+
+
+def _dot(canvas: np.ndarray, y: np.ndarray, x: np.ndarray, colour: Colour, radius: int) -> None:
+    h, w, _ = canvas.shape
+    for dy in range(-radius, radius + 1):
+        for dx in range(-radius, radius + 1):
+            yy, xx = np.clip(y + dy, 0, h - 1), np.clip(x + dx, 0, w - 1)
+            canvas[yy, xx] = colour
+
+
+def draw_polyline(canvas: np.ndarray, ys: np.ndarray, xs: np.ndarray, colour: Colour, radius: int = 1) -> None:
+    """Pixel coordinates (N,) each; segments are sampled densely enough to leave no gaps."""
+    ys, xs = np.asarray(ys, np.float64), np.asarray(xs, np.float64)
+    for i in range(len(ys) - 1):
+        n = int(max(abs(ys[i + 1] - ys[i]), abs(xs[i + 1] - xs[i]))) + 2
+        t = np.linspace(0.0, 1.0, n)
+        _dot(canvas, np.rint(ys[i] + t * (ys[i + 1] - ys[i])).astype(int),
+             np.rint(xs[i] + t * (xs[i + 1] - xs[i])).astype(int), colour, radius)
+
+
+def draw_panel(
+    canvas: np.ndarray,
+    box: tuple[int, int, int, int],
+    series: Sequence[tuple[np.ndarray, Colour]],
+    hlines: Sequence[tuple[float, Colour]] = (),
+) -> None:
+    """Plot series of values in [0, 1] into box = (top, left, height, width) pixels, framed in black.
+
+    hlines: dashed horizontal lines at the given values (e.g. thresholds).
+    """
+    top, left, height, width = box
+    canvas[top, left : left + width] = 0
+    canvas[top + height - 1, left : left + width] = 0
+    canvas[top : top + height, left] = 0
+    canvas[top : top + height, left + width - 1] = 0
+    to_y = lambda v: top + (height - 1) * (1.0 - np.clip(np.asarray(v, np.float64), 0.0, 1.0))  # noqa: E731
+    for value, colour in hlines:
+        y = int(round(float(to_y(value))))
+        for x0 in range(left, left + width, 8):  # dashes of 4 pixels every 8
+            canvas[y, x0 : min(x0 + 4, left + width)] = colour
+    for values, colour in series:
+        values = np.asarray(values, np.float64)
+        xs = left + (width - 1) * np.arange(len(values)) / max(1, len(values) - 1)
+        draw_polyline(canvas, to_y(values), xs, colour)
+
+
+def png_bytes(image: np.ndarray) -> bytes:
+    """An 8-bit RGB PNG of a uint8 (H, W, 3) image."""
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError("need a uint8 (H, W, 3) image")
+    h, w, _ = image.shape
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    # each scanline starts with filter type 0 (none)
+    raw = np.concatenate((np.zeros((h, 1), np.uint8), image.reshape(h, w * 3)), axis=1).tobytes()
+    header = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)  # 8-bit depth, colour type 2 (RGB)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b"")
+
+
+def write_png(path: str | os.PathLike, image: np.ndarray) -> None:
+    with open(path, "wb") as f:
+        f.write(png_bytes(image))
+
+
+def plot_episodes(path: Path, model, episodes: Sequence[EpisodeData]) -> None:
+    """One panel per episode, side by side (colours as in the module docstring)."""
+    panel_h, panel_w, pad = 220, 360, 12
+    canvas = new_canvas(panel_h + 2 * pad, len(episodes) * (panel_w + pad) + pad)
+    for i, ep in enumerate(episodes):
+        steps = ep.steps
+        box = (pad, pad + i * (panel_w + pad), panel_h, panel_w)
+        sketch = oracle_sketch(steps.progress, ep.start.episode_id, "oracle-0", steps.env_success)
+        success_bar = np.where(steps.env_success > 0, 0.01, np.nan)
+        series = [(steps.progress, (150, 150, 150)), (sketch, (30, 60, 230)),
+                  (predict_rewards(model, steps.observations), (220, 30, 30))]
+        draw_panel(canvas, box, series, hlines=[(0.85, (0, 160, 0)), (0.9, (220, 30, 30))])
+        top, left, h, w = box
+        xs = left + (w - 1) * np.arange(len(success_bar)) / max(1, len(success_bar) - 1)
+        for x, v in zip(xs, success_bar):
+            if np.isfinite(v):
+                canvas[top + h - 6 : top + h - 1, int(x)] = (0, 170, 0)
+    write_png(path, canvas)
+
+
+def pick_plot_episodes(episodes: Sequence[EpisodeData]) -> list[EpisodeData]:
+    """Up to 4: two successful experts, a failed expert, a random_watcher (whatever exists)."""
+    expert_ok = [e for e in episodes if e.start.policy_name == "expert" and e.end.env_success]
+    expert_fail = [e for e in episodes if e.start.policy_name == "expert" and not e.end.env_success]
+    watcher = [e for e in episodes if e.start.policy_name == "random_watcher"]
+    chosen = expert_ok[:2] + expert_fail[:1] + watcher[:1]
+    rest = [e for e in episodes if all(e is not c for c in chosen)]
+    return (chosen + rest)[:4]
+
+
+# ---------------------------------------------------------------------------------------------
+# the experiment
+
+
+def metrics_by_policy(model, episodes: Sequence[EpisodeData]) -> dict[str, dict]:
+    out = {"all": evaluate(model, episodes).to_json_dict()}
+    for name in ("expert", "random_watcher"):
+        subset = [e for e in episodes if e.start.policy_name == name]
+        if subset:
+            out[name] = evaluate(model, subset).to_json_dict()
+    return out
+
+
+def run_experiment(args: argparse.Namespace) -> dict:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cameras = PIXEL_CAMERAS if args.variant == "pixel" else ()
+    steps = args.steps or (4000 if args.variant == "state" else 1500)
+    config = RewardModelConfig(variant=args.variant, cameras=PIXEL_CAMERAS)
+    train_config = (TrainConfig(eval_every=args.eval_every) if args.variant == "state" else
+                    TrainConfig(episodes_per_batch=8, frames_per_episode=8, learning_rate=3e-4, eval_every=args.eval_every))
+    timings = {}
+
+    began = time.perf_counter()
+    train_episodes = generate_episodes(args.task, policy_plan(args.episodes, args.expert_fraction, args.seed), args.seed, cameras)
+    test_plan = policy_plan(args.test_episodes, args.expert_fraction, args.seed + 1)
+    test_episodes = generate_episodes(args.task, test_plan, args.seed + TEST_SEED_OFFSET, cameras)
+    timings["generate_s"] = time.perf_counter() - began
+    log.info("generated %d + %d episodes in %.1f s", len(train_episodes), len(test_episodes), timings["generate_s"])
+
+    examples = sketch_episodes(train_episodes, args.annotators, args.sketches_per_episode, args.seed)
+    model, report = train_reward_model(examples, config, steps, args.seed, train_config)
+    timings["train_s"] = report.wall_time_s
+    log.info("trained %d steps in %.1f s; best val loss %.4f at %d", steps, report.wall_time_s, report.best_val_loss, report.best_step)
+
+    began = time.perf_counter()
+    by_id = {e.start.episode_id: e for e in train_episodes}
+    val_episodes = [by_id[i] for i in report.val_episode_ids]
+    results = {
+        "test": metrics_by_policy(model, test_episodes),
+        "validation_split": metrics_by_policy(model, val_episodes),
+    }
+    timings["evaluate_s"] = time.perf_counter() - began
+    save_reward_model(model, out / "model")
+    plot_episodes(out / "plot.png", model, pick_plot_episodes(test_episodes))
+
+    summary = {
+        "command": " ".join(["python -m reward_service.experiment", *sys.argv[1:]]),
+        "task": args.task,
+        "variant": args.variant,
+        "episodes": {"train": len(train_episodes), "test": len(test_episodes),
+                     "train_expert": sum(e.start.policy_name == "expert" for e in train_episodes),
+                     "train_successes": sum(bool(e.end.env_success) for e in train_episodes),
+                     "test_successes": sum(bool(e.end.env_success) for e in test_episodes)},
+        "sketches": len(examples),
+        "annotators": args.annotators,
+        "metrics": results,
+        "training": report.to_json_dict(),
+        "model_config": config.to_json_dict(),
+        "train_config": {k: v for k, v in vars(train_config).items() if k != "constants"},
+        "timings_s": {k: round(v, 1) for k, v in timings.items()},
+        "machine": {"cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(), "python": platform.python_version()},
+    }
+    (out / "metrics.json").write_text(json.dumps(_json_safe(summary), indent=2) + "\n")
+    return summary
+
+
+def _json_safe(x):
+    if isinstance(x, float):
+        return None if not math.isfinite(x) else round(x, 5)
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    return x
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m reward_service.experiment", description=__doc__.splitlines()[0])
+    p.add_argument("--task", default="lift_green", choices=("lift_green", "stack_green_on_red", "lift_cloth"))
+    p.add_argument("--episodes", type=int, default=300, help="training episodes (sketched)")
+    p.add_argument("--test-episodes", type=int, default=60, help="held-out episodes for the metrics")
+    p.add_argument("--variant", default="state", choices=("state", "pixel"))
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--steps", type=int, default=0, help="training steps (0: 4000 state, 1500 pixel)")
+    p.add_argument("--eval-every", type=int, default=250, help="steps between validation losses")
+    p.add_argument("--expert-fraction", type=float, default=0.6)
+    p.add_argument("--annotators", type=int, default=3, help="size of the oracle annotator pool")
+    p.add_argument("--sketches-per-episode", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    return p.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    summary = run_experiment(parse_args(argv))
+    print(json.dumps(_json_safe({"metrics": summary["metrics"]["test"], "timings_s": summary["timings_s"]}), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
