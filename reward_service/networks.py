@@ -258,7 +258,8 @@ def predict_rewards(model: RewardNet, observations: Mapping[str, np.ndarray], ba
     try:
         with torch.no_grad():
             for i in range(0, n, batch_size):
-                chunk = {k: torch.as_tensor(np.asarray(observations[k][i : i + batch_size])) for k in keys}
+                # np.array copies: episode arrays are read-only views, which torch will not wrap
+                chunk = {k: torch.from_numpy(np.array(observations[k][i : i + batch_size])) for k in keys}
                 out.append(model(chunk).numpy())
     finally:
         model.train(was_training)

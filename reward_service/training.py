@@ -228,7 +228,7 @@ def train_reward_model(
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-        running.append(float(loss))
+        running.append(float(loss.detach()))
         if step % train_config.eval_every == 0 or step == steps:
             report.train_loss.append((step, float(np.mean(running))))
             running = []

@@ -1,26 +1,21 @@
-"""Reading NES: episodes (metadata and decoded steps) for an SQL query, locally or over the bus.
+"""Reading NES on this machine: episodes (metadata and decoded steps) for an SQL query.
 
     nes = NesReader("data")                       # or NesReader("data", "postgresql://...")
     for episode in nes.episodes("SELECT episode_id FROM episodes WHERE task = ? AND complete", ["lift_green"]):
         episode.row.task, episode.data().steps.reward
 
-    with open_session(bus) as session:          # a remote tool, no access to the files
-        result = query_over_bus(session, Keys("default"), "SELECT task, count(*) FROM episodes GROUP BY task")
+Remote processes (no access to the files) use `wire.nes.NesClient` over the bus instead.
 """
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import zenoh
-
 from storage_service.metadata import EpisodeRow, QueryResult, open_metadata
 from wire.episode_file import EpisodeData, read_episode_file
-from wire.keys import Keys
 
 
 @dataclass(frozen=True)
@@ -66,18 +61,3 @@ class NesReader:
     def __exit__(self, *exc) -> None:
         self.close()
 
-
-class RemoteQueryError(RuntimeError):
-    pass
-
-
-def query_over_bus(session: zenoh.Session, keys: Keys, sql: str, params: Sequence = (), *,
-                   max_rows: int = 10_000, timeout_s: float = 10.0) -> QueryResult:
-    """Run a read-only query on the storage service through its `nes/query` queryable."""
-    request = json.dumps({"sql": sql, "params": list(params), "max_rows": max_rows}).encode()
-    for reply in session.get(keys.nes_query(), payload=request, timeout=timeout_s):
-        if reply.ok is not None:
-            body = json.loads(reply.ok.payload.to_bytes())
-            return QueryResult(columns=body["columns"], rows=[tuple(r) for r in body["rows"]])
-        raise RemoteQueryError(reply.err.payload.to_string())
-    raise RemoteQueryError(f"no storage answered on {keys.nes_query()} within {timeout_s} s")

@@ -21,6 +21,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import zenoh
 
 from storage_service.assembler import EpisodeAssembler, ReadyEpisode
@@ -31,7 +32,18 @@ from wire.bus import put_data
 from wire.episode_file import EpisodeFileWriter
 from wire.errors import WireError
 from wire.keys import Keys
-from wire.messages import Ack, AckStatus, EpisodeEnd, EpisodeStart, Error, StepBatch
+from wire.messages import (
+    EPISODE_ID_RE,
+    Ack,
+    AckStatus,
+    EpisodeEnd,
+    EpisodeStart,
+    Error,
+    RewardAnnotation,
+    RewardModelRecord,
+    RewardSketch,
+    StepBatch,
+)
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +81,8 @@ class StorageService:
         self._stats_lock = threading.Lock()
         self.rejections: collections.Counter[str] = collections.Counter()
         self._recent: collections.OrderedDict[str, None] = collections.OrderedDict()
+        self._record_lock = threading.Lock()
+        self._sketch_ids: set[str] = set()
         self._inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize=config.queue_size)
         kill_at = os.environ.get("FLYWHEEL_STORAGE_KILL_AT")
         self._kill_at = (kill_at.split(":")[0], int(kill_at.split(":")[1])) if kill_at else None
@@ -88,6 +102,8 @@ class StorageService:
         self._sub = session.declare_subscriber(self.keys.all_episodes(), self._on_sample)
         self._status = session.declare_queryable(self.keys.status("storage", config.storage_id), self._on_status)
         self._nes_query = session.declare_queryable(self.keys.nes_query(), self._on_nes_query)
+        self._nes_episode = session.declare_queryable(self.keys.nes_episode(), self._on_nes_episode)
+        self._nes_record = session.declare_queryable(self.keys.nes_record(), self._on_nes_record)
         # Declared last: actors resend unacknowledged episodes when they see this token.
         self._token = session.liveliness().declare_token(self.keys.alive("storage", config.storage_id))
 
@@ -119,6 +135,58 @@ class StorageService:
     def _count(self, name: str, n: int = 1) -> None:
         with self._stats_lock:  # counted from the ingest thread, the commit thread and Zenoh's
             self.stats[name] += n
+
+    def _on_nes_episode(self, query: zenoh.Query) -> None:
+        """An episode's MCAP file for remote readers: payload = the episode id."""
+        try:
+            episode_id = query.payload.to_string() if query.payload is not None else ""
+            if not EPISODE_ID_RE.match(episode_id):
+                raise ValueError(f"payload must be an episode id, got {episode_id[:80]!r}")
+            row = self.metadata.get_episode(episode_id)
+            if row is None or not row.file_path:
+                raise FileNotFoundError(f"episode {episode_id} has no data file in this store")
+            query.reply(query.key_expr, (self.config.data_dir / row.file_path).read_bytes())
+        except Exception as e:
+            self._count("queries_refused")
+            query.reply_err(f"{type(e).__name__}: {e}".encode())
+
+    def _on_nes_record(self, query: zenoh.Query) -> None:
+        """Store a RewardSketch, RewardModelRecord or RewardAnnotation; reply {"status": ...}."""
+        try:
+            if query.payload is None:
+                raise WireError("message", "empty request")
+            msg = codec.decode(query.payload.to_bytes(), max_bytes=self.config.bus.max_message_bytes)
+            if isinstance(msg, RewardSketch):
+                stored = self._record_sketch(msg)
+            elif isinstance(msg, RewardModelRecord):
+                stored = self.metadata.add_reward_model(msg.task, msg.version, msg.num_sketches, json.loads(msg.metrics_json))
+            elif isinstance(msg, RewardAnnotation):
+                row = self.metadata.get_episode(msg.episode_id)
+                if row is not None and row.num_steps is not None and row.num_steps != len(msg.values):
+                    raise WireError("values", f"{len(msg.values)} values for an episode of {row.num_steps} steps")
+                stored = self.metadata.add_annotation(msg.episode_id, msg.task, msg.version, msg.values)
+            else:
+                raise WireError("header.kind", f"a {type(msg).__name__} is not a record")
+            self._count(f"records_{'stored' if stored else 'duplicate'}")
+            query.reply(query.key_expr, json.dumps({"status": "stored" if stored else "duplicate"}).encode())
+        except Exception as e:  # bad input or an unknown episode: the reason goes back, the service goes on
+            self._count("records_refused")
+            query.reply_err(f"{type(e).__name__}: {e}".encode())
+
+    def _record_sketch(self, sketch: RewardSketch) -> bool:
+        with self._record_lock:  # check-then-insert must not interleave for one sketch id
+            if sketch.sketch_id in self._sketch_ids:
+                return False
+            row = self.metadata.get_episode(sketch.episode_id)
+            if row is not None and row.num_steps is not None and row.num_steps != len(sketch.values):
+                raise WireError("values", f"{len(sketch.values)} values for an episode of {row.num_steps} steps")
+            earlier = self.metadata.sketches(sketch.episode_id)
+            if any(s.annotator == sketch.annotator and np.array_equal(s.values, sketch.values) for s in earlier):
+                self._sketch_ids.add(sketch.sketch_id)
+                return False  # a resubmission after a lost reply (ids are not stored; the values are)
+            self.metadata.add_sketch(sketch.episode_id, sketch.annotator, sketch.task, sketch.values)
+            self._sketch_ids.add(sketch.sketch_id)
+            return True
 
     def status(self) -> dict:
         with self._stats_lock:
@@ -292,3 +360,5 @@ class StorageService:
         self._sub.undeclare()
         self._status.undeclare()
         self._nes_query.undeclare()
+        self._nes_episode.undeclare()
+        self._nes_record.undeclare()

@@ -17,6 +17,9 @@ from wire.messages import (
     EpisodeType,
     Error,
     PolicyWeights,
+    RewardAnnotation,
+    RewardModelRecord,
+    RewardSketch,
     StepBatch,
     StepType,
     StreamSpec,
@@ -113,4 +116,24 @@ def error(**changes) -> Error:
     return Error(**values)
 
 
-ALL = {"start": start, "batch": batch, "end": end, "ack": ack, "weights": weights, "error": error}
+def sketch(**changes) -> RewardSketch:
+    values = dict(sketch_id=episode_id(40), episode_id=episode_id(), annotator="ann-1", task="lift_green",
+                  values=np.linspace(0, 1, 12, dtype=np.float32), created_time_ns=9)
+    values.update(changes)
+    return RewardSketch(**values)
+
+
+def reward_model(**changes) -> RewardModelRecord:
+    values = dict(task="lift_green", version=2, num_sketches=300, metrics_json='{"spearman": 0.93}', created_time_ns=3)
+    values.update(changes)
+    return RewardModelRecord(**values)
+
+
+def annotation(**changes) -> RewardAnnotation:
+    values = dict(episode_id=episode_id(), task="lift_green", version=2, values=np.linspace(-0.5, 2, 12, dtype=np.float32))
+    values.update(changes)
+    return RewardAnnotation(**values)
+
+
+ALL = {"start": start, "batch": batch, "end": end, "ack": ack, "weights": weights, "error": error,
+       "sketch": sketch, "reward_model": reward_model, "annotation": annotation}

@@ -3,13 +3,18 @@
 from __future__ import annotations
 
 import threading
+import uuid
 
+import numpy as np
 import pytest
 
 from actors.config import ActorConfig
 from actors.service import ActorService
-from storage_service.client import NesReader, RemoteQueryError, query_over_bus
+from storage_service.client import NesReader
 from storage_service.config import StorageConfig
+from wire import codec
+from wire.messages import Ack, RewardAnnotation, RewardModelRecord, RewardSketch
+from wire.nes import NesClient, NesError
 from storage_service.metadata import open_metadata
 from storage_service.service import StorageService
 from wire.bus import BusConfig, open_session
@@ -55,14 +60,50 @@ def test_python_api_returns_metadata_and_decoded_steps(store):
 
 def test_queries_over_the_bus_are_read_only(store):
     _, session, _ = store
-    keys = Keys("inproc")
-    result = query_over_bus(session, keys, "SELECT policy_name, count(*) AS n FROM episodes GROUP BY policy_name")
+    nes = NesClient(session, Keys("inproc"))
+    result = nes.query("SELECT policy_name, count(*) AS n FROM episodes GROUP BY policy_name")
     assert result.columns == ["policy_name", "n"] and result.rows == [("expert", 2)]
     for sql in ("DELETE FROM episodes", "UPDATE episodes SET complete = 0", "DROP TABLE episodes",
                 "SELECT 1; DELETE FROM episodes"):
-        with pytest.raises(RemoteQueryError):
-            query_over_bus(session, keys, sql)
-    assert query_over_bus(session, keys, "SELECT count(*) FROM episodes WHERE complete").rows == [(2,)]
+        with pytest.raises(NesError):
+            nes.query(sql)
+    assert nes.query("SELECT count(*) FROM episodes WHERE complete").rows == [(2,)]
+
+
+def test_episodes_fetched_over_the_bus_equal_the_files(store):
+    config, session, _ = store
+    nes = NesClient(session, Keys("inproc"))
+    with NesReader(config.data_dir) as local:
+        for stored in local.episodes("SELECT episode_id FROM episodes"):
+            remote = nes.fetch_episode(stored.row.episode_id)
+            mine = stored.data()
+            assert remote.start == mine.start and remote.steps == mine.steps
+    with pytest.raises(NesError, match="no data file"):
+        nes.fetch_episode(uuid.uuid4().hex)
+    with pytest.raises(ValueError):
+        nes.fetch_episode("../../etc/passwd")
+
+
+def test_reward_records_over_the_bus(store):
+    config, session, _ = store
+    nes = NesClient(session, Keys("inproc"))
+    eid, steps = nes.query("SELECT episode_id, num_steps FROM episodes ORDER BY start_time_ns LIMIT 1").rows[0]
+    sketch = RewardSketch(uuid.uuid4().hex, eid, "alice", "reach", np.linspace(0, 1, steps, dtype=np.float32))
+    assert nes.record(sketch) == "stored"
+    assert nes.record(sketch) == "duplicate"  # a retry after a lost reply stores nothing new
+    with pytest.raises(NesError, match="values"):  # wrong length for the episode
+        nes.record(RewardSketch(uuid.uuid4().hex, eid, "bob", "reach", np.zeros(3, np.float32)))
+    with pytest.raises(NesError, match="no reward model"):
+        nes.record(RewardAnnotation(eid, "reach", 1, np.zeros(steps, np.float32)))
+    assert nes.record(RewardModelRecord("reach", 1, 1, '{"spearman": 0.9}')) == "stored"
+    assert nes.record(RewardAnnotation(eid, "reach", 1, np.full(steps, 0.5, np.float32))) == "stored"
+    assert nes.record(RewardAnnotation(eid, "reach", 1, np.full(steps, 0.5, np.float32))) == "duplicate"
+    for payload in (b"", b"garbage", codec.encode(Ack(eid, "stored"))):
+        replies = list(session.get(Keys("inproc").nes_record(), payload=payload, timeout=5.0))
+        assert replies and replies[0].err is not None
+    with NesReader(config.data_dir) as local:
+        assert [s.annotator for s in local.metadata.sketches(eid)] == ["alice"]
+        assert local.metadata.annotation(eid, "reach", 1).tolist() == [0.5] * steps
 
 
 def test_malformed_query_requests_get_an_error_reply(store):

@@ -8,7 +8,8 @@ import pytest
 from actors.cage import CageEnv
 from actors.cage.configs import WORKSPACE_HIGH, WORKSPACE_LOW
 from actors.cage.env import unpack_proprio
-from actors.policies import POLICY_NAMES, Policy, make_policy, run_episode
+from actors.episodes import run_episodes
+from actors.policies import POLICY_NAMES, Policy, make_policy
 
 
 @pytest.mark.parametrize(
@@ -16,11 +17,9 @@ from actors.policies import POLICY_NAMES, Policy, make_policy, run_episode
     [("lift_green", (0, 1, 2), 2), ("stack_green_on_red", (0, 1, 2), 2), ("reach", (0, 1, 2, 3), 3), ("lift_cloth", (0,), 1)],
 )
 def test_expert_succeeds_on_fixed_conditions(task, indices, needed):
-    env = CageEnv(task, cameras=())
-    policy = make_policy("expert", task)
-    wins = sum(run_episode(env, policy, seed=i, options={"eval_set": "normal", "index": i})["success"] for i in indices)
-    env.close()
-    assert wins >= needed
+    # episode i runs evaluation condition i of the normal set with seed i
+    summaries = run_episodes(task, "expert", len(indices), condition="normal", cameras=())
+    assert sum(s.success for s in summaries) >= needed
 
 
 def test_random_watcher_stays_in_workspace():

@@ -313,6 +313,32 @@ def test_batch_must_match_its_episode_start():
     assert info.value.field == "first_step"
 
 
+@pytest.mark.parametrize(
+    "make,changes,field",
+    [
+        (samples.sketch, {"values": np.array([0.1, 1.5], np.float32)}, "values"),  # outside [0, 1]
+        (samples.sketch, {"values": np.zeros(0, np.float32)}, "values"),
+        (samples.sketch, {"values": np.zeros(3, np.float64)}, "values"),
+        (samples.sketch, {"annotator": "a b"}, "annotator"),
+        (samples.annotation, {"values": np.array([np.nan], np.float32)}, "values"),
+        (samples.annotation, {"version": 0}, "version"),
+        (samples.reward_model, {"metrics_json": "[1, 2]"}, "metrics_json"),
+    ],
+)
+def test_reward_messages_validate(make, changes, field):
+    with pytest.raises(WireError) as info:
+        make(**changes)
+    assert info.value.field == field
+
+
+def test_sketch_values_checked_on_decode():
+    def push_out_of_range(data, header):
+        d = _buffer(header, "values")
+        data[d["offset"] : d["offset"] + 4] = np.array([2.0], "<f4").tobytes()
+
+    _rejects(_forge(samples.sketch(), data_patch=push_out_of_range), "values")
+
+
 def test_weights_hash_is_checked():
     with pytest.raises(WireError) as info:
         samples.weights(safetensors=b"tampered!")

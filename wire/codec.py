@@ -35,6 +35,9 @@ from wire.messages import (
     Error,
     Message,
     PolicyWeights,
+    RewardAnnotation,
+    RewardModelRecord,
+    RewardSketch,
     StepBatch,
     StreamSpec,
 )
@@ -54,6 +57,9 @@ class Kind(enum.IntEnum):
     ACK = 4
     POLICY_WEIGHTS = 5
     ERROR = 6
+    REWARD_SKETCH = 7
+    REWARD_MODEL = 8
+    REWARD_ANNOTATION = 9
 
 
 KIND_OF = {
@@ -63,6 +69,9 @@ KIND_OF = {
     Ack: Kind.ACK,
     PolicyWeights: Kind.POLICY_WEIGHTS,
     Error: Kind.ERROR,
+    RewardSketch: Kind.REWARD_SKETCH,
+    RewardModelRecord: Kind.REWARD_MODEL,
+    RewardAnnotation: Kind.REWARD_ANNOTATION,
 }
 TYPE_OF = {kind: cls for cls, kind in KIND_OF.items()}
 
@@ -95,6 +104,8 @@ def _buffers(msg: Message) -> list[tuple[str, np.ndarray]]:
         return arrays + [(OBS_PREFIX + name, arr) for name, arr in msg.observations.items()]
     if isinstance(msg, PolicyWeights):
         return [("safetensors", np.frombuffer(msg.safetensors, dtype=np.uint8))]
+    if isinstance(msg, (RewardSketch, RewardAnnotation)):
+        return [("values", msg.values)]
     return []
 
 
@@ -223,6 +234,10 @@ def decode(buf: bytes | bytearray | memoryview, *, max_bytes: int = DEFAULT_MAX_
         if set(buffers) != {"safetensors"} or buffers["safetensors"].dtype != np.uint8:
             raise WireError("safetensors", "must be the only buffer, of uint8")
         values["safetensors"] = buffers["safetensors"].tobytes()
+    elif kind in (Kind.REWARD_SKETCH, Kind.REWARD_ANNOTATION):
+        if set(buffers) != {"values"}:
+            raise WireError("values", "must be the only buffer")
+        values["values"] = buffers["values"]
     elif buffers:
         raise WireError(next(iter(buffers)), f"a {cls.__name__} carries no arrays")
     if kind == Kind.EPISODE_START and isinstance(values.get("streams"), list):

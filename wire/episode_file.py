@@ -14,6 +14,7 @@ fsynced and renamed, so a reader never sees half a file.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 from collections.abc import Iterable
@@ -158,14 +159,15 @@ def _message_from_meta(cls, records: dict[str, dict[str, str]], name: str):
     return cls(**values)
 
 
-def read_episode_file(path: str | os.PathLike) -> EpisodeData:
-    """Read and validate an episode file written by EpisodeFileWriter."""
-    with open(path, "rb") as f:
+def read_episode_file(path: str | os.PathLike | bytes) -> EpisodeData:
+    """Read and validate an episode file written by EpisodeFileWriter (a path, or the file's bytes)."""
+    with (io.BytesIO(path) if isinstance(path, (bytes, bytearray)) else open(path, "rb")) as f:
         reader = make_reader(f)
         records = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
         start = _message_from_meta(EpisodeStart, records, META_START)
         if start is None:
-            raise WireError("file", f"{path} has no {META_START} metadata: not a flywheel episode")
+            raise WireError("file", f"{'the bytes' if isinstance(path, (bytes, bytearray)) else path} have no "
+                                    f"{META_START} metadata: not a flywheel episode")
         end = _message_from_meta(EpisodeEnd, records, META_END)
         columns: dict[str, list[bytes]] = {}
         topic_to_name: dict[str, str] = {}

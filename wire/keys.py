@@ -101,7 +101,16 @@ class Keys:
 
     # --- store queries, liveliness, errors ---------------------------------------------------
     def nes_query(self) -> str:
+        """Queryable: read-only SQL (JSON request and reply)."""
         return f"{self.prefix}/nes/query"
+
+    def nes_episode(self) -> str:
+        """Queryable: an episode's MCAP file, by episode id."""
+        return f"{self.prefix}/nes/episode"
+
+    def nes_record(self) -> str:
+        """Queryable: store a reward sketch, reward model record or reward annotation."""
+        return f"{self.prefix}/nes/record"
 
     def alive(self, role: str, process_id: str) -> str:
         return f"{self.prefix}/alive/{_segment('role', role, ROLE_RE)}/{_segment('process id', process_id)}"

@@ -453,4 +453,95 @@ class Error:
             check_episode_id("episode_id", self.episode_id)
 
 
-Message = EpisodeStart | StepBatch | EpisodeEnd | Ack | PolicyWeights | Error
+def _check_step_values(name: str, values: object, *, unit_interval: bool) -> np.ndarray:
+    arr = frozen_array(name, values, "float32", 1)
+    if not 1 <= len(arr) <= 1_000_001:
+        raise WireError(name, f"must hold 1 to 1000001 per-step values, got {len(arr)}")
+    if unit_interval and ((arr < 0) | (arr > 1)).any():
+        raise WireError(name, "values must lie in [0, 1]")
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class RewardSketch:
+    """One person's sketch of how close each step of an episode is to success, in [0, 1]."""
+
+    sketch_id: str  # 32 hex, chosen by the submitter: resubmitting the same sketch stores it once
+    episode_id: str
+    annotator: str
+    task: str
+    values: np.ndarray  # (T,) float32, T = the episode's time steps
+    created_time_ns: int = 0
+
+    def __post_init__(self) -> None:
+        check_episode_id("sketch_id", self.sketch_id)
+        check_episode_id("episode_id", self.episode_id)
+        check_identifier("annotator", self.annotator)
+        check_identifier("task", self.task)
+        object.__setattr__(self, "values", _check_step_values("values", self.values, unit_interval=True))
+        check_int("created_time_ns", self.created_time_ns)
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, RewardSketch):
+            return NotImplemented
+        same = (self.sketch_id, self.episode_id, self.annotator, self.task, self.created_time_ns) == (
+            other.sketch_id, other.episode_id, other.annotator, other.task, other.created_time_ns)
+        return same and _same_array(self.values, other.values)
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+@dataclass(frozen=True)
+class RewardModelRecord:
+    """A trained reward model version for a task, with its validation metrics."""
+
+    task: str
+    version: int
+    num_sketches: int
+    metrics_json: str  # JSON object of validation metrics
+    created_time_ns: int = 0
+
+    def __post_init__(self) -> None:
+        check_identifier("task", self.task)
+        check_int("version", self.version, 1)
+        check_int("num_sketches", self.num_sketches)
+        check_text("metrics_json", self.metrics_json, MAX_CONFIG_CHARS)
+        try:
+            metrics = json.loads(self.metrics_json)
+        except json.JSONDecodeError as e:
+            raise WireError("metrics_json", f"is not valid JSON: {e.msg}") from None
+        if not isinstance(metrics, dict):
+            raise WireError("metrics_json", "must be a JSON object")
+        check_int("created_time_ns", self.created_time_ns)
+
+
+@dataclass(frozen=True, eq=False)
+class RewardAnnotation:
+    """A reward model version's predicted reward for every step of one episode."""
+
+    episode_id: str
+    task: str
+    version: int
+    values: np.ndarray  # (T,) float32, finite
+    created_time_ns: int = 0
+
+    def __post_init__(self) -> None:
+        check_episode_id("episode_id", self.episode_id)
+        check_identifier("task", self.task)
+        check_int("version", self.version, 1)
+        object.__setattr__(self, "values", _check_step_values("values", self.values, unit_interval=False))
+        check_int("created_time_ns", self.created_time_ns)
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, RewardAnnotation):
+            return NotImplemented
+        same = (self.episode_id, self.task, self.version, self.created_time_ns) == (
+            other.episode_id, other.task, other.version, other.created_time_ns)
+        return same and _same_array(self.values, other.values)
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+Message = (
+    EpisodeStart | StepBatch | EpisodeEnd | Ack | PolicyWeights | Error | RewardSketch | RewardModelRecord | RewardAnnotation
+)

@@ -5,7 +5,7 @@
 
 from __future__ import annotations
 
-from actors.policies.base import Policy, run_episode, success_rate
+from actors.policies.base import Policy
 from actors.policies.experts import EXPERTS, ClothExpert, LiftExpert, ReachExpert, StackExpert
 from actors.policies.random_watcher import RandomWatcher
 
@@ -25,5 +25,5 @@ def make_policy(name: str, task: str, seed: int = 0) -> Policy:
 
 __all__ = [
     "EXPERTS", "POLICY_NAMES", "ClothExpert", "LiftExpert", "Policy", "RandomWatcher", "ReachExpert",
-    "StackExpert", "make_policy", "run_episode", "success_rate",
+    "StackExpert", "make_policy",
 ]

@@ -58,37 +58,3 @@ def servo_action(
     action[6] = 1.0 if close else -1.0
     return action
 
-
-def run_episode(env, policy: Policy, seed: int, options: dict | None = None) -> dict:
-    """Run one episode to its end; returns its summary (success, steps, return, end_reason)."""
-    policy.reset(seed)
-    obs, info = env.reset(seed=seed, options=options)
-    total, steps = 0.0, 0
-    while True:
-        obs, reward, terminated, truncated, info = env.step(policy.act(obs))
-        total += reward
-        steps += 1
-        if terminated or truncated:
-            return {
-                "success": info["episode_success"], "steps": steps, "return": total,
-                "end_reason": info["end_reason"], "final_progress": info["progress"],
-            }
-
-
-def success_rate(
-    policy_name: str, task: str, condition_set: str = "normal", seeds: tuple[int, ...] = (0,)
-) -> tuple[float, list[dict]]:
-    """Success rate of a policy over an evaluation set's 10 conditions x `seeds` (state only)."""
-    from actors.cage import CageEnv
-    from actors.policies import make_policy
-
-    env = CageEnv(task, cameras=())
-    policy = make_policy(policy_name, task)
-    results = []
-    try:
-        for seed in seeds:
-            for index in range(10):
-                results.append(run_episode(env, policy, seed * 100 + index, {"eval_set": condition_set, "index": index}))
-    finally:
-        env.close()
-    return sum(r["success"] for r in results) / len(results), results

@@ -1,0 +1,67 @@
+"""The client side of NES's queryables, for any process that reads or annotates the store remotely.
+
+    nes = NesClient(session, Keys("default"))
+    result = nes.query("SELECT episode_id FROM episodes WHERE task = ? AND complete", ["lift_green"])
+    episode = nes.fetch_episode(result.rows[0][0])            # EpisodeData: start, end, every step
+    nes.record(RewardSketch(...))                             # -> "stored" | "duplicate"
+
+Request/reply formats are in docs/PROTOCOL.md (section 2). Every call has a timeout; a refusal or
+an unreachable store raises NesError with storage's reason.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import zenoh
+
+from wire import codec
+from wire.episode_file import EpisodeData, read_episode_file
+from wire.keys import Keys
+from wire.messages import EPISODE_ID_RE, RewardAnnotation, RewardModelRecord, RewardSketch
+
+RECORD_TYPES = (RewardSketch, RewardModelRecord, RewardAnnotation)
+
+
+class NesError(RuntimeError):
+    pass
+
+
+@dataclass(frozen=True)
+class Rows:
+    columns: list[str]
+    rows: list[tuple]
+
+
+class NesClient:
+    def __init__(self, session: zenoh.Session, keys: Keys, *, timeout_s: float = 10.0) -> None:
+        self.session = session
+        self.keys = keys
+        self.timeout_s = timeout_s
+
+    def _ask(self, key: str, payload: bytes) -> bytes:
+        for reply in self.session.get(key, payload=payload, timeout=self.timeout_s):
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes()
+            raise NesError(reply.err.payload.to_string())
+        raise NesError(f"no storage answered on {key} within {self.timeout_s} s")
+
+    def query(self, sql: str, params: Sequence = (), *, max_rows: int = 10_000) -> Rows:
+        """Read-only SQL, run by storage (placeholders are `?`)."""
+        body = json.loads(self._ask(self.keys.nes_query(),
+                                    json.dumps({"sql": sql, "params": list(params), "max_rows": max_rows}).encode()))
+        return Rows(columns=body["columns"], rows=[tuple(r) for r in body["rows"]])
+
+    def fetch_episode(self, episode_id: str) -> EpisodeData:
+        """An episode's file, fetched and decoded (raises NesError if storage has none)."""
+        if not EPISODE_ID_RE.match(episode_id):
+            raise ValueError(f"not an episode id: {episode_id!r}")
+        return read_episode_file(self._ask(self.keys.nes_episode(), episode_id.encode()))
+
+    def record(self, msg: RewardSketch | RewardModelRecord | RewardAnnotation) -> str:
+        """Store a reward record; returns "stored", or "duplicate" if the store already had it."""
+        if not isinstance(msg, RECORD_TYPES):
+            raise TypeError(f"cannot record a {type(msg).__name__}")
+        return json.loads(self._ask(self.keys.nes_record(), codec.encode(msg)))["status"]
