@@ -13,6 +13,7 @@ def build_parser() -> argparse.ArgumentParser:
     from actors import main as actor_main
     from deploy import up
     from storage_service import bench_ingest, bench_query, query_cli
+    from reward_service import main as reward_main
     from storage_service import main as storage_main
 
     parser = argparse.ArgumentParser(prog="flywheel", description="Flywheel: a data flywheel for robot learning.")
@@ -23,6 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
     actor_main.add_parser(sub)
     storage_main.add_parser(sub)
     query_cli.add_parsers(sub)
+    reward_main.add_parsers(sub)
     benches = sub.add_parser("bench", help="benchmarks; each prints one JSON object as its last line")
     which = benches.add_subparsers(dest="bench", required=True)
     bench.add_parser(which)

@@ -74,6 +74,16 @@ class Cluster:
                 "--resend-after-s", "3", *extra]
         return self._spawn(args, actor_id)
 
+    def reward(self, *extra: str, tasks: str = "lift_green", env: dict | None = None) -> subprocess.Popen:
+        args = ["reward", "--tasks", tasks, "--model-dir", str(self.tmp / "reward_models"), "--namespace", self.namespace,
+                "--connect", self.endpoint, "--poll-interval-s", "0.5", *extra]
+        return self._spawn(args, "reward", env)
+
+    def run_cli(self, *args: str, timeout_s: float = 120) -> subprocess.CompletedProcess:
+        return subprocess.run([*FLYWHEEL, *args, "--namespace", self.namespace, "--connect", self.endpoint],
+                              cwd=ROOT, capture_output=True, text=True, timeout=timeout_s,
+                              env={**os.environ, "MUJOCO_GL": "egl"})
+
     def record_dir(self, actor_id: str) -> Path:
         return self.tmp / "produced" / actor_id
 

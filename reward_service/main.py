@@ -1,0 +1,86 @@
+"""`flywheel reward` (the reward service) and `flywheel oracle-sketch` (bulk sketches from the oracle)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import uuid
+
+from deploy.common import add_bus_arguments, bus_config, stop_event_on_signals
+from reward_service.config import RewardServiceConfig
+from reward_service.networks import VARIANTS
+from reward_service.oracle import oracle_sketch
+from reward_service.service import RewardService
+from wire.bus import open_session
+from wire.keys import Keys
+from wire.messages import RewardSketch
+from wire.nes import NesClient
+
+log = logging.getLogger(__name__)
+
+UNSKETCHED_SQL = (
+    "SELECT e.episode_id FROM episodes e WHERE e.task = ? AND e.complete AND e.file_path <> '' AND NOT EXISTS ("
+    "SELECT 1 FROM reward_sketches s WHERE s.episode_id = e.episode_id AND s.task = ?) "
+    "ORDER BY e.start_time_ns LIMIT ?"
+)
+
+
+def add_parsers(subparsers) -> None:
+    p = subparsers.add_parser("reward", help="run the reward service: train reward models from sketches, "
+                                             "annotate every stored episode")
+    p.add_argument("--tasks", default="lift_green,stack_green_on_red", help="comma-separated tasks")
+    p.add_argument("--model-dir", default="data/reward_models")
+    p.add_argument("--variant", choices=VARIANTS, default="state")
+    p.add_argument("--min-sketches", type=int, default=20)
+    p.add_argument("--retrain-every", type=int, default=50)
+    p.add_argument("--train-steps", type=int, default=1500)
+    p.add_argument("--annotate-batch", type=int, default=32, help="episodes annotated per round and task")
+    p.add_argument("--poll-interval-s", type=float, default=2.0)
+    p.add_argument("--service-id", default="reward-0")
+    add_bus_arguments(p, listen_by_default=False)
+    p.set_defaults(func=main)
+
+    o = subparsers.add_parser("oracle-sketch", help="sketch stored episodes from their privileged progress "
+                                                    "(simulated annotators, for experiments and tests)")
+    o.add_argument("--task", required=True)
+    o.add_argument("--annotators", type=int, default=2, help="simulated annotators per episode (default 2)")
+    o.add_argument("--limit", type=int, default=1000, help="episodes to sketch at most (default 1000)")
+    add_bus_arguments(o, listen_by_default=False)
+    o.set_defaults(func=oracle_main)
+
+
+def main(args: argparse.Namespace) -> int:
+    config = RewardServiceConfig(
+        bus=bus_config(args), tasks=tuple(t for t in args.tasks.split(",") if t), model_dir=args.model_dir,
+        variant=args.variant, min_sketches=args.min_sketches, retrain_every=args.retrain_every,
+        train_steps=args.train_steps, annotate_batch=args.annotate_batch, poll_interval_s=args.poll_interval_s, service_id=args.service_id,
+    )
+    stop = stop_event_on_signals()
+    with open_session(config.bus) as session:
+        service = RewardService(config, session)
+        print(f"reward {config.service_id}: tasks {', '.join(config.tasks)}, models in {config.model_dir}", flush=True)
+        try:
+            service.run(stop)
+        finally:
+            service.close()
+    print(f"reward {config.service_id}: stopped; {dict(service.stats)}", flush=True)
+    return 0
+
+
+def sketch_with_oracle(nes: NesClient, task: str, annotators: int, limit: int) -> int:
+    """Oracle sketches for `task`'s unsketched episodes of that task (their stored progress); returns how many."""
+    count = 0
+    for (episode_id,) in nes.query(UNSKETCHED_SQL, [task, task, limit]).rows:
+        steps = nes.fetch_episode(episode_id).steps
+        for a in range(annotators):
+            values = oracle_sketch(steps.progress, episode_id, f"oracle-{a}", success=steps.env_success)
+            nes.record(RewardSketch(uuid.uuid4().hex, episode_id, f"oracle-{a}", task, values))
+            count += 1
+    return count
+
+
+def oracle_main(args: argparse.Namespace) -> int:
+    with open_session(bus_config(args)) as session:
+        n = sketch_with_oracle(NesClient(session, Keys(args.namespace)), args.task, args.annotators, args.limit)
+    print(f"oracle-sketch: {n} sketches stored for {args.task}")
+    return 0

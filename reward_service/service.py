@@ -1,0 +1,184 @@
+"""The reward service: learns a reward model per task from sketches, and annotates every episode with it.
+
+Each `step()`, for every configured task:
+  1. train — when the task has `min_sketches` sketches and no model, or `retrain_every` more than the
+     latest model was trained on: fetch the sketched episodes, train, save the weights under
+     `<model_dir>/<task>/v<version>/` (safetensors + config), then record the version in NES;
+  2. annotate — the latest version's predicted reward for up to `annotate_batch` complete episodes it
+     has not annotated yet, old and new alike, each stored in NES keyed by (episode, task, version).
+
+Everything goes through NES's queryables (`wire.nes.NesClient`); nothing is kept only in memory. After
+a crash the same queries find what is left; NES stores an annotation at most once per model version,
+and a model version is recorded only after its weights are on disk.
+
+    with open_session(config.bus) as session:
+        RewardService(config, session).run(stop_event)
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from reward_service.config import RewardServiceConfig
+from reward_service.networks import RewardModelConfig, RewardNet, predict_rewards
+from reward_service.training import RewardExample, load_reward_model, save_reward_model, train_reward_model
+from wire.keys import Keys
+from wire.messages import RewardAnnotation, RewardModelRecord
+from wire.nes import NesClient, NesError
+
+log = logging.getLogger(__name__)
+
+SKETCHES_SQL = (
+    "SELECT s.episode_id, s.annotator, s.step_values FROM reward_sketches s "
+    "JOIN episodes e ON e.episode_id = s.episode_id WHERE s.task = ? AND e.complete ORDER BY s.id"
+)
+UNANNOTATED_SQL = (
+    "SELECT e.episode_id FROM episodes e WHERE e.complete AND e.file_path <> '' AND NOT EXISTS ("
+    "SELECT 1 FROM reward_annotations a WHERE a.episode_id = e.episode_id AND a.task = ? AND a.version = ?) "
+    "ORDER BY e.start_time_ns, e.episode_id LIMIT ?"
+)
+
+
+def values_from_blob(value) -> np.ndarray:
+    """Per-step values as NES returns them over the bus: a hex string of little-endian float32."""
+    raw = bytes.fromhex(value) if isinstance(value, str) else bytes(value)
+    return np.frombuffer(raw, "<f4")
+
+
+class RewardService:
+    def __init__(self, config: RewardServiceConfig, session: zenoh.Session) -> None:
+        self.config = config
+        self.keys = Keys(config.bus.namespace)
+        self.nes = NesClient(session, self.keys, timeout_s=config.nes_timeout_s)
+        self.stats: collections.Counter[str] = collections.Counter()
+        self._models: dict[tuple[str, int], RewardNet] = {}
+        self._kill_after = int(os.environ.get("FLYWHEEL_REWARD_KILL_AFTER", "0"))
+        self._unusable: set[tuple[str, int, str]] = set()  # (task, version, episode) it cannot annotate
+        self._status = session.declare_queryable(self.keys.status("reward", config.service_id), self._on_status)
+        self._token = session.liveliness().declare_token(self.keys.alive("reward", config.service_id))
+
+    def _on_status(self, query: zenoh.Query) -> None:
+        query.reply(query.key_expr, json.dumps(dict(self.stats)).encode())
+
+    # --- models ------------------------------------------------------------------------------
+    def latest_model(self, task: str) -> tuple[int, int] | None:
+        """(version, sketches it was trained on) of the task's newest model in NES."""
+        rows = self.nes.query("SELECT version, num_sketches FROM reward_models WHERE task = ? "
+                              "ORDER BY version DESC LIMIT 1", [task]).rows
+        return (int(rows[0][0]), int(rows[0][1])) if rows else None
+
+    def sketch_count(self, task: str) -> int:
+        return int(self.nes.query("SELECT count(*) FROM reward_sketches WHERE task = ?", [task]).rows[0][0])
+
+    def needs_training(self, task: str) -> bool:
+        latest, count = self.latest_model(task), self.sketch_count(task)
+        if latest is None:
+            return count >= self.config.min_sketches
+        return count - latest[1] >= self.config.retrain_every
+
+    def _examples(self, task: str, keys: tuple[str, ...]) -> list[RewardExample]:
+        episodes: dict[str, dict[str, np.ndarray]] = {}
+        examples = []
+        for episode_id, annotator, blob in self.nes.query(SKETCHES_SQL, [task], max_rows=100_000).rows:
+            if episode_id not in episodes:
+                steps = self.nes.fetch_episode(episode_id).steps
+                if not set(keys) <= set(steps.observations):
+                    log.warning("reward: episode %s lacks %s; its sketches are not used", episode_id, keys)
+                    episodes[episode_id] = {}
+                    continue
+                episodes[episode_id] = {k: steps.observations[k] for k in keys}
+            if episodes[episode_id]:
+                examples.append(RewardExample(episode_id, episodes[episode_id], values_from_blob(blob), annotator))
+        return examples
+
+    def train(self, task: str) -> int:
+        """Train and record the task's next model version; returns it."""
+        model_config = RewardModelConfig(variant=self.config.variant)
+        began = time.perf_counter()
+        examples = self._examples(task, model_config.input_keys)
+        if not examples:
+            raise RuntimeError(f"no usable sketched episodes for {task}")
+        latest = self.latest_model(task)
+        version = 1 if latest is None else latest[0] + 1
+        model, report = train_reward_model(examples, model_config, self.config.train_steps, seed=self.config.seed + version)
+        save_reward_model(model, self.config.model_dir / task / f"v{version}")  # weights first, then the record
+        metrics = {**report.to_json_dict(), "episodes": len({x.episode_id for x in examples}),
+                   "wall_s": round(time.perf_counter() - began, 2), "variant": self.config.variant}
+        self.nes.record(RewardModelRecord(task, version, len(examples), json.dumps(metrics, default=float),
+                                          created_time_ns=time.time_ns()))
+        self._models[(task, version)] = model
+        self.stats["models_trained"] += 1
+        log.info("reward: %s v%d trained on %d sketches of %d episodes in %.1f s", task, version, len(examples),
+                 metrics["episodes"], metrics["wall_s"])
+        return version
+
+    def model(self, task: str, version: int) -> RewardNet | None:
+        if (task, version) not in self._models:
+            directory = self.config.model_dir / task / f"v{version}"
+            if not directory.exists():
+                log.error("reward: %s v%d is in NES but its weights are not in %s", task, version, directory)
+                return None
+            self._models[(task, version)] = load_reward_model(directory)
+        return self._models[(task, version)]
+
+    # --- annotation --------------------------------------------------------------------------------
+    def annotate(self, task: str, version: int) -> int:
+        """Annotate up to `annotate_batch` episodes with (task, version); returns how many."""
+        model = self.model(task, version)
+        if model is None:
+            return 0
+        keys = model.config.input_keys
+        ids = [r[0] for r in self.nes.query(UNANNOTATED_SQL, [task, version, self.config.annotate_batch + len(self._unusable)]).rows]
+        done = 0
+        for episode_id in ids:
+            if (task, version, episode_id) in self._unusable or done >= self.config.annotate_batch:
+                continue
+            steps = self.nes.fetch_episode(episode_id).steps
+            if not set(keys) <= set(steps.observations):
+                self._unusable.add((task, version, episode_id))
+                continue
+            values = predict_rewards(model, {k: steps.observations[k] for k in keys})
+            status = self.nes.record(RewardAnnotation(episode_id, task, version, values, created_time_ns=time.time_ns()))
+            self.stats[f"annotations_{status}"] += 1
+            self.stats["frames_annotated"] += len(values)
+            done += 1
+            if self._kill_after and self.stats["annotations_stored"] >= self._kill_after:
+                # Test hook (FLYWHEEL_REWARD_KILL_AFTER=<n>): die like a crash right after the n-th annotation.
+                log.warning("reward: fault injection: SIGKILL after %d annotations", self._kill_after)
+                os.kill(os.getpid(), signal.SIGKILL)
+        return done
+
+    # --- the loop ------------------------------------------------------------------------------------
+    def step(self) -> bool:
+        """One round over the tasks; True if anything was trained or annotated."""
+        busy = False
+        for task in self.config.tasks:
+            try:
+                if self.needs_training(task):
+                    self.train(task)
+                    busy = True
+                latest = self.latest_model(task)
+                if latest is not None:
+                    busy |= self.annotate(task, latest[0]) > 0
+            except NesError as e:  # storage away or refusing: try again next round
+                self.stats["nes_errors"] += 1
+                log.warning("reward: %s: %s", task, e)
+        return busy
+
+    def run(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            if not self.step():
+                stop.wait(self.config.poll_interval_s)
+
+    def close(self) -> None:
+        self._token.undeclare()
+        self._status.undeclare()
