@@ -13,6 +13,7 @@ def build_parser() -> argparse.ArgumentParser:
     from actors import main as actor_main
     from deploy import up
     from storage_service import bench_ingest, bench_query, query_cli
+    from reward_service import bench_annotate
     from reward_service import main as reward_main
     from storage_service import main as storage_main
 
@@ -30,6 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_parser(which)
     bench_ingest.add_parser(which)
     bench_query.add_parser(which)
+    bench_annotate.add_parser(which)
     return parser
 
 
