@@ -95,13 +95,17 @@ def lift_green_success(state: CageState) -> bool:
     return _lift_height(state.objects["green"]) >= LIFT_HEIGHT_M
 
 
+def _pick_and_lift_progress(state: CageState, where: np.ndarray, touching: bool, lift: float, success: bool) -> float:
+    """Approach (0.25), grasp (0.15) and lift (0.6) of one thing; at least 0.95 on success."""
+    grasp = 1.0 if (touching and state.gripper_closed) else 0.0
+    value = 0.25 * _approach(state, where) + 0.15 * max(grasp, lift) + 0.6 * lift
+    return max(value, 0.95) if success else value
+
+
 def lift_green_progress(state: CageState) -> float:
     green = state.objects["green"]
-    reach = _approach(state, green.pos)
-    grasp = 1.0 if (green.touching_gripper and state.gripper_closed) else 0.0
     lift = _clip01(_lift_height(green) / LIFT_HEIGHT_M)
-    value = 0.25 * reach + 0.15 * max(grasp, lift) + 0.6 * lift
-    return max(value, 0.95) if lift_green_success(state) else value
+    return _pick_and_lift_progress(state, green.pos, green.touching_gripper, lift, lift_green_success(state))
 
 
 # --- stack_green_on_red -----------------------------------------------------------------------
@@ -158,11 +162,8 @@ def lift_cloth_success(state: CageState) -> bool:
 def lift_cloth_progress(state: CageState) -> float:
     cloth = state.cloth
     assert cloth is not None
-    reach = _approach(state, cloth.centroid)
-    grasp = 1.0 if (cloth.touching_gripper and state.gripper_closed) else 0.0
     lift = _clip01(_cloth_lift(state) / CLOTH_LIFT_M)
-    value = 0.25 * reach + 0.15 * max(grasp, lift) + 0.6 * lift
-    return max(value, 0.95) if lift_cloth_success(state) else value
+    return _pick_and_lift_progress(state, cloth.centroid, cloth.touching_gripper, lift, lift_cloth_success(state))
 
 
 # --- reach ------------------------------------------------------------------------------------

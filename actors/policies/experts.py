@@ -184,7 +184,7 @@ class StackExpert(_PickExpert):
         return self._servo(p, np.array([*pos[:2], _Z_MAX]), self._yaw_target, close=False)
 
 
-class ClothExpert(_PickExpert):
+class ClothExpert(LiftExpert):
     """Pinch the cloth against the floor near its centroid and lift it."""
 
     task = "lift_cloth"
@@ -204,13 +204,6 @@ class ClothExpert(_PickExpert):
         edge = corners[1] - corners[0]
         cloth_yaw = math.atan2(edge[1], edge[0])
         return grasp_yaw(np.array([math.cos(cloth_yaw / 2), 0, 0, math.sin(cloth_yaw / 2)]), np.ones(3), float(p["pinch_euler"][2]))
-
-    def _act(self, p: dict, s: dict) -> np.ndarray:
-        action = self._pick(p, s)
-        if action is not None:
-            return action
-        target = np.array([*p["pinch_pos"][:2], self.lift_z])
-        return self._servo(p, target, self._yaw_target, close=True)
 
 
 class ReachExpert(_Expert):
