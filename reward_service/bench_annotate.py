@@ -20,10 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from reward_service.config import RewardServiceConfig
-from reward_service.networks import RewardModelConfig, build_reward_model, predict_rewards
-from reward_service.service import RewardService
-from reward_service.training import save_reward_model
+from reward_service.config import VARIANTS, RewardServiceConfig
 from wire.bus import BusConfig, open_session
 from wire.keys import Keys
 from wire.messages import RewardModelRecord
@@ -41,13 +38,15 @@ def _free_port() -> int:
 
 def add_parser(bench_subparsers) -> None:
     p = bench_subparsers.add_parser("annotate", help="reward service frames/s vs a bare batched forward pass")
-    p.add_argument("--variant", choices=("pixel", "state"), default="pixel")
+    p.add_argument("--variant", choices=VARIANTS, default="pixel")
     p.add_argument("--episodes", type=int, default=4, help="stored episodes (201 frames each; default 4)")
     p.add_argument("--rounds", type=int, default=2)
     p.set_defaults(func=bench_annotate)
 
 
 def bench_annotate(args: argparse.Namespace) -> int:
+    from reward_service.networks import RewardModelConfig
+
     model_config = RewardModelConfig(variant=args.variant)
     cameras = ",".join(model_config.cameras) if args.variant == "pixel" else "none"
     with tempfile.TemporaryDirectory(prefix="flywheel-bench-annotate-") as tmp:
@@ -73,7 +72,11 @@ def bench_annotate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _measure(work: Path, endpoint: str, namespace: str, model_config: RewardModelConfig, rounds: int) -> dict:
+def _measure(work: Path, endpoint: str, namespace: str, model_config, rounds: int) -> dict:
+    from reward_service.networks import build_reward_model, predict_rewards
+    from reward_service.service import RewardService
+    from reward_service.training import save_reward_model
+
     bus = BusConfig(namespace=namespace, connect=(endpoint,))
     model = build_reward_model(model_config).eval()
     config = RewardServiceConfig(bus=bus, tasks=(TASK,), model_dir=work / "models", variant=model_config.variant,

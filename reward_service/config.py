@@ -5,9 +5,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from reward_service.networks import VARIANTS
 from wire.bus import BusConfig
 from wire.messages import check_identifier
+
+VARIANTS = ("state", "pixel")
+"""Reward network variants: proprio + privileged state (fast on CPU), or cameras + proprio."""
 
 
 @dataclass(frozen=True)

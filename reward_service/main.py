@@ -7,10 +7,7 @@ import logging
 import uuid
 
 from deploy.common import add_bus_arguments, bus_config, stop_event_on_signals
-from reward_service.config import RewardServiceConfig
-from reward_service.networks import VARIANTS
-from reward_service.oracle import oracle_sketch
-from reward_service.service import RewardService
+from reward_service.config import VARIANTS, RewardServiceConfig
 from wire.bus import open_session
 from wire.keys import Keys
 from wire.messages import RewardSketch
@@ -50,6 +47,8 @@ def add_parsers(subparsers) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    from reward_service.service import RewardService  # torch: imported only by the commands that need it
+
     config = RewardServiceConfig(
         bus=bus_config(args), tasks=tuple(t for t in args.tasks.split(",") if t), model_dir=args.model_dir,
         variant=args.variant, min_sketches=args.min_sketches, retrain_every=args.retrain_every,
@@ -69,6 +68,8 @@ def main(args: argparse.Namespace) -> int:
 
 def sketch_with_oracle(nes: NesClient, task: str, annotators: int, limit: int) -> int:
     """Oracle sketches for `task`'s unsketched episodes of that task (their stored progress); returns how many."""
+    from reward_service.oracle import oracle_sketch
+
     count = 0
     for (episode_id,) in nes.query(UNSKETCHED_SQL, [task, task, limit]).rows:
         steps = nes.fetch_episode(episode_id).steps
