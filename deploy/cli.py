@@ -15,6 +15,7 @@ def build_parser() -> argparse.ArgumentParser:
     from storage_service import bench_ingest, bench_query, query_cli
     from reward_service import bench_annotate
     from reward_service import main as reward_main
+    from reward_service import sketch_cli
     from storage_service import main as storage_main
 
     parser = argparse.ArgumentParser(prog="flywheel", description="Flywheel: a data flywheel for robot learning.")
@@ -26,6 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     storage_main.add_parser(sub)
     query_cli.add_parsers(sub)
     reward_main.add_parsers(sub)
+    sketch_cli.add_parser(sub)
     benches = sub.add_parser("bench", help="benchmarks; each prints one JSON object as its last line")
     which = benches.add_subparsers(dest="bench", required=True)
     bench.add_parser(which)
