@@ -32,7 +32,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from reward_service.metrics import evaluate
+from reward_service.losses import SketchLossConstants
+from reward_service.metrics import evaluate, metrics_from_predictions
 from reward_service.networks import RewardModelConfig, predict_rewards
 from reward_service.oracle import oracle_sketch
 from reward_service.training import RewardExample, TrainConfig, save_reward_model, train_reward_model
@@ -214,14 +215,39 @@ def metrics_by_policy(model, episodes: Sequence[EpisodeData]) -> dict[str, dict]
     return out
 
 
+def oracle_ceiling(episodes: Sequence[EpisodeData], annotators: int) -> dict[str, dict]:
+    """The metrics of the oracle's own sketches taken as rewards: what the labels themselves achieve."""
+    out = {}
+    for name in ("all", "expert", "random_watcher"):
+        subset = [e for e in episodes if name == "all" or e.start.policy_name == name]
+        if not subset:
+            continue
+        rows = [(oracle_sketch(e.steps.progress, e.start.episode_id, f"oracle-{a}", e.steps.env_success),
+                 e.steps.progress, e.steps.env_success) for e in subset for a in range(annotators)]
+        out[name] = metrics_from_predictions(*zip(*rows)).to_json_dict()
+    return out
+
+
+def configs_for(args: argparse.Namespace) -> tuple[RewardModelConfig, TrainConfig, int]:
+    """(model config, training config, training steps) of a run."""
+    constants = SketchLossConstants(mu_s=args.mu_s, mu_r=args.mu_r)
+    config = RewardModelConfig(variant=args.variant, cameras=PIXEL_CAMERAS)
+    if args.variant == "state":
+        return config, TrainConfig(eval_every=args.eval_every, constants=constants), args.steps or 4000
+    # pixel: fewer frames per batch (every frame costs two ResNet passes on the CPU), a gentler step
+    train_config = TrainConfig(episodes_per_batch=8, frames_per_episode=8, learning_rate=3e-4,
+                               eval_every=args.eval_every, constants=constants)
+    return config, train_config, args.steps or 1500
+
+
 def run_experiment(args: argparse.Namespace) -> dict:
+    """Generate, sketch, train, evaluate, plot; writes metrics.json, plot.png and model/ under args.out."""
+    # one thread for the small MLP: under contention two OpenMP threads made its steps ~40x slower
+    torch.set_num_threads(args.threads or (1 if args.variant == "state" else os.cpu_count() or 1))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cameras = PIXEL_CAMERAS if args.variant == "pixel" else ()
-    steps = args.steps or (4000 if args.variant == "state" else 1500)
-    config = RewardModelConfig(variant=args.variant, cameras=PIXEL_CAMERAS)
-    train_config = (TrainConfig(eval_every=args.eval_every) if args.variant == "state" else
-                    TrainConfig(episodes_per_batch=8, frames_per_episode=8, learning_rate=3e-4, eval_every=args.eval_every))
+    config, train_config, steps = configs_for(args)
     timings = {}
 
     began = time.perf_counter()
@@ -242,6 +268,7 @@ def run_experiment(args: argparse.Namespace) -> dict:
     results = {
         "test": metrics_by_policy(model, test_episodes),
         "validation_split": metrics_by_policy(model, val_episodes),
+        "oracle_sketches_as_rewards_test": oracle_ceiling(test_episodes, args.annotators),
     }
     timings["evaluate_s"] = time.perf_counter() - began
     save_reward_model(model, out / "model")
@@ -260,7 +287,8 @@ def run_experiment(args: argparse.Namespace) -> dict:
         "metrics": results,
         "training": report.to_json_dict(),
         "model_config": config.to_json_dict(),
-        "train_config": {k: v for k, v in vars(train_config).items() if k != "constants"},
+        "train_config": {**{k: v for k, v in vars(train_config).items() if k != "constants"},
+                         "constants": vars(train_config.constants)},
         "timings_s": {k: round(v, 1) for k, v in timings.items()},
         "machine": {"cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(), "python": platform.python_version()},
     }
@@ -291,6 +319,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--annotators", type=int, default=3, help="size of the oracle annotator pool")
     p.add_argument("--sketches-per-episode", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--mu-s", type=float, default=0.2, help="sketch margin of L_rank (paper: 0.2); for ablations")
+    p.add_argument("--mu-r", type=float, default=0.1, help="reward margin of L_rank (paper: 0.1); for ablations")
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch threads (0: 1 for state, all cores for pixel; tiny MLPs run faster on one)")
     return p.parse_args(argv)
 
 

@@ -3,6 +3,13 @@
 - Spearman rank correlation between predicted reward and the task's true progress, per episode, then
   the mean over episodes (episodes whose progress or prediction is constant have no correlation and
   are left out; their number is reported).
+- The same Spearman over only the steps without env success (the approach and grasp before a lift,
+  all of a failed episode), for episodes with at least `MIN_STEPS` of them.
+- Pair accuracy: over the pairs of steps of one episode whose true progress differs by more than
+  `min_gap` (0.1), the fraction the reward orders the same way (ties count half), mean over episodes.
+  Spearman weighs every pair alike, so long stretches of near-constant progress (a held lift, an idle
+  random_watcher) drag it down however well the reward orders what visibly differs; the losses only
+  ask for pairs sketched more than mu_s apart to be ordered, which this measures.
 - Precision and recall of predicted success — reward > tau_r1, the threshold L_success trains
   successful frames to exceed — against the environment's per-step success, over all steps.
 """
@@ -18,6 +25,9 @@ import numpy as np
 from reward_service.losses import PAPER_CONSTANTS
 from reward_service.networks import RewardNet, predict_rewards
 from wire.episode_file import EpisodeData
+
+
+MIN_STEPS = 10
 
 
 def average_ranks(x: np.ndarray) -> np.ndarray:
@@ -45,6 +55,20 @@ def spearman(a: np.ndarray, b: np.ndarray) -> float:
     return float((ra * rb).sum() / denom) if denom > 0 else float("nan")
 
 
+def pair_accuracy(reward: np.ndarray, progress: np.ndarray, min_gap: float = 0.1) -> float:
+    """Fraction of pairs with progress[q] - progress[t] > min_gap that have reward[q] > reward[t] (ties 1/2).
+
+    NaN if no pair of steps is that far apart.
+    """
+    r, p = np.asarray(reward, np.float64), np.asarray(progress, np.float64)
+    clear = (p[None, :] - p[:, None]) > min_gap  # [t, q]: q clearly ahead of t
+    n = int(clear.sum())
+    if n == 0:
+        return float("nan")
+    dr = r[None, :] - r[:, None]
+    return float(((dr > 0) + 0.5 * (dr == 0))[clear].sum() / n)
+
+
 def precision_recall(predicted: np.ndarray, actual: np.ndarray) -> tuple[float, float]:
     """(precision, recall) of boolean predictions; NaN where the denominator is 0."""
     predicted, actual = np.asarray(predicted, bool), np.asarray(actual, bool)
@@ -58,6 +82,11 @@ class RewardMetrics:
     spearman_mean: float  # mean per-episode Spearman(predicted reward, true progress)
     spearman_min: float
     spearman_episodes: int  # episodes with a defined correlation
+    spearman_unsuccessful_mean: float  # the same over each episode's steps without env success
+    spearman_unsuccessful_episodes: int
+    pair_accuracy_mean: float  # mean per-episode pair accuracy (progress gap > pair_gap)
+    pair_episodes: int  # episodes with at least one such pair
+    pair_gap: float
     success_precision: float  # of reward > threshold against env_success, over all steps
     success_recall: float
     success_threshold: float
@@ -73,13 +102,19 @@ class RewardMetrics:
 
 def metrics_from_predictions(
     rewards: Sequence[np.ndarray],
-    progress: Sequence[np.ndarray],
+    progress: Sequence[np.ndarray],  # (also any scores standing in for rewards, e.g. sketches)
     success: Sequence[np.ndarray],
     threshold: float = PAPER_CONSTANTS.tau_r1,
+    pair_gap: float = 0.1,
 ) -> RewardMetrics:
     """Metrics from per-episode arrays (T_i,) of predicted reward, true progress and env success."""
     rhos = [spearman(r, p) for r, p in zip(rewards, progress)]
     rhos = [x for x in rhos if math.isfinite(x)]
+    failed = [spearman(r[~s.astype(bool)], p[~s.astype(bool)]) for r, p, s in zip(rewards, progress, success)
+              if (~s.astype(bool)).sum() >= MIN_STEPS]
+    failed = [x for x in failed if math.isfinite(x)]
+    accs = [pair_accuracy(r, p, pair_gap) for r, p in zip(rewards, progress)]
+    accs = [x for x in accs if math.isfinite(x)]
     all_r = np.concatenate(rewards) if rewards else np.zeros(0)
     all_s = np.concatenate(success).astype(bool) if success else np.zeros(0, bool)
     predicted = all_r > threshold
@@ -88,6 +123,11 @@ def metrics_from_predictions(
         spearman_mean=float(np.mean(rhos)) if rhos else float("nan"),
         spearman_min=float(np.min(rhos)) if rhos else float("nan"),
         spearman_episodes=len(rhos),
+        spearman_unsuccessful_mean=float(np.mean(failed)) if failed else float("nan"),
+        spearman_unsuccessful_episodes=len(failed),
+        pair_accuracy_mean=float(np.mean(accs)) if accs else float("nan"),
+        pair_episodes=len(accs),
+        pair_gap=pair_gap,
         success_precision=precision,
         success_recall=recall,
         success_threshold=threshold,

@@ -26,7 +26,8 @@ import numpy as np
 import torch
 from torch import nn
 
-VARIANTS = ("state", "pixel")
+from reward_service.config import VARIANTS
+
 CAMERA_NAMES = ("front_left", "back_left", "wrist")
 
 
@@ -42,6 +43,10 @@ class RewardModelConfig:
     """Length of the "proprio" vector."""
     privileged_dim: int = 60
     """Length of the "privileged" vector (state variant only)."""
+    proprio_features: tuple[int, ...] = ()
+    """Indices of the proprio entries the model reads (empty: all of them)."""
+    privileged_features: tuple[int, ...] = ()
+    """Indices of the privileged entries the state variant reads (empty: all of them)."""
     embed_dim: int = 128
     """Width of the linear -> layer norm -> tanh embedding of the vector inputs."""
     hidden: tuple[int, ...] = (256, 256)
@@ -57,6 +62,11 @@ class RewardModelConfig:
         object.__setattr__(self, "cameras", tuple(self.cameras))
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
         object.__setattr__(self, "resnet_channels", tuple(int(c) for c in self.resnet_channels))
+        for name, dim in (("proprio_features", self.proprio_dim), ("privileged_features", self.privileged_dim)):
+            indices = tuple(int(i) for i in getattr(self, name))
+            object.__setattr__(self, name, indices)
+            if len(set(indices)) != len(indices) or any(not 0 <= i < dim for i in indices):
+                raise ValueError(f"{name} must be distinct indices in [0, {dim}), got {indices}")
         if self.variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
         if self.variant == "pixel":
@@ -74,6 +84,14 @@ class RewardModelConfig:
             raise ValueError(f"hidden widths must be positive, got {self.hidden}")
         if not 0 <= self.logit_noise < 10:
             raise ValueError(f"logit_noise must be in [0, 10), got {self.logit_noise}")
+
+    @property
+    def vector_dim(self) -> int:
+        """Width of the vector input after feature selection (proprio, plus privileged for the state variant)."""
+        proprio = len(self.proprio_features) or self.proprio_dim
+        if self.variant == "pixel":
+            return proprio
+        return proprio + (len(self.privileged_features) or self.privileged_dim)
 
     @property
     def input_keys(self) -> tuple[str, ...]:
@@ -111,6 +129,11 @@ class Standardize(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return (x - self.mean) / self.std
+
+
+def _columns(x: torch.Tensor, indices: tuple[int, ...]) -> torch.Tensor:
+    """x[:, indices], or x itself where indices is empty (all features)."""
+    return x[:, list(indices)] if indices else x
 
 
 def vector_embedding(in_dim: int, out_dim: int) -> nn.Sequential:
@@ -189,13 +212,15 @@ class StateRewardNet(nn.Module):
     def __init__(self, config: RewardModelConfig) -> None:
         super().__init__()
         self.config = config
-        in_dim = config.proprio_dim + config.privileged_dim
+        in_dim = config.vector_dim
         self.normalize = Standardize(in_dim)
         self.embed = vector_embedding(in_dim, config.embed_dim)
         self.head = mlp_head(config.embed_dim, config.hidden)
 
     def vector_input(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        return torch.cat((obs["proprio"], obs["privileged"]), dim=-1).to(torch.float32)  # (B, P + Q)
+        proprio = _columns(obs["proprio"].to(torch.float32), self.config.proprio_features)
+        privileged = _columns(obs["privileged"].to(torch.float32), self.config.privileged_features)
+        return torch.cat((proprio, privileged), dim=-1)  # (B, P + Q) after feature selection
 
     def forward(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """obs: "proprio" (B, 24) and "privileged" (B, 60) float -> reward (B,) in (0, 1)."""
@@ -212,13 +237,13 @@ class PixelRewardNet(nn.Module):
         self.encoders = nn.ModuleDict(
             {cam: CameraEncoder(config.resnet_channels, config.keypoints, config.logit_noise) for cam in config.cameras}
         )
-        self.normalize = Standardize(config.proprio_dim)
-        self.embed = vector_embedding(config.proprio_dim, config.embed_dim)
+        self.normalize = Standardize(config.vector_dim)
+        self.embed = vector_embedding(config.vector_dim, config.embed_dim)
         joint = 2 * config.keypoints * len(config.cameras) + config.embed_dim
         self.head = mlp_head(joint, config.hidden)
 
     def vector_input(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        return obs["proprio"].to(torch.float32)  # (B, P)
+        return _columns(obs["proprio"].to(torch.float32), self.config.proprio_features)  # (B, P)
 
     def forward(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """obs: each camera uint8 (B, H, W, 3), "proprio" (B, 24) float -> reward (B,) in (0, 1)."""

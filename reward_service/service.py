@@ -26,6 +26,7 @@ import threading
 import time
 
 import numpy as np
+import torch
 import zenoh
 
 from reward_service.config import RewardServiceConfig
@@ -56,6 +57,10 @@ def values_from_blob(value) -> np.ndarray:
 
 class RewardService:
     def __init__(self, config: RewardServiceConfig, session: zenoh.Session) -> None:
+        if config.variant == "state":
+            # The state MLP is tiny: on a shared 2-core machine two OpenMP threads made a training step
+            # ~40x slower than one (docs/REWARD.md).
+            torch.set_num_threads(1)
         self.config = config
         self.keys = Keys(config.bus.namespace)
         self.nes = NesClient(session, self.keys, timeout_s=config.nes_timeout_s)
