@@ -25,6 +25,7 @@ import numpy as np
 import zenoh
 
 from storage_service.assembler import EpisodeAssembler, ReadyEpisode
+from storage_service.batch_server import BatchServer
 from storage_service.config import StorageConfig
 from storage_service.metadata import EpisodeRow, MetadataStore
 from wire import codec
@@ -104,6 +105,7 @@ class StorageService:
         self._nes_query = session.declare_queryable(self.keys.nes_query(), self._on_nes_query)
         self._nes_episode = session.declare_queryable(self.keys.nes_episode(), self._on_nes_episode)
         self._nes_record = session.declare_queryable(self.keys.nes_record(), self._on_nes_record)
+        self.batches = BatchServer(session, self.keys, metadata, config.data_dir)  # fixed-ratio training batches
         # Declared last: actors resend unacknowledged episodes when they see this token.
         self._token = session.liveliness().declare_token(self.keys.alive("storage", config.storage_id))
 
@@ -362,3 +364,4 @@ class StorageService:
         self._nes_query.undeclare()
         self._nes_episode.undeclare()
         self._nes_record.undeclare()
+        self.batches.close()

@@ -23,6 +23,7 @@ from wire.messages import (
     StepBatch,
     StepType,
     StreamSpec,
+    TrainingBatch,
 )
 
 STREAMS = (
@@ -135,5 +136,33 @@ def annotation(**changes) -> RewardAnnotation:
     return RewardAnnotation(**values)
 
 
+TB_SHAPE = (3, 4, 7)  # batch rows, sequence length, action dimension
+
+
+def training_batch(**changes) -> TrainingBatch:
+    """Row 0: steps 0-3 of a long episode; row 1: steps 5-8, mid-episode; row 2: the last 2 steps, then padding."""
+    B, L, A = TB_SHAPE
+    rng = np.random.default_rng(0)
+    step_type = np.full((B, L), StepType.MID, np.uint8)
+    step_type[0, 0] = StepType.FIRST
+    step_type[2, 1] = StepType.LAST
+    mask = np.ones((B, L), np.uint8)
+    mask[2, 2:] = 0
+    reward = rng.random((B, L), dtype=np.float32) * mask
+    discount = np.ones((B, L), np.float32) * mask
+    action = rng.uniform(-1, 1, (B, L, A)).astype(np.float32) * mask[..., None]
+    action[2, 1] = 0  # nothing is taken from LAST
+    step_type[2, 2:] = 0
+    values = dict(
+        batch_id=7, episode_ids=(episode_id(1), episode_id(2), episode_id(1)),
+        start_steps=(0, 5, 11), task_rows=1, reward_source="annotation:lift_green:3",
+        step_type=step_type, reward=reward, discount=discount, action=action, mask=mask,
+        observations={"proprio": rng.normal(size=(B, L, 5)).astype(np.float32),
+                      "front_left": rng.integers(0, 256, (B, L, 8, 12, 3), dtype=np.uint8)},
+    )
+    values.update(changes)
+    return TrainingBatch(**values)
+
+
 ALL = {"start": start, "batch": batch, "end": end, "ack": ack, "weights": weights, "error": error,
-       "sketch": sketch, "reward_model": reward_model, "annotation": annotation}
+       "sketch": sketch, "reward_model": reward_model, "annotation": annotation, "training_batch": training_batch}

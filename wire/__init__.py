@@ -23,12 +23,13 @@ from wire.messages import (
     StepBatch,
     StepType,
     StreamSpec,
+    TrainingBatch,
     check_batch_matches_start,
 )
 
 __all__ = [
     "Ack", "AckStatus", "Actor", "BusConfig", "CODEC_VERSION", "EndReason", "EpisodeEnd", "EpisodeStart",
-    "EpisodeType", "Error", "Keys", "Message", "PolicyWeights", "StepBatch", "StepType", "StreamSpec",
+    "EpisodeType", "Error", "Keys", "Message", "PolicyWeights", "StepBatch", "StepType", "StreamSpec", "TrainingBatch",
     "WireError", "check_batch_matches_start", "declare_data_publisher", "decode", "encode", "open_session",
     "peek_kind", "put_data",
 ]

@@ -40,6 +40,7 @@ from wire.messages import (
     RewardSketch,
     StepBatch,
     StreamSpec,
+    TrainingBatch,
 )
 
 MAGIC = b"FLYW"
@@ -60,6 +61,7 @@ class Kind(enum.IntEnum):
     REWARD_SKETCH = 7
     REWARD_MODEL = 8
     REWARD_ANNOTATION = 9
+    TRAINING_BATCH = 10
 
 
 KIND_OF = {
@@ -72,11 +74,13 @@ KIND_OF = {
     RewardSketch: Kind.REWARD_SKETCH,
     RewardModelRecord: Kind.REWARD_MODEL,
     RewardAnnotation: Kind.REWARD_ANNOTATION,
+    TrainingBatch: Kind.TRAINING_BATCH,
 }
 TYPE_OF = {kind: cls for cls, kind in KIND_OF.items()}
 
 # The array fields of each kind, in wire order. Observations follow as "obs/<name>".
 STEP_ARRAYS = ("step_type", "reward", "discount", "action", "acted_by", "progress", "env_success")
+TRAINING_ARRAYS = ("step_type", "reward", "discount", "action", "mask")
 OBS_PREFIX = "obs/"
 
 
@@ -101,6 +105,9 @@ def scalar_fields(msg: Message) -> dict:
 def _buffers(msg: Message) -> list[tuple[str, np.ndarray]]:
     if isinstance(msg, StepBatch):
         arrays = [(name, getattr(msg, name)) for name in STEP_ARRAYS]
+        return arrays + [(OBS_PREFIX + name, arr) for name, arr in msg.observations.items()]
+    if isinstance(msg, TrainingBatch):
+        arrays = [(name, getattr(msg, name)) for name in TRAINING_ARRAYS]
         return arrays + [(OBS_PREFIX + name, arr) for name, arr in msg.observations.items()]
     if isinstance(msg, PolicyWeights):
         return [("safetensors", np.frombuffer(msg.safetensors, dtype=np.uint8))]
@@ -216,8 +223,8 @@ def decode(buf: bytes | bytearray | memoryview, *, max_bytes: int = DEFAULT_MAX_
     buffers = _read_buffers(view, data_start, header["buffers"])
     cls = TYPE_OF[kind]
     values = dict(header["fields"])
-    if kind == Kind.STEP_BATCH:
-        expected = set(STEP_ARRAYS)
+    if kind in (Kind.STEP_BATCH, Kind.TRAINING_BATCH):
+        expected = set(STEP_ARRAYS if kind == Kind.STEP_BATCH else TRAINING_ARRAYS)
         missing = expected - set(buffers)
         if missing:
             raise WireError(sorted(missing)[0], "array missing from the message")
@@ -228,7 +235,7 @@ def decode(buf: bytes | bytearray | memoryview, *, max_bytes: int = DEFAULT_MAX_
             elif name.startswith(OBS_PREFIX):
                 obs[name[len(OBS_PREFIX) :]] = arr
             else:
-                raise WireError(name, "unknown array in a step batch")
+                raise WireError(name, f"unknown array in a {cls.__name__}")
         values["observations"] = obs
     elif kind == Kind.POLICY_WEIGHTS:
         if set(buffers) != {"safetensors"} or buffers["safetensors"].dtype != np.uint8:

@@ -112,6 +112,10 @@ class Keys:
         """Queryable: store a reward sketch, reward model record or reward annotation."""
         return f"{self.prefix}/nes/record"
 
+    def nes_batches(self) -> str:
+        """Queryable: fixed-ratio training batches (JSON request, TrainingBatch replies; docs/BATCHES.md)."""
+        return f"{self.prefix}/nes/batches"
+
     def alive(self, role: str, process_id: str) -> str:
         return f"{self.prefix}/alive/{_segment('role', role, ROLE_RE)}/{_segment('process id', process_id)}"
 

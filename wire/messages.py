@@ -542,6 +542,127 @@ class RewardAnnotation:
     __hash__ = None  # type: ignore[assignment]
 
 
+
+
+MAX_BATCH_ROWS = 4096
+MAX_SEQUENCE_LENGTH = 10_000
+
+
+@dataclass(frozen=True, eq=False)
+class TrainingBatch:
+    """B sequences of L consecutive time steps each, sampled from NES for a learner (docs/BATCHES.md).
+
+    Row i holds steps `start_steps[i] .. start_steps[i] + L - 1` of episode `episode_ids[i]`; rows
+    `0 .. task_rows - 1` were drawn from the target task's subset, the rest from all of NES. Steps
+    past the episode's end are padding: mask 0 and every array zero there. Shapes (A = action
+    dimension): step_type (B, L) uint8, reward (B, L) float32, discount (B, L) float32 in [0, 1],
+    action (B, L, A) float32, mask (B, L) uint8 (1 = a real step), observations[name] (B, L, *shape).
+    A real row's steps follow StepBatch's rules: FIRST only as episode step 0, LAST only as the
+    final real step, and a row is padded only after a LAST.
+    """
+
+    batch_id: int
+    episode_ids: tuple[str, ...]
+    start_steps: tuple[int, ...]
+    task_rows: int
+    reward_source: str
+    step_type: np.ndarray
+    reward: np.ndarray
+    discount: np.ndarray
+    action: np.ndarray
+    mask: np.ndarray
+    observations: Mapping[str, np.ndarray] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        put = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731 (frozen)
+        check_int("batch_id", self.batch_id)
+        if not isinstance(self.episode_ids, (tuple, list)) or not 1 <= len(self.episode_ids) <= MAX_BATCH_ROWS:
+            raise WireError("episode_ids", f"must be a list of 1 to {MAX_BATCH_ROWS} episode ids")
+        put("episode_ids", tuple(check_episode_id(f"episode_ids[{i}]", e) for i, e in enumerate(self.episode_ids)))
+        b = len(self.episode_ids)
+        if not isinstance(self.start_steps, (tuple, list)) or len(self.start_steps) != b:
+            raise WireError("start_steps", f"must be a list of {b} step indices, one per episode id")
+        put("start_steps", tuple(check_int(f"start_steps[{i}]", s, 0, 1_000_000) for i, s in enumerate(self.start_steps)))
+        check_int("task_rows", self.task_rows, 0, b)
+        check_text("reward_source", self.reward_source, 256)
+        put("step_type", frozen_array("step_type", self.step_type, "uint8", 2))
+        if self.step_type.shape[0] != b or not 1 <= self.step_type.shape[1] <= MAX_SEQUENCE_LENGTH:
+            raise WireError("step_type", f"shape {self.step_type.shape} is not ({b}, L) with 1 <= L <= {MAX_SEQUENCE_LENGTH}")
+        rows = self.step_type.shape
+        put("reward", frozen_array("reward", self.reward, "float32", 2))
+        put("discount", frozen_array("discount", self.discount, "float32", 2))
+        put("mask", frozen_array("mask", self.mask, "uint8", 2))
+        put("action", frozen_array("action", self.action, "float32", 3))
+        for name in ("reward", "discount", "mask", "action"):
+            if getattr(self, name).shape[:2] != rows:
+                raise WireError(name, f"has shape {getattr(self, name).shape}, step_type has {rows}")
+        if not 1 <= self.action.shape[2] <= 256:
+            raise WireError("action", f"dimension must be in [1, 256], got {self.action.shape[2]}")
+        if ((self.discount < 0) | (self.discount > 1)).any():
+            raise WireError("discount", "values must lie in [0, 1]")
+        if self.step_type.max() > StepType.LAST:
+            raise WireError("step_type", "values must be 0 (FIRST), 1 (MID) or 2 (LAST)")
+        _check_sequence_mask(self.mask, self.step_type, np.asarray(self.start_steps))
+        pad = self.mask == 0
+        if self.step_type[pad].any() or self.reward[pad].any() or self.discount[pad].any() or self.action[pad].any():
+            raise WireError("mask", "padded steps (mask 0) must hold zeros")
+        if not isinstance(self.observations, Mapping) or not 1 <= len(self.observations) <= MAX_STREAMS:
+            raise WireError("observations", f"must map 1 to {MAX_STREAMS} stream names to arrays")
+        observations = {}
+        for name, value in self.observations.items():
+            check_identifier("observations", name)
+            if not isinstance(value, np.ndarray) or value.dtype.name not in OBSERVATION_DTYPES:
+                raise WireError(f"observations.{name}", f"must be an array of one of {OBSERVATION_DTYPES}")
+            arr = frozen_array(f"observations.{name}", value, value.dtype.name, max(value.ndim, 2))
+            if arr.shape[:2] != rows:
+                raise WireError(f"observations.{name}", f"has leading dimensions {arr.shape[:2]}, expected {rows}")
+            observations[name] = arr
+        put("observations", MappingProxyType(observations))
+
+    @property
+    def batch_size(self) -> int:
+        return self.step_type.shape[0]
+
+    @property
+    def sequence_length(self) -> int:
+        return self.step_type.shape[1]
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, TrainingBatch):
+            return NotImplemented
+        scalars = ("batch_id", "episode_ids", "start_steps", "task_rows", "reward_source")
+        arrays = ("step_type", "reward", "discount", "action", "mask")
+        return (
+            all(getattr(self, s) == getattr(other, s) for s in scalars)
+            and all(_same_array(getattr(self, a), getattr(other, a)) for a in arrays)
+            and self.observations.keys() == other.observations.keys()
+            and all(_same_array(v, other.observations[k]) for k, v in self.observations.items())
+        )
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+def _check_sequence_mask(mask: np.ndarray, step_type: np.ndarray, start_steps: np.ndarray) -> None:
+    """Each row: 1 to L real steps then padding; FIRST exactly at episode step 0; LAST only last, padding only after it."""
+    if mask.max() > 1:
+        raise WireError("mask", "values must be 0 or 1")
+    real = mask.astype(bool)
+    n_real = real.sum(axis=1)
+    if (n_real == 0).any() or (real != (np.arange(mask.shape[1]) < n_real[:, None])).any():
+        raise WireError("mask", "each row must be 1 to L real steps (1) followed only by padding (0)")
+    first = (step_type == StepType.FIRST) & real
+    expected_first = np.zeros_like(first)
+    expected_first[:, 0] = start_steps == 0
+    if (first != expected_first).any():
+        raise WireError("step_type", "FIRST must be exactly the episode's step 0")
+    last = (step_type == StepType.LAST) & real
+    final = np.zeros_like(last)
+    final[np.arange(len(n_real)), n_real - 1] = True
+    if (last & ~final).any() or ((n_real < mask.shape[1]) & ~last[np.arange(len(n_real)), n_real - 1]).any():
+        raise WireError("step_type", "LAST may only be a row's final real step, and only rows ending in LAST are padded")
+
+
 Message = (
     EpisodeStart | StepBatch | EpisodeEnd | Ack | PolicyWeights | Error | RewardSketch | RewardModelRecord | RewardAnnotation
+    | TrainingBatch
 )
