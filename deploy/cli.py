@@ -12,6 +12,7 @@ def build_parser() -> argparse.ArgumentParser:
     from actors import bench, episodes
     from actors import main as actor_main
     from deploy import up
+    from learner import bench as bench_learner
     from storage_service import bench_ingest, bench_query, query_cli
     from reward_service import bench_annotate
     from reward_service import main as reward_main
@@ -34,6 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench_ingest.add_parser(which)
     bench_query.add_parser(which)
     bench_annotate.add_parser(which)
+    bench_learner.add_parser(which)
     return parser
 
 

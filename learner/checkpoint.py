@@ -1,0 +1,174 @@
+"""Atomic learner checkpoints: safetensors for every tensor, a JSON sidecar for the rest. Never pickle.
+
+Layout under the checkpoint directory:
+
+    ckpt-0000001000/tensors.safetensors    networks (online + target) and flattened Adam state
+    ckpt-0000001000/meta.json              step, run id, policy version lineage, config, optimiser layout
+    .tmp-ckpt-...                          a save in progress (or one killed mid-way), removed on load
+
+A save writes both files into a fresh `.tmp-` directory, fsyncs them, renames the directory to its final
+name in one `os.rename` and fsyncs the parent, so a reader sees a whole checkpoint or none; the oldest
+complete checkpoints beyond `keep` are then deleted.
+
+    save_checkpoint("ckpt", learner)
+    learner = load_latest_checkpoint("ckpt")     # None when there is none
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+import shutil
+import tempfile
+from pathlib import Path
+
+import safetensors.torch
+import torch
+
+from learner.config import AgentConfig
+from learner.learning import D4PGLearner
+
+log = logging.getLogger(__name__)
+
+TENSORS_FILE = "tensors.safetensors"
+META_FILE = "meta.json"
+_TMP_PREFIX = ".tmp-ckpt-"
+_NAME = re.compile(r"^ckpt-(\d{10})$")
+
+
+def _flatten_optimizer(prefix: str, optimizer: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict]:
+    """Optimizer state_dict -> tensors "<prefix>/<param index>/<key>" + the JSON-able rest."""
+    state = optimizer.state_dict()
+    tensors: dict[str, torch.Tensor] = {}
+    scalars: dict[str, float] = {}
+    for index, param_state in state["state"].items():
+        for key, value in param_state.items():
+            name = f"{prefix}/{index}/{key}"
+            if isinstance(value, torch.Tensor):
+                tensors[name] = value.detach().cpu().contiguous()
+            else:
+                scalars[name] = value
+    return tensors, {"param_groups": state["param_groups"], "scalars": scalars}
+
+
+def _unflatten_optimizer(prefix: str, tensors: dict[str, torch.Tensor], layout: dict) -> dict:
+    state: dict[int, dict] = {}
+    items = [(k, v) for k, v in tensors.items() if k.startswith(prefix + "/")]
+    items += [(k, v) for k, v in layout["scalars"].items()]
+    for name, value in items:
+        _, index, key = name.rsplit("/", 2)
+        state.setdefault(int(index), {})[key] = value
+    return {"state": state, "param_groups": layout["param_groups"]}
+
+
+def _fsync_file(path: Path) -> None:
+    with open(path, "rb") as f:
+        os.fsync(f.fileno())
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _publish(tmp: Path, final: Path) -> None:
+    """Make a fully written checkpoint visible: one rename, then make the rename durable."""
+    os.rename(tmp, final)
+    _fsync_dir(final.parent)
+
+
+def checkpoints(directory: str | os.PathLike) -> list[Path]:
+    """Complete checkpoints under `directory`, oldest first."""
+    root = Path(directory)
+    if not root.is_dir():
+        return []
+    found = [p for p in root.iterdir() if p.is_dir() and _NAME.match(p.name)]
+    return sorted(found, key=lambda p: int(_NAME.match(p.name).group(1)))
+
+
+def save_checkpoint(directory: str | os.PathLike, learner: D4PGLearner, keep: int = 3) -> Path:
+    """Write the learner's state atomically as checkpoint `ckpt-<step>`; keep the newest `keep`. Returns its path.
+
+    Appends the current policy version to the learner's lineage (unless it is already the last entry).
+    """
+    if keep < 1:
+        raise ValueError(f"keep must be >= 1, got {keep}")
+    root = Path(directory)
+    root.mkdir(parents=True, exist_ok=True)
+    if not learner.lineage or learner.lineage[-1] != learner.policy_version:
+        learner.lineage.append(learner.policy_version)
+
+    tensors: dict[str, torch.Tensor] = {}
+    for prefix, module in learner.modules().items():
+        for name, value in module.state_dict().items():
+            tensors[f"{prefix}/{name}"] = value.detach().cpu().contiguous()
+    optimizer_layout = {}
+    for prefix, optimizer in learner.optimizers().items():
+        flat, layout = _flatten_optimizer(prefix, optimizer)
+        tensors.update(flat)
+        optimizer_layout[prefix] = layout
+    meta = {
+        "format": "flywheel-learner-checkpoint/1",
+        "step": learner.steps,
+        "run_id": learner.run_id,
+        "lineage": list(learner.lineage),
+        "config": learner.config.to_json_dict(),
+        "optimizers": optimizer_layout,
+    }
+
+    final = root / f"ckpt-{learner.steps:010d}"
+    tmp = Path(tempfile.mkdtemp(prefix=_TMP_PREFIX, dir=root))
+    try:
+        safetensors.torch.save_file(tensors, str(tmp / TENSORS_FILE))
+        (tmp / META_FILE).write_text(json.dumps(meta, indent=1))
+        for name in (TENSORS_FILE, META_FILE):
+            _fsync_file(tmp / name)
+        if final.exists():  # re-saving the same step: the new one wins
+            shutil.rmtree(final)
+        _publish(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    for old in checkpoints(root)[:-keep]:
+        shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def load_checkpoint(path: str | os.PathLike) -> D4PGLearner:
+    """Rebuild a learner from one complete checkpoint directory."""
+    path = Path(path)
+    meta = json.loads((path / META_FILE).read_text())
+    tensors = safetensors.torch.load_file(str(path / TENSORS_FILE))
+    learner = D4PGLearner(AgentConfig.from_json_dict(meta["config"]), run_id=meta["run_id"])
+    for prefix, module in learner.modules().items():
+        own = {k[len(prefix) + 1 :]: v for k, v in tensors.items() if k.startswith(prefix + "/")}
+        module.load_state_dict(own, strict=True)
+    for prefix, optimizer in learner.optimizers().items():
+        optimizer.load_state_dict(_unflatten_optimizer(prefix, tensors, meta["optimizers"][prefix]))
+    learner.steps = int(meta["step"])
+    learner.lineage = list(meta["lineage"])
+    return learner
+
+
+def load_latest_checkpoint(directory: str | os.PathLike) -> D4PGLearner | None:
+    """The newest checkpoint under `directory` that loads, or None; removes half-written `.tmp-` saves first.
+
+    Only call this while no save into the same directory is running (the learner that owns it resumes).
+    """
+    root = Path(directory)
+    if not root.is_dir():
+        return None
+    for stale in root.glob(_TMP_PREFIX + "*"):
+        log.info("removing half-written checkpoint %s", stale)
+        shutil.rmtree(stale, ignore_errors=True)
+    for path in reversed(checkpoints(root)):
+        try:
+            return load_checkpoint(path)
+        except Exception as exc:  # a damaged checkpoint: fall back to the one before
+            log.warning("skipping unreadable checkpoint %s: %s", path, exc)
+    return None

@@ -1,0 +1,132 @@
+"""Configuration of the batch-RL agent (Sec. II-E and III of the sketching paper).
+
+One frozen dataclass that rebuilds the networks, the losses and the optimisers; it is saved as JSON in
+every checkpoint so that a checkpoint alone is enough to resume.
+
+    config = AgentConfig(variant="state", recurrent=True, distributional=True)
+    learner = D4PGLearner(config)
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+
+VARIANTS = ("state", "pixel")
+"""Observation variants: proprio + privileged object state (fast on CPU), or cameras + proprio."""
+
+CAMERA_NAMES = ("front_left", "back_left", "wrist")
+"""Cameras of the cage (the pixel variant reads a subset)."""
+
+CRITIC_LOSSES = ("huber", "mse")
+"""TD losses of the non-distributional (scalar) critic ablation."""
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """Everything needed to rebuild a D4PG-like learner."""
+
+    variant: str = "state"
+    """"state" (proprio + privileged, MLP embedding) or "pixel" (cameras + proprio, ResNet + keypoints)."""
+    recurrent: bool = True
+    """Actor and critic with two layer-normalised LSTMs (paper); False: a feed-forward core of the same width."""
+    distributional: bool = True
+    """Categorical critic (paper); False: the scalar-critic ablation of Table II."""
+    num_atoms: int = 51
+    """Atoms K of the categorical value support (C51 / D4PG)."""
+    v_min: float = 0.0
+    """Lowest atom; sketched rewards lie in [0, 1], so returns lie in [0, 1 / (1 - discount)]."""
+    v_max: float = 100.0
+    """Highest atom (1 / (1 - 0.99) = 100)."""
+    discount: float = 0.99
+    """Per-step discount gamma, multiplied by the dm_env per-step discount (0 at a true terminal)."""
+    n_step: int = 5
+    """Steps n of the n-step return before bootstrapping from the target networks."""
+    actor_lr: float = 1e-4
+    """Adam learning rate of the policy."""
+    critic_lr: float = 1e-4
+    """Adam learning rate of the critic."""
+    target_update_period: int = 100
+    """Learner steps between copies of the online weights into the target networks."""
+    max_grad_norm: float = 40.0
+    """Gradient-norm clip of each network (the norm before clipping is reported)."""
+    batch_size: int = 64
+    """Sequences per batch (the sampler's contract; the learner accepts any batch size)."""
+    sequence_length: int = 40
+    """Steps T per sampled sequence; must exceed n_step so that at least one target exists."""
+    critic_loss: str = "huber"
+    """TD loss of the scalar critic: "huber" (delta 1) or "mse"; unused by the distributional critic."""
+    action_dim: int = 7
+    """Action width: 6 Cartesian velocities + gripper, each in [-1, 1]."""
+    proprio_dim: int = 24
+    """Length of the "proprio" observation."""
+    privileged_dim: int = 60
+    """Length of the "privileged" observation (state variant only)."""
+    cameras: tuple[str, ...] = ("front_left", "wrist")
+    """Cameras the pixel variant encodes (the paper's lift_green / stack agents use front-left and wrist)."""
+    embed_dim: int = 128
+    """Width of the linear -> layer norm -> tanh embedding of the vector observations."""
+    torso_dim: int = 256
+    """Width of the linear (+ ReLU) layers between the features and the core."""
+    core_dim: int = 256
+    """Hidden units of each of the two LSTMs (or of the two feed-forward core layers)."""
+    resnet_channels: tuple[int, ...] = (16, 32)
+    """Channels of the per-camera ResNet stages; each stage halves the resolution (pixel variant)."""
+    keypoints: int = 64
+    """Spatial-softmax channels per camera; each gives one (x, y) keypoint."""
+    logit_noise: float = 0.1
+    """Half width of the U[-noise, noise] noise added to the keypoint logits in training mode."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "cameras", tuple(self.cameras))
+        object.__setattr__(self, "resnet_channels", tuple(int(c) for c in self.resnet_channels))
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
+        if self.critic_loss not in CRITIC_LOSSES:
+            raise ValueError(f"critic_loss must be one of {CRITIC_LOSSES}, got {self.critic_loss!r}")
+        if self.variant == "pixel":
+            if not self.cameras or len(set(self.cameras)) != len(self.cameras):
+                raise ValueError(f"the pixel variant needs distinct cameras, got {self.cameras}")
+            unknown = set(self.cameras) - set(CAMERA_NAMES)
+            if unknown:
+                raise ValueError(f"unknown cameras {sorted(unknown)}; the cage has {CAMERA_NAMES}")
+            if not self.resnet_channels or min(self.resnet_channels) < 1:
+                raise ValueError("resnet_channels must be positive and non-empty")
+        if self.num_atoms < 2:
+            raise ValueError(f"num_atoms must be >= 2, got {self.num_atoms}")
+        if not (math.isfinite(self.v_min) and math.isfinite(self.v_max) and self.v_min < self.v_max):
+            raise ValueError(f"need finite v_min < v_max, got [{self.v_min}, {self.v_max}]")
+        if not 0.0 <= self.discount <= 1.0:
+            raise ValueError(f"discount must be in [0, 1], got {self.discount}")
+        if self.n_step < 1:
+            raise ValueError(f"n_step must be >= 1, got {self.n_step}")
+        if self.sequence_length <= self.n_step:
+            raise ValueError(f"sequence_length ({self.sequence_length}) must exceed n_step ({self.n_step})")
+        for name in ("actor_lr", "critic_lr", "max_grad_norm"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be positive and finite, got {value}")
+        for name in ("target_update_period", "batch_size", "action_dim", "proprio_dim", "privileged_dim",
+                     "embed_dim", "torso_dim", "core_dim", "keypoints"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.logit_noise < 10.0:
+            raise ValueError(f"logit_noise must be in [0, 10), got {self.logit_noise}")
+
+    @property
+    def input_keys(self) -> tuple[str, ...]:
+        """The observation streams the networks read."""
+        if self.variant == "state":
+            return ("proprio", "privileged")
+        return (*self.cameras, "proprio")
+
+    def to_json_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_json_dict(cls, d: Mapping) -> AgentConfig:
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown agent config fields {sorted(unknown)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})

@@ -1,0 +1,180 @@
+"""The D4PG-like batch-RL learner (Sec. II-E): distributional critic, DPG actor, periodic target networks.
+
+A batch is a dict of (B, T, ...) tensors from the sequence sampler:
+
+    "observation": {"proprio": (B, T, 24), "privileged": (B, T, 60)}     # or cameras uint8 (B, T, H, W, 3)
+    "action":      (B, T, 7)      a_t in [-1, 1]
+    "reward":      (B, T)         r_t, received after a_t
+    "discount":    (B, T)         dm_env d_t after a_t: 0 at a true terminal, 1 otherwise (also at truncation)
+    "mask":        (B, T)         optional; 1 where the transition at t is real, 0 at padding (learner/data.py)
+
+One step: the target policy and critic, unrolled from a zero state over the whole sequence, give the
+bootstrap at x_{t+n}; the online critic is trained towards the n-step target of every step t < T - n
+whose target is exact (`n_step_target_mask`); then the actor ascends the online critic's Q(x_t, pi(x_t));
+every target_update_period steps the online weights are copied into the targets.
+
+    learner = D4PGLearner(AgentConfig())
+    for batch in batches:
+        metrics = learner.step(batch)       # {"critic_loss", "actor_loss", "q_mean", ...}
+    weights = learner.policy_state_dict()   # what actors receive
+"""
+
+from __future__ import annotations
+
+import copy
+import uuid
+from collections.abc import Iterable, Mapping
+
+import torch
+
+from learner import losses
+from learner.config import AgentConfig
+from learner.networks import Critic, Policy
+
+Batch = Mapping[str, object]
+
+
+def _to_tensors(batch: Batch) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    obs = {k: torch.as_tensor(v) for k, v in batch["observation"].items()}
+    action = torch.as_tensor(batch["action"], dtype=torch.float32)
+    reward = torch.as_tensor(batch["reward"], dtype=torch.float32)
+    discount = torch.as_tensor(batch["discount"], dtype=torch.float32)
+    mask = batch.get("mask")
+    mask = torch.ones_like(reward) if mask is None else torch.as_tensor(mask, dtype=torch.float32)
+    if action.ndim != 3 or reward.shape != action.shape[:2] or discount.shape != reward.shape or mask.shape != reward.shape:
+        raise ValueError(
+            f"need action (B, T, A) and reward, discount, mask (B, T); got {tuple(action.shape)}, "
+            f"{tuple(reward.shape)}, {tuple(discount.shape)}, {tuple(mask.shape)}"
+        )
+    return obs, action, reward, discount, mask
+
+
+class D4PGLearner:
+    """Online and target actor-critic with Adam optimisers; `step(batch)` is one update of both."""
+
+    def __init__(self, config: AgentConfig, seed: int = 0, run_id: str | None = None) -> None:
+        self.config = config
+        with torch.random.fork_rng():  # seeded initialisation without touching the caller's RNG
+            torch.manual_seed(seed)
+            self.policy = Policy(config)
+            self.critic = Critic(config)
+        self.target_policy = copy.deepcopy(self.policy)
+        self.target_critic = copy.deepcopy(self.critic)
+        for net in (self.target_policy, self.target_critic):
+            net.requires_grad_(False)
+        self.policy_optimizer = torch.optim.Adam(self.policy.parameters(), lr=config.actor_lr)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr)
+        self.atoms = torch.linspace(config.v_min, config.v_max, config.num_atoms)
+        self.steps = 0
+        """Learner steps taken (restored from checkpoints)."""
+        self.run_id = run_id or uuid.uuid4().hex[:12]
+        """Names this training run in policy versions."""
+        self.lineage: list[str] = []
+        """Policy versions this learner's weights descend from, oldest first (appended by checkpoints)."""
+
+    @property
+    def policy_version(self) -> str:
+        """Identifies the current policy weights: "<run_id>@<steps>"."""
+        return f"{self.run_id}@{self.steps}"
+
+    def _q(self, output: torch.Tensor) -> torch.Tensor:
+        """Critic output (..., K) logits or (..., 1) -> expected value (...)."""
+        return losses.expected_q(output, self.atoms) if self.config.distributional else output.squeeze(-1)
+
+    def step(self, batch: Batch) -> dict[str, float]:
+        """One update of critic then actor on a batch of sequences; returns scalar metrics."""
+        cfg = self.config
+        obs, action, reward, discount, mask = _to_tensors(batch)
+        n = cfg.n_step
+        t_len = action.shape[1]
+        if t_len <= n:
+            raise ValueError(f"sequences of {t_len} steps give no {n}-step target")
+        width = t_len - n  # targets for t in [0, T - n), bootstrapping from x_{t+n}
+        valid = losses.n_step_target_mask(mask, discount, n)  # (B, T - n)
+        alive = torch.where(mask > 0, discount, torch.ones_like(discount))
+        returns, bootstrap = losses.n_step_returns(
+            (reward * mask)[:, : t_len - 1], alive[:, : t_len - 1], n, cfg.discount
+        )  # each (B, T - n)
+
+        self.policy.train()
+        self.critic.train()
+        self.target_policy.eval()  # targets without keypoint noise
+        self.target_critic.eval()
+        with torch.no_grad():
+            next_action = self.target_policy(obs)  # (B, T, A)
+            target_out = self.target_critic(obs, action, eval_actions=next_action)[:, n:]  # (B, T - n, K | 1)
+
+        # critic
+        online_out = self.critic(obs, action)[:, :width]  # (B, T - n, K | 1)
+        if cfg.distributional:
+            k = cfg.num_atoms
+            target_probs = losses.categorical_projection(
+                torch.softmax(target_out, dim=-1).reshape(-1, k), returns.reshape(-1), bootstrap.reshape(-1), self.atoms
+            )
+            critic_loss = losses.distributional_critic_loss(online_out.reshape(-1, k), target_probs, valid.reshape(-1))
+        else:
+            target_q = returns + bootstrap * target_out.squeeze(-1)
+            critic_loss = losses.scalar_critic_loss(
+                online_out.squeeze(-1).reshape(-1), target_q.reshape(-1), valid.reshape(-1), kind=cfg.critic_loss
+            )
+        self.critic_optimizer.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        critic_grad_norm = torch.nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.max_grad_norm)
+        self.critic_optimizer.step()
+
+        # actor: ascend Q(x_t, h_t, pi(x_t)) of the updated critic on every real step
+        policy_action = self.policy(obs)  # (B, T, A)
+        q_policy = self._q(self.critic(obs, action, eval_actions=policy_action))  # (B, T)
+        actor_loss = losses.dpg_actor_loss(q_policy.reshape(-1), mask.reshape(-1))
+        self.policy_optimizer.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        actor_grad_norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.max_grad_norm)
+        self.policy_optimizer.step()
+        self.critic_optimizer.zero_grad(set_to_none=True)  # the actor loss also reached the critic's last step
+
+        self.steps += 1
+        if self.steps % cfg.target_update_period == 0:
+            self.update_targets()
+
+        q_data = self._q(online_out.detach())
+        return {
+            "critic_loss": critic_loss.item(),
+            "actor_loss": actor_loss.item(),
+            "q_mean": float(losses.masked_mean(q_data, valid)),
+            "q_policy_mean": -actor_loss.item(),
+            "target_mean": float(losses.masked_mean(returns, valid)),
+            "critic_grad_norm": float(critic_grad_norm),
+            "actor_grad_norm": float(actor_grad_norm),
+            "valid_fraction": float(valid.mean()),
+            "steps": float(self.steps),
+        }
+
+    def run(self, batches: Iterable[Batch], num_steps: int | None = None) -> dict[str, float]:
+        """Step over `batches` (at most num_steps times); returns the last metrics."""
+        metrics: dict[str, float] = {}
+        for i, batch in enumerate(batches):
+            if num_steps is not None and i >= num_steps:
+                break
+            metrics = self.step(batch)
+        return metrics
+
+    def update_targets(self) -> None:
+        """Copy the online weights into the target networks."""
+        self.target_policy.load_state_dict(self.policy.state_dict())
+        self.target_critic.load_state_dict(self.critic.state_dict())
+
+    def policy_state_dict(self) -> dict[str, torch.Tensor]:
+        """The online policy's tensors (detached, contiguous, CPU): what actors load into a `Policy`."""
+        return {k: v.detach().cpu().contiguous() for k, v in self.policy.state_dict().items()}
+
+    def modules(self) -> dict[str, torch.nn.Module]:
+        """The four networks by checkpoint prefix."""
+        return {
+            "policy": self.policy,
+            "critic": self.critic,
+            "target_policy": self.target_policy,
+            "target_critic": self.target_critic,
+        }
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"policy_optimizer": self.policy_optimizer, "critic_optimizer": self.critic_optimizer}

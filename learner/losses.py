@@ -1,0 +1,123 @@
+"""Losses of the D4PG-like batch-RL agent, as pure functions (Sec. II-E; D4PG [7], C51 [8], DPG [62]).
+
+Conventions. A sequence of T steps holds at step t the observation x_t, the action a_t, and the reward
+r_t and dm_env discount d_t that followed a_t (d_t = 0: the episode terminated after a_t). The n-step
+target of (x_t, a_t) is
+
+    G_t = sum_{k<n} gamma^k (prod_{j<k} d_{t+j}) r_{t+k}  +  gamma^n (prod_{j<n} d_{t+j}) Q'(x_{t+n}, pi'(x_{t+n}))
+
+Every loss that averages takes an optional `mask` (same leading shape, 1 = counts) and returns the mean
+over the counted entries (0 when none count).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def masked_mean(values: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean of `values` over entries where mask is 1 (all entries without a mask); 0 if none count."""
+    if mask is None:
+        return values.mean()
+    mask = mask.to(values.dtype)
+    return (values * mask).sum() / mask.sum().clamp(min=1.0)
+
+
+def categorical_projection(
+    next_probs: torch.Tensor, rewards: torch.Tensor, discounts: torch.Tensor, atoms: torch.Tensor
+) -> torch.Tensor:
+    """Project the distribution of r + discount * Z onto the fixed support (C51 / D4PG).
+
+    next_probs (B, K) are probabilities over atoms (K,) (evenly spaced, increasing); rewards (B,) and
+    discounts (B,) are the n-step return and the bootstrap discount (gamma^n times the dm_env discounts).
+    Each shifted atom r + discount * z_i is clipped to [v_min, v_max] and its mass split between the two
+    nearest atoms in proportion to closeness: atom j receives p_i * max(0, 1 - |Tz_i - z_j| / dz).
+    Returns (B, K) probabilities. discount 0 collapses to a point mass at r (split between neighbours).
+    """
+    v_min, v_max = atoms[0], atoms[-1]
+    delta = atoms[1] - atoms[0]
+    shifted = (rewards[:, None] + discounts[:, None] * atoms[None, :]).clamp(v_min, v_max)  # (B, K) Tz_i
+    distance = (shifted[:, :, None] - atoms[None, None, :]).abs()  # (B, K_i, K_j)
+    weight = (1.0 - distance / delta).clamp(min=0.0)  # hat function: mass of Tz_i sent to z_j
+    return torch.einsum("bi,bij->bj", next_probs, weight)
+
+
+def n_step_returns(
+    rewards: torch.Tensor, discounts: torch.Tensor, n: int, gamma: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """n-step returns and bootstrap discounts of every full window of L transitions.
+
+    rewards, discounts: (B, L), the reward r_t and dm_env discount d_t after action a_t.
+    Returns (returns, bootstrap) each (B, L - n + 1): returns[t] = sum_{k<n} gamma^k prod_{j<k} d_{t+j} r_{t+k},
+    bootstrap[t] = gamma^n prod_{j<n} d_{t+j}, the weight of the value of x_{t+n}.
+    """
+    length = rewards.shape[1]
+    if not 1 <= n <= length:
+        raise ValueError(f"n must be in [1, {length}], got {n}")
+    width = length - n + 1
+    returns = torch.zeros_like(rewards[:, :width])
+    weight = torch.ones_like(rewards[:, :width])  # gamma^k prod_{j<k} d_{t+j}
+    for k in range(n):
+        returns = returns + weight * rewards[:, k : k + width]
+        weight = weight * gamma * discounts[:, k : k + width]
+    return returns, weight
+
+
+def n_step_target_mask(mask: torch.Tensor, discounts: torch.Tensor, n: int) -> torch.Tensor:
+    """Which n-step targets of a padded sequence are exact: (B, T) masks -> (B, T - n).
+
+    mask (B, T): 1 where the transition (x_t, a_t, r_t, d_t) is real, 0 at padding. A real transition's
+    successor x_{t+1} is real data even where mask[t + 1] is 0 (the episode's LAST observation, which
+    took no action). discounts (B, T) are the dm_env ones. The target of step t counts when transition t
+    is real and either transition t + n - 1 is real (so x_{t+n} exists to bootstrap from) or the episode
+    terminated inside the window (discount 0 at a real step, so no bootstrap is needed).
+    """
+    mask = mask.to(discounts.dtype)
+    width = mask.shape[1] - n
+    alive = torch.where(mask > 0, discounts, torch.ones_like(discounts))  # padding does not terminate
+    survived = torch.ones_like(mask[:, :width])
+    for k in range(n):
+        survived = survived * alive[:, k : k + width]
+    terminated = (survived == 0).to(mask.dtype)
+    return mask[:, :width] * torch.maximum(mask[:, n - 1 : n - 1 + width], terminated)
+
+
+def distributional_critic_loss(
+    logits: torch.Tensor, target_probs: torch.Tensor, mask: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Cross-entropy -sum_j target_j log softmax(logits)_j, averaged: logits, target_probs (B, K) -> ()."""
+    per_example = -(target_probs * F.log_softmax(logits, dim=-1)).sum(dim=-1)  # (B,)
+    return masked_mean(per_example, mask)
+
+
+def scalar_critic_loss(
+    q_values: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor | None = None, kind: str = "huber"
+) -> torch.Tensor:
+    """TD loss of the non-distributional critic: q_values, targets (B,) -> ().
+
+    kind "huber": 0.5 e^2 for |e| <= 1, |e| - 0.5 beyond (delta 1); "mse": 0.5 e^2. The targets are
+    treated as constants (detached).
+    """
+    error = q_values - targets.detach()
+    if kind == "huber":
+        per_example = F.huber_loss(q_values, targets.detach(), reduction="none", delta=1.0)
+    elif kind == "mse":
+        per_example = 0.5 * error.square()
+    else:
+        raise ValueError(f"kind must be 'huber' or 'mse', got {kind!r}")
+    return masked_mean(per_example, mask)
+
+
+def dpg_actor_loss(q_values: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Deterministic policy gradient loss -mean Q(x, pi(x)): q_values (B,) -> ().
+
+    Its gradient with respect to the policy parameters is -mean dQ/da * dpi/dphi (Silver et al. 2014);
+    only the actor's optimiser should step on it.
+    """
+    return -masked_mean(q_values, mask)
+
+
+def expected_q(logits: torch.Tensor, atoms: torch.Tensor) -> torch.Tensor:
+    """Mean of the categorical value distribution: logits (..., K), atoms (K,) -> (...)."""
+    return (torch.softmax(logits, dim=-1) * atoms).sum(dim=-1)

@@ -1,0 +1,273 @@
+"""Actor and critic networks of the batch-RL agent (Sec. III, "Agent network architecture", Fig. 7).
+
+Features. State variant (ours, for fast CPU runs): proprio and privileged object state concatenated,
+through linear -> layer norm -> tanh. Pixel variant (paper): every camera through its own residual
+network and a spatial-softmax keypoint layer (64 (x, y) keypoints, U[-0.1, 0.1] noise on the logits in
+training mode only), concatenated with the proprio embedding (linear -> layer norm -> tanh).
+
+Actor: features -> linear + ReLU -> core -> linear -> tanh, 7 actions in [-1, 1].
+Critic: linear(features) and linear(action) concatenated -> linear + ReLU -> core -> K logits
+(distributional) or 1 value (scalar).
+
+Core. Recurrent: two layer-normalised LSTMs (`LayerNormLSTMCell`, written here: layer norm over the
+four gate pre-activations and over the cell before its tanh), unrolled over (B, T) from a zero state,
+as the paper trains on sampled sequences. Feed-forward: two linear + ReLU layers of the same width.
+
+All forwards take a dict of (B, T, ...) tensors: vectors float (B, T, D), images uint8 (B, T, H, W, 3).
+
+    policy = Policy(config)
+    actions = policy(obs)                               # (B, T, 7)
+    action, state = policy.step(obs_t, state)           # one control step for an actor, (B, ...) inputs
+    critic = Critic(config)
+    out = critic(obs, actions)                          # (B, T, K) logits or (B, T, 1)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import torch
+from torch import nn
+
+from learner.config import AgentConfig
+
+LSTMState = list[tuple[torch.Tensor, torch.Tensor]]
+"""Per layer (h, c), each (B, core_dim); an empty list is the zero state."""
+
+
+def vector_embedding(in_dim: int, out_dim: int) -> nn.Sequential:
+    """linear -> layer norm -> tanh, the paper's proprioception embedding."""
+    return nn.Sequential(nn.Linear(in_dim, out_dim), nn.LayerNorm(out_dim), nn.Tanh())
+
+
+class ResidualBlock(nn.Module):
+    """Pre-activation residual block: x + conv(relu(conv(relu(x))))."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(channels, channels, 3, padding=1)
+        self.conv2 = nn.Conv2d(channels, channels, 3, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.conv2(torch.relu(self.conv1(torch.relu(x))))
+
+
+class SpatialSoftmax(nn.Module):
+    """(N, C, H, W) logits -> (N, 2C) expected (x, y) in [-1, 1] of each channel's softmax over H x W."""
+
+    def __init__(self, noise: float) -> None:
+        super().__init__()
+        self.noise = noise
+
+    def forward(self, logits: torch.Tensor) -> torch.Tensor:
+        n, c, h, w = logits.shape
+        if self.training and self.noise > 0:
+            logits = logits + torch.empty_like(logits).uniform_(-self.noise, self.noise)
+        attention = torch.softmax(logits.reshape(n, c, h * w), dim=-1).reshape(n, c, h, w)
+        ys = torch.linspace(-1.0, 1.0, h, dtype=logits.dtype, device=logits.device)
+        xs = torch.linspace(-1.0, 1.0, w, dtype=logits.dtype, device=logits.device)
+        x = (attention.sum(dim=2) * xs).sum(dim=-1)  # (N, C)
+        y = (attention.sum(dim=3) * ys).sum(dim=-1)  # (N, C)
+        return torch.stack((x, y), dim=-1).reshape(n, 2 * c)
+
+
+class CameraEncoder(nn.Module):
+    """uint8 (N, H, W, 3) -> (N, 2 * keypoints): strided conv stages with residual blocks, keypoints."""
+
+    def __init__(self, channels: tuple[int, ...], keypoints: int, noise: float) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        in_ch = 3
+        for ch in channels:
+            layers += [nn.Conv2d(in_ch, ch, 3, stride=2, padding=1), ResidualBlock(ch)]
+            in_ch = ch
+        layers.append(nn.ReLU())
+        self.trunk = nn.Sequential(*layers)
+        self.keypoint_logits = nn.Conv2d(in_ch, keypoints, 1)
+        self.spatial_softmax = SpatialSoftmax(noise)
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        x = image.permute(0, 3, 1, 2).to(torch.float32) / 255.0  # (N, 3, H, W) in [0, 1]
+        return self.spatial_softmax(self.keypoint_logits(self.trunk(x)))
+
+
+class ObservationEncoder(nn.Module):
+    """dict of (B, T, ...) observations -> (B, T, feature_dim) joint features."""
+
+    def __init__(self, config: AgentConfig) -> None:
+        super().__init__()
+        self.config = config
+        if config.variant == "state":
+            self.cameras = nn.ModuleDict()
+            vector_dim = config.proprio_dim + config.privileged_dim
+        else:
+            self.cameras = nn.ModuleDict(
+                {cam: CameraEncoder(config.resnet_channels, config.keypoints, config.logit_noise) for cam in config.cameras}
+            )
+            vector_dim = config.proprio_dim
+        self.embed = vector_embedding(vector_dim, config.embed_dim)
+        self.feature_dim = config.embed_dim + 2 * config.keypoints * len(self.cameras)
+
+    def forward(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        b, t = obs["proprio"].shape[:2]
+        if self.config.variant == "state":
+            vector = torch.cat((obs["proprio"].to(torch.float32), obs["privileged"].to(torch.float32)), dim=-1)
+        else:
+            vector = obs["proprio"].to(torch.float32)
+        features = [self.embed(vector)]  # (B, T, embed_dim)
+        for cam, encoder in self.cameras.items():
+            image = obs[cam]
+            features.append(encoder(image.reshape(b * t, *image.shape[2:])).reshape(b, t, -1))  # (B, T, 2K)
+        return torch.cat(features, dim=-1)
+
+
+class LayerNormLSTMCell(nn.Module):
+    """LSTM cell with layer norm on the gate pre-activations and on the cell (Ba et al. 2016)."""
+
+    def __init__(self, input_dim: int, hidden_dim: int) -> None:
+        super().__init__()
+        self.hidden_dim = hidden_dim
+        self.linear = nn.Linear(input_dim + hidden_dim, 4 * hidden_dim)
+        self.gate_norm = nn.LayerNorm(4 * hidden_dim)
+        self.cell_norm = nn.LayerNorm(hidden_dim)
+
+    def forward(
+        self, x: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """x (N, input_dim), state (h, c) each (N, hidden) -> new (h, c)."""
+        h, c = state
+        i, f, g, o = self.gate_norm(self.linear(torch.cat((x, h), dim=-1))).chunk(4, dim=-1)
+        c = torch.sigmoid(f + 1.0) * c + torch.sigmoid(i) * torch.tanh(g)  # forget bias 1: remember at init
+        h = torch.sigmoid(o) * torch.tanh(self.cell_norm(c))
+        return h, c
+
+
+class RecurrentCore(nn.Module):
+    """Two stacked layer-normalised LSTMs unrolled over time from a given (default zero) state."""
+
+    def __init__(self, input_dim: int, hidden_dim: int, layers: int = 2) -> None:
+        super().__init__()
+        self.hidden_dim = hidden_dim
+        self.cells = nn.ModuleList(
+            [LayerNormLSTMCell(input_dim if i == 0 else hidden_dim, hidden_dim) for i in range(layers)]
+        )
+
+    def zero_state(self, batch: int, like: torch.Tensor) -> LSTMState:
+        zeros = like.new_zeros(batch, self.hidden_dim)
+        return [(zeros, zeros) for _ in self.cells]
+
+    def step(self, x: torch.Tensor, state: LSTMState) -> tuple[torch.Tensor, LSTMState]:
+        """x (N, input_dim) -> output (N, hidden), next state."""
+        if not state:
+            state = self.zero_state(x.shape[0], x)
+        new_state = []
+        for cell, layer_state in zip(self.cells, state):
+            h, c = cell(x, layer_state)
+            new_state.append((h, c))
+            x = h
+        return x, new_state
+
+    def unroll(self, x: torch.Tensor) -> tuple[torch.Tensor, list[LSTMState]]:
+        """x (B, T, input_dim) from the zero state -> outputs (B, T, hidden), and the state before each step."""
+        state = self.zero_state(x.shape[0], x)
+        outputs, before = [], []
+        for t in range(x.shape[1]):
+            before.append(state)
+            out, state = self.step(x[:, t], state)
+            outputs.append(out)
+        return torch.stack(outputs, dim=1), before
+
+    def step_from(self, x: torch.Tensor, before: list[LSTMState]) -> torch.Tensor:
+        """One step at every t from the state `before[t]`: x (B, T, input_dim) -> (B, T, hidden).
+
+        Used to evaluate the critic at a substituted action a (the policy's) while its state h_t comes
+        from the real history (x_<t, a_<t), i.e. Q(x_t, h_t, a) of the paper; the T steps run as one batch.
+        """
+        b, t = x.shape[:2]
+        state = [
+            (torch.stack([s[i][0] for s in before], dim=1).reshape(b * t, -1),
+             torch.stack([s[i][1] for s in before], dim=1).reshape(b * t, -1))
+            for i in range(len(self.cells))
+        ]
+        out, _ = self.step(x.reshape(b * t, -1), state)
+        return out.reshape(b, t, -1)
+
+
+def feedforward_core(input_dim: int, hidden_dim: int) -> nn.Sequential:
+    """The feed-forward stand-in for the LSTMs: two linear + ReLU layers."""
+    return nn.Sequential(nn.Linear(input_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim), nn.ReLU())
+
+
+class Policy(nn.Module):
+    """Deterministic tanh-squashed actor pi(x, h) -> a in [-1, 1]^action_dim."""
+
+    def __init__(self, config: AgentConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = ObservationEncoder(config)
+        self.torso = nn.Sequential(nn.Linear(self.encoder.feature_dim, config.torso_dim), nn.ReLU())
+        if config.recurrent:
+            self.core: nn.Module = RecurrentCore(config.torso_dim, config.core_dim)
+        else:
+            self.core = feedforward_core(config.torso_dim, config.core_dim)
+        self.head = nn.Linear(config.core_dim, config.action_dim)
+
+    def forward(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """obs (B, T, ...) -> actions (B, T, action_dim), recurrent state from zero at t = 0."""
+        x = self.torso(self.encoder(obs))
+        x = self.core.unroll(x)[0] if self.config.recurrent else self.core(x)
+        return torch.tanh(self.head(x))
+
+    def step(self, obs: Mapping[str, torch.Tensor], state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
+        """One control step: obs (B, ...) -> action (B, action_dim) and the next state ([] for a zero start).
+
+        The feed-forward policy returns an empty state.
+        """
+        x = self.torso(self.encoder({k: v.unsqueeze(1) for k, v in obs.items()}))[:, 0]  # (B, torso_dim)
+        if self.config.recurrent:
+            x, state = self.core.step(x, state or [])
+        else:
+            x, state = self.core(x), []
+        return torch.tanh(self.head(x)), state
+
+
+class Critic(nn.Module):
+    """Q(x, h, a): K categorical logits (distributional) or 1 value (scalar) per step."""
+
+    def __init__(self, config: AgentConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = ObservationEncoder(config)
+        self.feature_proj = nn.Linear(self.encoder.feature_dim, config.torso_dim)
+        self.action_proj = nn.Linear(config.action_dim, config.torso_dim)
+        self.torso = nn.Sequential(nn.Linear(2 * config.torso_dim, config.torso_dim), nn.ReLU())
+        if config.recurrent:
+            self.core: nn.Module = RecurrentCore(config.torso_dim, config.core_dim)
+        else:
+            self.core = feedforward_core(config.torso_dim, config.core_dim)
+        self.head = nn.Linear(config.core_dim, config.num_atoms if config.distributional else 1)
+
+    def _inputs(self, features: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.torso(torch.cat((self.feature_proj(features), self.action_proj(actions)), dim=-1))
+
+    def forward(
+        self, obs: Mapping[str, torch.Tensor], actions: torch.Tensor, eval_actions: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """obs (B, T, ...), actions (B, T, A) -> (B, T, K) logits or (B, T, 1) values.
+
+        The recurrent state at t is unrolled from zero over the history (x_<t, actions_<t). With
+        eval_actions (B, T, A) the output at t is Q(x_t, h_t, eval_actions_t), e.g. the policy's action,
+        instead of Q(x_t, h_t, actions_t); the features and the history then carry no gradient (the DPG
+        actor loss needs dQ/da only), so gradients flow through eval_actions and the last step alone.
+        """
+        if eval_actions is None:
+            features = self.encoder(obs)  # (B, T, F)
+            x = self._inputs(features, actions)
+            out = self.core.unroll(x)[0] if self.config.recurrent else self.core(x)
+            return self.head(out)
+        with torch.no_grad():
+            features = self.encoder(obs)
+            before = self.core.unroll(self._inputs(features, actions))[1] if self.config.recurrent else None
+        x = self._inputs(features, eval_actions)
+        out = self.core.step_from(x, before) if self.config.recurrent else self.core(x)
+        return self.head(out)

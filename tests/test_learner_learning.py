@@ -1,0 +1,346 @@
+"""The batch-RL learner: shapes of every variant, target periodicity, learning on a bandit, checkpoints, weights."""
+
+import pickle
+import select
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from learner import checkpoint
+from learner.config import AgentConfig
+from learner.learning import D4PGLearner
+from learner.networks import Critic, Policy
+from learner.weights import WeightsError, load_policy_safetensors, policy_spec, policy_to_safetensors
+
+torch.set_num_threads(1)
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = dict(embed_dim=8, torso_dim=16, core_dim=16, resnet_channels=(4,), keypoints=4, num_atoms=11, v_max=10.0)
+IMAGE_HW = (12, 16)
+
+
+def tiny_config(**overrides) -> AgentConfig:
+    return AgentConfig(**{**TINY, "n_step": 2, "sequence_length": 5, **overrides})
+
+
+def random_batch(config: AgentConfig, b: int = 3, t: int = 5, seed: int = 0) -> dict:
+    gen = torch.Generator().manual_seed(seed)
+    obs = {"proprio": torch.randn(b, t, config.proprio_dim, generator=gen)}
+    if config.variant == "state":
+        obs["privileged"] = torch.randn(b, t, config.privileged_dim, generator=gen)
+    else:
+        for cam in config.cameras:
+            obs[cam] = torch.randint(0, 256, (b, t, *IMAGE_HW, 3), dtype=torch.uint8, generator=gen)
+    return {
+        "observation": obs,
+        "action": torch.rand(b, t, config.action_dim, generator=gen) * 2 - 1,
+        "reward": torch.rand(b, t, generator=gen),
+        "discount": torch.ones(b, t),
+        "mask": torch.ones(b, t),
+    }
+
+
+# --- shapes and recurrence --------------------------------------------------------------------------
+
+VARIANTS = [(v, r) for v in ("state", "pixel") for r in (False, True)]
+
+
+@pytest.mark.parametrize("variant,recurrent", VARIANTS)
+def test_network_shapes_and_learner_step(variant, recurrent):
+    for distributional in (True, False):
+        config = tiny_config(variant=variant, recurrent=recurrent, distributional=distributional)
+        batch = random_batch(config)
+        learner = D4PGLearner(config)
+        actions = learner.policy(batch["observation"])
+        assert actions.shape == (3, 5, 7) and actions.abs().max() <= 1.0
+        out = learner.critic(batch["observation"], batch["action"])
+        assert out.shape == (3, 5, 11 if distributional else 1)
+        metrics = learner.step(batch)
+        for key in ("critic_loss", "actor_loss", "q_mean", "critic_grad_norm", "actor_grad_norm"):
+            assert torch.isfinite(torch.tensor(metrics[key])), (key, metrics)
+        assert metrics["steps"] == 1.0 and learner.steps == 1
+
+
+@pytest.mark.parametrize("recurrent", [False, True])
+def test_recurrence_reaches_back_and_step_matches_unroll(recurrent):
+    config = tiny_config(recurrent=recurrent)
+    policy = Policy(config).eval()
+    batch = random_batch(config)
+    obs = batch["observation"]
+    changed = {k: v.clone() for k, v in obs.items()}
+    changed["proprio"][:, 0] += 1.0  # only the first step differs
+    with torch.no_grad():
+        a, b = policy(obs), policy(changed)
+        later_differs = not torch.allclose(a[:, 1:], b[:, 1:])
+        assert later_differs == recurrent  # only a recurrent policy remembers x_0
+        state, stepped = [], []
+        for t in range(5):
+            action, state = policy.step({k: v[:, t] for k, v in obs.items()}, state)
+            stepped.append(action)
+        torch.testing.assert_close(torch.stack(stepped, dim=1), a)
+
+
+@pytest.mark.parametrize("recurrent", [False, True])
+def test_critic_eval_actions_use_history_state(recurrent):
+    config = tiny_config(recurrent=recurrent)
+    critic = Critic(config).eval()
+    batch = random_batch(config)
+    obs, actions = batch["observation"], batch["action"]
+    with torch.no_grad():
+        plain = critic(obs, actions)
+        torch.testing.assert_close(critic(obs, actions, eval_actions=actions), plain)
+        # substituting the action at t = 2 only changes the output at t = 2
+        other = actions.clone()
+        other[:, 2] = -other[:, 2]
+        swapped = critic(obs, actions, eval_actions=other)
+        torch.testing.assert_close(swapped[:, [0, 1, 3, 4]], plain[:, [0, 1, 3, 4]])
+        assert not torch.allclose(swapped[:, 2], plain[:, 2])
+
+
+def test_padding_past_episode_end_is_ignored():
+    config = tiny_config(recurrent=False)
+    batch = random_batch(config)
+    batch["mask"][:, 3:] = 0.0
+    batch["discount"][:, 2] = 0.0  # terminal after a_2; steps 3, 4 are padding
+    garbage = {k: v for k, v in batch.items()}
+    garbage["reward"] = batch["reward"].clone()
+    garbage["reward"][:, 3:] = 1e6
+    garbage["discount"] = batch["discount"].clone()
+    garbage["discount"][:, 3:] = 0.5
+    m1 = D4PGLearner(config).step(batch)
+    m2 = D4PGLearner(config).step(garbage)
+    assert m1["critic_loss"] == pytest.approx(m2["critic_loss"], rel=1e-6)
+    assert m1["valid_fraction"] == 1.0  # every target terminates before the padding
+
+
+def test_target_networks_update_every_period():
+    config = tiny_config(target_update_period=3, actor_lr=1e-2, critic_lr=1e-2)
+    learner = D4PGLearner(config)
+    batch = random_batch(config)
+
+    def same(a, b):
+        return all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+
+    initial = {k: v.clone() for k, v in learner.target_critic.state_dict().items()}
+    assert same(learner.policy, learner.target_policy) and same(learner.critic, learner.target_critic)
+    for step in range(1, 8):
+        learner.step(batch)
+        synced = same(learner.policy, learner.target_policy) and same(learner.critic, learner.target_critic)
+        assert synced == (step % 3 == 0), step
+        if step < 3:
+            assert all(torch.equal(initial[k], v) for k, v in learner.target_critic.state_dict().items())
+
+
+# --- learning on a bandit ---------------------------------------------------------------------------
+
+BEST_ACTION = torch.tensor([0.5, -0.5, 0.3, 0.0, 0.2, -0.2, 0.6])
+
+
+def bandit_reward(action: torch.Tensor) -> torch.Tensor:
+    """r(a) = 1 - mean_i (a_i - a*_i)^2: the one-step episode's analytic Q(x, a); its maximum 1 at a*."""
+    return 1.0 - ((action - BEST_ACTION) ** 2).mean(-1)
+
+
+def bandit_batch(gen: torch.Generator, b: int = 64) -> dict:
+    """One-step episodes: x_0, a_0 uniform, r_0 = r(a_0), discount 0 (terminal); step 1 is padding."""
+    action = torch.rand(b, 2, 7, generator=gen) * 2 - 1
+    return {
+        "observation": {"proprio": torch.zeros(b, 2, 24), "privileged": torch.zeros(b, 2, 60)},
+        "action": action,
+        "reward": torch.stack((bandit_reward(action[:, 0]), torch.zeros(b)), dim=1),
+        "discount": torch.zeros(b, 2),
+        "mask": torch.tensor([[1.0, 0.0]]).expand(b, 2),
+    }
+
+
+@pytest.mark.parametrize("distributional,recurrent", [(True, False), (False, True)])
+def test_bandit_critic_learns_analytic_q_and_actor_moves_to_best_action(distributional, recurrent):
+    config = AgentConfig(
+        recurrent=recurrent, distributional=distributional, n_step=1, sequence_length=2,
+        v_min=-1.5, v_max=1.5, embed_dim=16, torso_dim=32, core_dim=32,
+        actor_lr=1e-4, critic_lr=1e-3, target_update_period=10,
+    )
+    learner = D4PGLearner(config)
+    gen = torch.Generator().manual_seed(0)
+    probe = bandit_batch(gen, b=256)
+    with torch.no_grad():
+        start_error = ((learner.policy(probe["observation"])[:, 0] - BEST_ACTION) ** 2).mean()
+    learner.run((bandit_batch(gen) for _ in range(300)), num_steps=300)
+    with torch.no_grad():
+        q = learner._q(learner.critic(probe["observation"], probe["action"]))[:, 0]
+        q_error = (q - bandit_reward(probe["action"][:, 0])).abs().mean()
+        end_error = ((learner.policy(probe["observation"])[:, 0] - BEST_ACTION) ** 2).mean()
+    assert q_error < 0.15, q_error  # rewards span about [-0.5, 1]
+    assert end_error < 0.5 * start_error, (start_error, end_error)
+
+
+def chain_batch(gen: torch.Generator, b: int = 64) -> dict:
+    """Two-step episodes: x_0 (reward 0, discount 1), then x_1 (reward r(a_1), terminal); step 2 is padding.
+
+    x_0 and x_1 differ in proprio[0] (0 vs 1), so the critic must tell them apart.
+    """
+    action = torch.rand(b, 3, 7, generator=gen) * 2 - 1
+    proprio = torch.zeros(b, 3, 24)
+    proprio[:, 1, 0] = 1.0
+    return {
+        "observation": {"proprio": proprio, "privileged": torch.zeros(b, 3, 60)},
+        "action": action,
+        "reward": torch.stack((torch.zeros(b), bandit_reward(action[:, 1]), torch.zeros(b)), dim=1),
+        "discount": torch.tensor([[1.0, 0.0, 0.0]]).expand(b, 3),
+        "mask": torch.tensor([[1.0, 1.0, 0.0]]).expand(b, 3),
+    }
+
+
+def test_chain_critic_bootstraps_through_target_networks():
+    # 1-step targets: Q(x_0, a_0) = 0 + gamma * Q'(x_1, pi'(x_1)) for any a_0, with gamma = 0.5; the value
+    # of x_1 only reaches x_0 through the target networks, so a learner that ignored the bootstrap gives 0.
+    config = AgentConfig(
+        recurrent=False, distributional=True, n_step=1, sequence_length=3, discount=0.5,
+        v_min=-1.5, v_max=1.5, embed_dim=16, torso_dim=32, core_dim=32,
+        actor_lr=1e-4, critic_lr=1e-3, target_update_period=10,
+    )
+    learner = D4PGLearner(config)
+    gen = torch.Generator().manual_seed(0)
+    learner.run((chain_batch(gen) for _ in range(400)))
+    probe = chain_batch(gen, b=256)
+    with torch.no_grad():
+        obs = probe["observation"]
+        q0 = learner._q(learner.critic(obs, probe["action"]))[:, 0]  # (256,) at random a_0
+        q1 = learner._q(learner.critic(obs, probe["action"], eval_actions=learner.policy(obs)))[:, 1].mean()
+    assert q1 > 0.6, q1  # the actor found good actions at x_1 (r(0) = 0.85, max 1)
+    assert q0.std() < 0.05, q0.std()  # a_0 does not matter
+    assert abs(q0.mean() - 0.5 * q1) < 0.05, (q0.mean(), q1)
+
+
+# --- checkpoints ------------------------------------------------------------------------------------
+
+
+def _assert_same_learner(a: D4PGLearner, b: D4PGLearner) -> None:
+    for name, module in a.modules().items():
+        other = b.modules()[name].state_dict()
+        for key, value in module.state_dict().items():
+            assert torch.equal(value, other[key]), (name, key)
+    for name, opt in a.optimizers().items():
+        sa, sb = opt.state_dict()["state"], b.optimizers()[name].state_dict()["state"]
+        assert sa.keys() == sb.keys()
+        for index in sa:
+            for key, value in sa[index].items():
+                assert torch.equal(torch.as_tensor(value), torch.as_tensor(sb[index][key])), (name, index, key)
+
+
+def test_checkpoint_round_trip_resume_and_keep(tmp_path):
+    config = tiny_config(target_update_period=2)
+    learner = D4PGLearner(config)
+    batch = random_batch(config)
+    assert checkpoint.load_latest_checkpoint(tmp_path) is None
+    for _ in range(3):
+        learner.step(batch)
+    checkpoint.save_checkpoint(tmp_path, learner, keep=2)
+    learner.step(batch)
+    learner.step(batch)
+    checkpoint.save_checkpoint(tmp_path, learner, keep=2)
+
+    resumed = checkpoint.load_latest_checkpoint(tmp_path)
+    assert resumed.steps == 5 and resumed.config == config and resumed.run_id == learner.run_id
+    assert resumed.lineage == [f"{learner.run_id}@3", f"{learner.run_id}@5"]
+    _assert_same_learner(learner, resumed)
+    # resuming is exact: the next update gives the same numbers
+    assert resumed.step(batch) == learner.step(batch)
+
+    checkpoint.save_checkpoint(tmp_path, learner, keep=2)  # step 6
+    checkpoint.save_checkpoint(tmp_path, learner, keep=2)  # step 6 again: replaced, lineage unchanged
+    assert [p.name for p in checkpoint.checkpoints(tmp_path)] == ["ckpt-0000000005", "ckpt-0000000006"]
+    assert checkpoint.load_latest_checkpoint(tmp_path).lineage == [f"{learner.run_id}@{s}" for s in (3, 5, 6)]
+    assert not list(tmp_path.rglob("*.pt")) and not list(tmp_path.rglob("*.pkl"))
+
+
+_KILLED_SAVE = textwrap.dedent(
+    """
+    import sys, torch
+    torch.set_num_threads(1)
+    from learner import checkpoint
+    learner = checkpoint.load_latest_checkpoint(sys.argv[1])
+    learner.steps += 1
+
+    def stuck_publish(tmp, final):
+        print("publishing", flush=True)
+        sys.stdin.readline()  # blocks until the parent kills us
+
+    checkpoint._publish = stuck_publish
+    checkpoint.save_checkpoint(sys.argv[1], learner)
+    """
+)
+
+
+@pytest.mark.slow  # starts an OS process (about 2 s)
+def test_sigkill_during_save_leaves_previous_checkpoint_loadable(tmp_path):
+    config = tiny_config()
+    learner = D4PGLearner(config)
+    learner.step(random_batch(config))
+    checkpoint.save_checkpoint(tmp_path, learner)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _KILLED_SAVE, str(tmp_path)],
+        cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+    )
+    try:
+        ready, _, _ = select.select([proc.stdout], [], [], 15.0)
+        assert ready, "the child never reached the publish step"
+        assert proc.stdout.readline().strip() == "publishing"
+        proc.kill()  # SIGKILL with both files written to the temp directory, not yet renamed
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    assert list(tmp_path.glob(".tmp-ckpt-*")), "the killed save left no temp directory to clean"
+    resumed = checkpoint.load_latest_checkpoint(tmp_path)
+    assert resumed is not None and resumed.steps == 1 and resumed.lineage == [learner.policy_version]
+    assert not list(tmp_path.glob(".tmp-ckpt-*"))
+
+
+# --- weights on the wire ----------------------------------------------------------------------------
+
+
+def test_policy_weights_round_trip_into_a_policy():
+    config = tiny_config()
+    learner = D4PGLearner(config)
+    learner.step(random_batch(config))
+    data = policy_to_safetensors(learner)
+    tensors = load_policy_safetensors(data, policy_spec(config), max_bytes=len(data))
+    actor_policy = Policy(config).eval()
+    actor_policy.load_state_dict(tensors)
+    obs = random_batch(config)["observation"]
+    with torch.no_grad():
+        torch.testing.assert_close(actor_policy(obs), learner.policy.eval()(obs))
+
+
+def test_policy_weights_validation_rejects_bad_payloads():
+    import safetensors.torch
+
+    config = tiny_config()
+    learner = D4PGLearner(config)
+    spec = policy_spec(config)
+    good = learner.policy_state_dict()
+    limit = 1 << 24
+    first = sorted(good)[0]
+
+    def rejected(data, match, max_bytes=limit):
+        with pytest.raises(WeightsError, match=match):
+            load_policy_safetensors(data, spec, max_bytes)
+
+    rejected(pickle.dumps(good), "not safetensors")
+    rejected(pickle.dumps({"a": [1, 2, 3]}, protocol=2), "not safetensors")
+    wrong_shape = policy_to_safetensors(D4PGLearner(tiny_config(core_dim=8)))
+    rejected(wrong_shape, "shape")
+    rejected(safetensors.torch.save({**good, first: good[first].double()}), "dtype")
+    rejected(safetensors.torch.save({k: v for k, v in good.items() if k != first}), f"missing tensors \\['{first}'\\]")
+    rejected(safetensors.torch.save({**good, "extra": torch.zeros(2)}), "unexpected tensors")
+    data = policy_to_safetensors(learner)
+    rejected(data, "exceeds the limit", max_bytes=len(data) - 1)
+    rejected(data[: len(data) - 4], "byte range")
+    rejected(b"abc", "too short")

@@ -1,0 +1,189 @@
+"""Batch-RL losses against numbers worked out by hand from the C51 / D4PG / DPG formulas."""
+
+import math
+
+import pytest
+import torch
+
+from learner import losses
+from learner.config import AgentConfig
+
+torch.set_num_threads(1)
+
+ATOMS3 = torch.tensor([-1.0, 0.0, 1.0])  # dz = 1
+
+
+def _project(probs, reward, discount, atoms=ATOMS3):
+    return losses.categorical_projection(
+        torch.tensor([probs]), torch.tensor([reward]), torch.tensor([discount]), atoms
+    )[0]
+
+
+def test_projection_shift_and_upper_clip():
+    # p = [0.2, 0.3, 0.5] on [-1, 0, 1], r = 1, gamma = 0.5: Tz = 1 + 0.5 z = [0.5, 1.0, 1.5] -> clip [0.5, 1, 1].
+    # 0.5 lies halfway between atoms 0 and 1: 0.1 to each; 1.0 and the clipped 1.5 land on atom 1 (0.3 + 0.5).
+    # -> [0, 0.1, 0.9]
+    out = _project([0.2, 0.3, 0.5], 1.0, 0.5)
+    torch.testing.assert_close(out, torch.tensor([0.0, 0.1, 0.9]))
+
+
+def test_projection_lower_clip():
+    # r = -1, gamma = 0.5: Tz = [-1.5, -1.0, -0.5] -> clip [-1, -1, -0.5].
+    # atom -1 gets 0.2 + 0.3 + half of 0.5 = 0.75; atom 0 gets the other 0.25. -> [0.75, 0.25, 0]
+    out = _project([0.2, 0.3, 0.5], -1.0, 0.5)
+    torch.testing.assert_close(out, torch.tensor([0.75, 0.25, 0.0]))
+
+
+def test_projection_terminal_collapses_to_point_mass_at_reward():
+    # discount 0 (terminal): Tz = r for every atom, whatever p is.
+    # r = 0 -> all mass on atom 0: [0, 1, 0]; r = 0.25 -> 0.75 on atom 0, 0.25 on atom 1.
+    torch.testing.assert_close(_project([0.2, 0.3, 0.5], 0.0, 0.0), torch.tensor([0.0, 1.0, 0.0]))
+    torch.testing.assert_close(_project([0.2, 0.3, 0.5], 0.25, 0.0), torch.tensor([0.0, 0.75, 0.25]))
+    # r = 5 beyond v_max: clipped to 1 -> [0, 0, 1]
+    torch.testing.assert_close(_project([0.2, 0.3, 0.5], 5.0, 0.0), torch.tensor([0.0, 0.0, 1.0]))
+
+
+def test_projection_identity_and_wider_support():
+    # r = 0, gamma = 1 leaves the distribution where it is.
+    torch.testing.assert_close(_project([0.2, 0.3, 0.5], 0.0, 1.0), torch.tensor([0.2, 0.3, 0.5]))
+    # support [0, 2, 4, 6, 8] (dz = 2), point mass at 2, r = 1, gamma = 1: Tz = 3, halfway 2..4 -> [0, .5, .5, 0, 0]
+    atoms = torch.tensor([0.0, 2.0, 4.0, 6.0, 8.0])
+    out = _project([0.0, 1.0, 0.0, 0.0, 0.0], 1.0, 1.0, atoms)
+    torch.testing.assert_close(out, torch.tensor([0.0, 0.5, 0.5, 0.0, 0.0]))
+
+
+def test_projection_batch_preserves_mass():
+    gen = torch.Generator().manual_seed(0)
+    atoms = torch.linspace(-3.0, 7.0, 51)
+    probs = torch.softmax(torch.randn(16, 51, generator=gen), dim=-1)
+    rewards = torch.randn(16, generator=gen) * 4
+    discounts = torch.rand(16, generator=gen)
+    out = losses.categorical_projection(probs, rewards, discounts, atoms)
+    assert out.shape == (16, 51)
+    torch.testing.assert_close(out.sum(-1), torch.ones(16))
+    assert (out >= 0).all()
+
+
+def test_n_step_returns_with_terminal_in_the_middle():
+    # rewards [1, 2, 3], dm_env discounts [1, 0, 1] (the episode ends after the second action), gamma = 0.5.
+    r = torch.tensor([[1.0, 2.0, 3.0]])
+    d = torch.tensor([[1.0, 0.0, 1.0]])
+    # n = 1: G_t = r_t, bootstrap 0.5 d_t -> [1, 2, 3], [0.5, 0, 0.5]
+    g, b = losses.n_step_returns(r, d, 1, 0.5)
+    torch.testing.assert_close(g, torch.tensor([[1.0, 2.0, 3.0]]))
+    torch.testing.assert_close(b, torch.tensor([[0.5, 0.0, 0.5]]))
+    # n = 2: G_0 = 1 + 0.5 * 1 * 2 = 2, bootstrap 0.25 * 1 * 0 = 0
+    #        G_1 = 2 + 0.5 * 0 * 3 = 2, bootstrap 0.25 * 0 * 1 = 0
+    g, b = losses.n_step_returns(r, d, 2, 0.5)
+    torch.testing.assert_close(g, torch.tensor([[2.0, 2.0]]))
+    torch.testing.assert_close(b, torch.tensor([[0.0, 0.0]]))
+    # n = 3: G_0 = 1 + 0.5 * 2 + 0.25 * 0 * 3 = 2, bootstrap 0
+    g, b = losses.n_step_returns(r, d, 3, 0.5)
+    torch.testing.assert_close(g, torch.tensor([[2.0]]))
+    torch.testing.assert_close(b, torch.tensor([[0.0]]))
+
+
+def test_n_step_returns_without_terminal():
+    # rewards [1, 2, 3], discounts 1, gamma 0.5:
+    # n = 2: G_0 = 1 + 0.5 * 2 = 2, G_1 = 2 + 0.5 * 3 = 3.5, bootstrap 0.25 each
+    r = torch.tensor([[1.0, 2.0, 3.0]])
+    d = torch.ones(1, 3)
+    g, b = losses.n_step_returns(r, d, 2, 0.5)
+    torch.testing.assert_close(g, torch.tensor([[2.0, 3.5]]))
+    torch.testing.assert_close(b, torch.tensor([[0.25, 0.25]]))
+    # n = 3: G_0 = 1 + 0.5 * 2 + 0.25 * 3 = 2.75, bootstrap 0.125
+    g, b = losses.n_step_returns(r, d, 3, 0.5)
+    torch.testing.assert_close(g, torch.tensor([[2.75]]))
+    torch.testing.assert_close(b, torch.tensor([[0.125]]))
+    with pytest.raises(ValueError):
+        losses.n_step_returns(r, d, 4, 0.5)
+
+
+def test_n_step_target_mask():
+    # T = 5, n = 2: three targets (t = 0, 1, 2), bootstrapping from x_2, x_3, x_4. Transitions 0..2 are
+    # real, 3 and 4 padding; x_3 is still real data (the LAST observation reached by transition 2).
+    mask = torch.tensor([[1.0, 1.0, 1.0, 0.0, 0.0]])
+    # Terminal after a_2 (d_2 = 0):
+    #   t = 0: transition 1 real -> x_2 exists -> 1;  t = 1: transition 2 real -> x_3 exists -> 1;
+    #   t = 2: transition 3 is padding, but the window (d_2, pad) terminates at the real step 2 -> 1.
+    terminal = torch.tensor([[1.0, 1.0, 0.0, 1.0, 1.0]])
+    torch.testing.assert_close(losses.n_step_target_mask(mask, terminal, 2), torch.tensor([[1.0, 1.0, 1.0]]))
+    # Truncation after a_2 (no discount 0): t = 2 would bootstrap from x_4, which does not exist -> 0.
+    truncated = torch.ones(1, 5)
+    torch.testing.assert_close(losses.n_step_target_mask(mask, truncated, 2), torch.tensor([[1.0, 1.0, 0.0]]))
+    # A discount 0 that lies in the padding does not count as a terminal.
+    padded_zero = torch.tensor([[1.0, 1.0, 1.0, 0.0, 0.0]])
+    torch.testing.assert_close(losses.n_step_target_mask(mask, padded_zero, 2), torch.tensor([[1.0, 1.0, 0.0]]))
+    # n = 1: target t needs transition t only.
+    torch.testing.assert_close(
+        losses.n_step_target_mask(mask, truncated, 1), torch.tensor([[1.0, 1.0, 1.0, 0.0]])
+    )
+
+
+def test_distributional_critic_loss_is_cross_entropy():
+    # softmax(log p) = p = [0.25, 0.25, 0.5].
+    logits = torch.log(torch.tensor([[0.25, 0.25, 0.5], [0.25, 0.25, 0.5]]))
+    # row 0: target [0, 0, 1] -> -log 0.5 = log 2; row 1: target [0.5, 0.5, 0] -> -log 0.25 = log 4
+    target = torch.tensor([[0.0, 0.0, 1.0], [0.5, 0.5, 0.0]])
+    loss = losses.distributional_critic_loss(logits, target)
+    assert loss.item() == pytest.approx((math.log(2) + math.log(4)) / 2, rel=1e-6)
+    masked = losses.distributional_critic_loss(logits, target, torch.tensor([1.0, 0.0]))
+    assert masked.item() == pytest.approx(math.log(2), rel=1e-6)
+    none = losses.distributional_critic_loss(logits, target, torch.zeros(2))
+    assert none.item() == 0.0
+
+
+def test_scalar_critic_loss_huber_and_mse():
+    # q = [0, 0, 3], targets [0.5, -2, 3]: errors [-0.5, 2, 0]
+    # huber (delta 1): 0.5 * 0.25 = 0.125, |2| - 0.5 = 1.5, 0 -> mean 1.625 / 3
+    # mse (0.5 e^2):   0.125, 2, 0 -> mean 2.125 / 3
+    q = torch.tensor([0.0, 0.0, 3.0])
+    target = torch.tensor([0.5, -2.0, 3.0])
+    assert losses.scalar_critic_loss(q, target).item() == pytest.approx(1.625 / 3)
+    assert losses.scalar_critic_loss(q, target, kind="mse").item() == pytest.approx(2.125 / 3)
+    assert losses.scalar_critic_loss(q, target, torch.tensor([1.0, 1.0, 0.0])).item() == pytest.approx(0.8125)
+    # the target is a constant: no gradient flows into it
+    target.requires_grad_(True)
+    losses.scalar_critic_loss(q.requires_grad_(True), target).backward()
+    assert target.grad is None
+    with pytest.raises(ValueError):
+        losses.scalar_critic_loss(q, target, kind="l1")
+
+
+def test_dpg_actor_loss_and_gradient():
+    # -mean([1, 2, 3]) = -2; d loss / d q_i = -1/3
+    q = torch.tensor([1.0, 2.0, 3.0], requires_grad=True)
+    loss = losses.dpg_actor_loss(q)
+    assert loss.item() == pytest.approx(-2.0)
+    loss.backward()
+    torch.testing.assert_close(q.grad, torch.full((3,), -1.0 / 3))
+    assert losses.dpg_actor_loss(torch.tensor([1.0, 5.0]), torch.tensor([1.0, 0.0])).item() == pytest.approx(-1.0)
+
+
+def test_expected_q():
+    # p = [0.25, 0.25, 0.5] on [-1, 0, 1]: -0.25 + 0 + 0.5 = 0.25
+    logits = torch.log(torch.tensor([[0.25, 0.25, 0.5]]))
+    assert losses.expected_q(logits, ATOMS3).item() == pytest.approx(0.25)
+    assert losses.expected_q(torch.zeros(2, 4, 3), ATOMS3).shape == (2, 4)
+
+
+def test_agent_config_validation():
+    config = AgentConfig()
+    assert (config.num_atoms, config.discount, config.n_step, config.action_dim) == (51, 0.99, 5, 7)
+    assert AgentConfig.from_json_dict(config.to_json_dict()) == config
+    for bad in (
+        {"variant": "rgb"},
+        {"n_step": 0},
+        {"sequence_length": 5, "n_step": 5},
+        {"v_min": 1.0, "v_max": 1.0},
+        {"num_atoms": 1},
+        {"discount": 1.5},
+        {"critic_lr": 0.0},
+        {"critic_loss": "l1"},
+        {"variant": "pixel", "cameras": ("top",)},
+        {"target_update_period": 0},
+    ):
+        with pytest.raises(ValueError):
+            AgentConfig(**bad)
+    with pytest.raises(ValueError):
+        AgentConfig.from_json_dict({"bogus": 1})
