@@ -30,65 +30,10 @@ import torch
 from torch import nn
 
 from learner.config import AgentConfig
+from wire.encoders import CameraEncoder, vector_embedding
 
 LSTMState = list[tuple[torch.Tensor, torch.Tensor]]
 """Per layer (h, c), each (B, core_dim); an empty list is the zero state."""
-
-
-def vector_embedding(in_dim: int, out_dim: int) -> nn.Sequential:
-    """linear -> layer norm -> tanh, the paper's proprioception embedding."""
-    return nn.Sequential(nn.Linear(in_dim, out_dim), nn.LayerNorm(out_dim), nn.Tanh())
-
-
-class ResidualBlock(nn.Module):
-    """Pre-activation residual block: x + conv(relu(conv(relu(x))))."""
-
-    def __init__(self, channels: int) -> None:
-        super().__init__()
-        self.conv1 = nn.Conv2d(channels, channels, 3, padding=1)
-        self.conv2 = nn.Conv2d(channels, channels, 3, padding=1)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return x + self.conv2(torch.relu(self.conv1(torch.relu(x))))
-
-
-class SpatialSoftmax(nn.Module):
-    """(N, C, H, W) logits -> (N, 2C) expected (x, y) in [-1, 1] of each channel's softmax over H x W."""
-
-    def __init__(self, noise: float) -> None:
-        super().__init__()
-        self.noise = noise
-
-    def forward(self, logits: torch.Tensor) -> torch.Tensor:
-        n, c, h, w = logits.shape
-        if self.training and self.noise > 0:
-            logits = logits + torch.empty_like(logits).uniform_(-self.noise, self.noise)
-        attention = torch.softmax(logits.reshape(n, c, h * w), dim=-1).reshape(n, c, h, w)
-        ys = torch.linspace(-1.0, 1.0, h, dtype=logits.dtype, device=logits.device)
-        xs = torch.linspace(-1.0, 1.0, w, dtype=logits.dtype, device=logits.device)
-        x = (attention.sum(dim=2) * xs).sum(dim=-1)  # (N, C)
-        y = (attention.sum(dim=3) * ys).sum(dim=-1)  # (N, C)
-        return torch.stack((x, y), dim=-1).reshape(n, 2 * c)
-
-
-class CameraEncoder(nn.Module):
-    """uint8 (N, H, W, 3) -> (N, 2 * keypoints): strided conv stages with residual blocks, keypoints."""
-
-    def __init__(self, channels: tuple[int, ...], keypoints: int, noise: float) -> None:
-        super().__init__()
-        layers: list[nn.Module] = []
-        in_ch = 3
-        for ch in channels:
-            layers += [nn.Conv2d(in_ch, ch, 3, stride=2, padding=1), ResidualBlock(ch)]
-            in_ch = ch
-        layers.append(nn.ReLU())
-        self.trunk = nn.Sequential(*layers)
-        self.keypoint_logits = nn.Conv2d(in_ch, keypoints, 1)
-        self.spatial_softmax = SpatialSoftmax(noise)
-
-    def forward(self, image: torch.Tensor) -> torch.Tensor:
-        x = image.permute(0, 3, 1, 2).to(torch.float32) / 255.0  # (N, 3, H, W) in [0, 1]
-        return self.spatial_softmax(self.keypoint_logits(self.trunk(x)))
 
 
 class ObservationEncoder(nn.Module):
