@@ -18,6 +18,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from wire import codec
+from wire.episode_file import fsync_dir
 from wire.errors import WireError
 from wire.messages import EndReason, EpisodeEnd, EpisodeStart, Message, StepBatch
 
@@ -73,11 +74,7 @@ class Spool:
         os.fsync(self._part.fileno())
         self._part.close()
         os.replace(self.directory / f"{self._part_id}{PART}", self.directory / f"{self._part_id}{DONE}")
-        dir_fd = os.open(self.directory, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
+        fsync_dir(self.directory)
         self._part, self._part_id = None, None
 
     # --- the finished, unacknowledged episodes -----------------------------------------------

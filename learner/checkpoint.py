@@ -29,6 +29,7 @@ import torch
 
 from learner.config import AgentConfig
 from learner.learning import D4PGLearner
+from wire.episode_file import fsync_dir
 
 log = logging.getLogger(__name__)
 
@@ -68,18 +69,10 @@ def _fsync_file(path: Path) -> None:
         os.fsync(f.fileno())
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def _publish(tmp: Path, final: Path) -> None:
     """Make a fully written checkpoint visible: one rename, then make the rename durable."""
     os.rename(tmp, final)
-    _fsync_dir(final.parent)
+    fsync_dir(final.parent)
 
 
 def checkpoints(directory: str | os.PathLike) -> list[Path]:

@@ -42,7 +42,8 @@ def _meta_json(msg: EpisodeStart | EpisodeEnd) -> dict[str, str]:
     return {"json": json.dumps(codec.scalar_fields(msg), sort_keys=True)}
 
 
-def _fsync_dir(path: Path) -> None:
+def fsync_dir(path: Path) -> None:
+    """Make a rename or creation inside `path` durable."""
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -120,7 +121,7 @@ class EpisodeFileWriter:
         os.fsync(self._file.fileno())
         self._file.close()
         os.replace(self.tmp_path, self.path)
-        _fsync_dir(self.path.parent)
+        fsync_dir(self.path.parent)
         return self.path
 
     def abort(self) -> None:

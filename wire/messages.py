@@ -157,6 +157,22 @@ def frozen_array(
     return value
 
 
+def frozen_observations(observations: object, lead: tuple[int, ...]) -> Mapping[str, np.ndarray]:
+    """Read-only {stream name: array} whose arrays all start with the dimensions `lead`."""
+    if not isinstance(observations, Mapping) or not 1 <= len(observations) <= MAX_STREAMS:
+        raise WireError("observations", f"must map 1 to {MAX_STREAMS} stream names to arrays")
+    out = {}
+    for name, value in observations.items():
+        check_identifier("observations", name)
+        if not isinstance(value, np.ndarray) or value.dtype.name not in OBSERVATION_DTYPES:
+            raise WireError(f"observations.{name}", f"must be an array of one of {OBSERVATION_DTYPES}")
+        arr = frozen_array(f"observations.{name}", value, value.dtype.name, max(value.ndim, len(lead)))
+        if arr.shape[: len(lead)] != lead:
+            raise WireError(f"observations.{name}", f"has leading dimensions {arr.shape[:len(lead)]}, expected {lead}")
+        out[name] = arr
+    return MappingProxyType(out)
+
+
 # ---------------------------------------------------------------------------------------------
 # messages
 
@@ -306,18 +322,7 @@ class StepBatch:
         finite_progress = self.progress[np.isfinite(self.progress)]
         if np.isinf(self.progress).any() or ((finite_progress < 0) | (finite_progress > 1)).any():
             raise WireError("progress", "values must lie in [0, 1] or be NaN")
-        if not isinstance(self.observations, Mapping) or not 1 <= len(self.observations) <= MAX_STREAMS:
-            raise WireError("observations", f"must map 1 to {MAX_STREAMS} stream names to arrays")
-        observations = {}
-        for name, value in self.observations.items():
-            check_identifier("observations", name)
-            if not isinstance(value, np.ndarray) or value.dtype.name not in OBSERVATION_DTYPES:
-                raise WireError(f"observations.{name}", f"must be an array of one of {OBSERVATION_DTYPES}")
-            arr = frozen_array(f"observations.{name}", value, value.dtype.name, max(value.ndim, 1))
-            if arr.ndim < 1 or arr.shape[0] != n:
-                raise WireError(f"observations.{name}", f"has leading dimension {arr.shape[:1]}, expected {n}")
-            observations[name] = arr
-        put("observations", MappingProxyType(observations))
+        put("observations", frozen_observations(self.observations, (n,)))
 
     @property
     def num_steps(self) -> int:
@@ -606,18 +611,7 @@ class TrainingBatch:
         pad = self.mask == 0
         if self.step_type[pad].any() or self.reward[pad].any() or self.discount[pad].any() or self.action[pad].any():
             raise WireError("mask", "padded steps (mask 0) must hold zeros")
-        if not isinstance(self.observations, Mapping) or not 1 <= len(self.observations) <= MAX_STREAMS:
-            raise WireError("observations", f"must map 1 to {MAX_STREAMS} stream names to arrays")
-        observations = {}
-        for name, value in self.observations.items():
-            check_identifier("observations", name)
-            if not isinstance(value, np.ndarray) or value.dtype.name not in OBSERVATION_DTYPES:
-                raise WireError(f"observations.{name}", f"must be an array of one of {OBSERVATION_DTYPES}")
-            arr = frozen_array(f"observations.{name}", value, value.dtype.name, max(value.ndim, 2))
-            if arr.shape[:2] != rows:
-                raise WireError(f"observations.{name}", f"has leading dimensions {arr.shape[:2]}, expected {rows}")
-            observations[name] = arr
-        put("observations", MappingProxyType(observations))
+        put("observations", frozen_observations(self.observations, tuple(rows)))
 
     @property
     def batch_size(self) -> int:
