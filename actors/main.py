@@ -8,19 +8,27 @@ import logging
 from actors.cage import TASKS
 from actors.config import ActorConfig
 from actors.episodes import CONDITIONS, parse_cameras
-from actors.policies import POLICY_NAMES
+from actors.policies import AGENT_PREFIX, POLICY_NAMES
 from actors.service import ActorService
 from deploy.common import add_bus_arguments, bus_config, stop_event_on_signals
 from wire.bus import open_session
+from wire.messages import IDENTIFIER_RE
 
 log = logging.getLogger(__name__)
+
+
+def policy_name(text: str) -> str:
+    if text in POLICY_NAMES or (text.startswith(AGENT_PREFIX) and IDENTIFIER_RE.match(text[len(AGENT_PREFIX):])):
+        return text
+    raise argparse.ArgumentTypeError(f"{text!r}: choose {', '.join(POLICY_NAMES)} or agent:<name>")
 
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("actor", help="run an actor process that streams every episode to storage")
     p.add_argument("--actor-id", default="actor-0")
     p.add_argument("--task", choices=sorted(TASKS), default="lift_green")
-    p.add_argument("--policy", choices=POLICY_NAMES, default="random_watcher")
+    p.add_argument("--policy", type=policy_name, default="random_watcher",
+                   help=f"{' | '.join(POLICY_NAMES)} | agent:<name> (the learner's policy <name>)")
     p.add_argument("--episodes", default="forever", help="number of episodes, or 'forever' (default)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--set", dest="condition", choices=CONDITIONS, default="train")
@@ -41,7 +49,7 @@ def main(args: argparse.Namespace) -> int:
         record_dir=args.record, resend_after_s=args.resend_after_s, drain_timeout_s=args.drain_timeout_s,
     )
     stop = stop_event_on_signals()
-    with open_session(config.bus) as session:
+    with open_session(config.bus, stop=stop) as session:
         service = ActorService(config, session)
         try:
             left = service.run(stop)

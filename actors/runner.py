@@ -130,14 +130,18 @@ def run_episode(
     *,
     actor_id: str,
     seed: int,
-    policy_version: int = 0,
+    policy_version: int | None = None,
     episode_type: EpisodeType | None = None,
     condition: str = "train",
     reset_options: dict | None = None,
     batch_steps: int = 10,
     clock_ns: Callable[[], int] = time.time_ns,
 ) -> Iterator[Message]:
-    """Yield EpisodeStart, StepBatch..., EpisodeEnd for one episode of `policy` in `env`."""
+    """Yield EpisodeStart, StepBatch..., EpisodeEnd for one episode of `policy` in `env`.
+
+    The episode records `policy_version`, or else the policy's own `version` after its reset (agents
+    switch weights there), or 0.
+    """
     obs, info = env.reset(seed=seed, options=reset_options)
     policy.reset(seed)
     streams = streams_of(env.observation_space)
@@ -152,7 +156,7 @@ def run_episode(
         task=_task_of(env),
         episode_type=episode_type or EPISODE_TYPE_OF_POLICY.get(policy.name, EpisodeType.AGENT),
         policy_name=policy.name,
-        policy_version=policy_version,
+        policy_version=getattr(policy, "version", 0) if policy_version is None else policy_version,
         seed=seed,
         env_name=re.sub(r"[^A-Za-z0-9_.-]", "_", env.spec.id if env.spec else type(env.unwrapped).__name__)[:64],
         env_config_hash=config_hash,

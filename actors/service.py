@@ -20,7 +20,7 @@ import zenoh
 
 from actors.cage import CageEnv
 from actors.config import ActorConfig
-from actors.policies import make_policy
+from actors.policies import AGENT_PREFIX, make_policy
 from actors.runner import run_episode
 from actors.sinks import McapDirectorySink
 from actors.spool import Spool
@@ -52,7 +52,12 @@ class ActorService:
         )
         self._token = session.liveliness().declare_token(self.keys.alive("actor", config.actor_id))
         self._env = CageEnv(task=config.task, cameras=config.cameras, condition=config.condition)
-        self._policy = make_policy(config.policy, config.task, config.seed)
+        if config.policy.startswith(AGENT_PREFIX):
+            from actors.policies.agent import AgentPolicy  # torch: only for agent actors
+
+            self._policy = AgentPolicy(config.policy[len(AGENT_PREFIX):], session, self.keys)
+        else:
+            self._policy = make_policy(config.policy, config.task, config.seed)
         self._copy = McapDirectorySink(config.record_dir) if config.record_dir else None
 
     # --- bus callbacks (Zenoh threads): hand over to the actor loop ---------------------------
@@ -161,6 +166,8 @@ class ActorService:
         return left
 
     def close(self) -> None:
+        if hasattr(self._policy, "close"):
+            self._policy.close()
         if self._copy is not None:
             self._copy.close()
         self.spool.close()

@@ -13,6 +13,7 @@ def build_parser() -> argparse.ArgumentParser:
     from actors import main as actor_main
     from deploy import up
     from learner import bench as bench_learner
+    from learner import main as learner_main
     from storage_service import bench_ingest, bench_query, query_cli
     from reward_service import bench_annotate
     from reward_service import main as reward_main
@@ -26,6 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     episodes.add_parser(sub)
     actor_main.add_parser(sub)
     storage_main.add_parser(sub)
+    learner_main.add_parser(sub)
     query_cli.add_parsers(sub)
     reward_main.add_parsers(sub)
     sketch_cli.add_parser(sub)

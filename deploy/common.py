@@ -19,7 +19,11 @@ def add_bus_arguments(p: argparse.ArgumentParser, *, listen_by_default: bool) ->
                    if listen_by_default else "Zenoh endpoint to listen on")
     g.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                    help="Zenoh endpoint to connect to" + ("" if listen_by_default else f" (default tcp/127.0.0.1:{DEFAULT_PORT})"))
-    g.add_argument("--mode", default="peer", choices=("peer", "client", "router"))
+    # The hub (storage) is a router; the others are its clients. A peer that only connects to a router
+    # is not routed to other peers (measured: a learner's weights never reached peer actors).
+    g.add_argument("--mode", default="router" if listen_by_default else "client", choices=("peer", "client", "router"),
+                   help="Zenoh mode (default: router, the hub the others connect to)" if listen_by_default
+                   else "Zenoh mode (default client of the hub)")
     g.add_argument("--multicast-scouting", action="store_true", help="find peers by multicast (off by default)")
     g.add_argument("--max-message-bytes", type=int, default=64 * 1024 * 1024,
                    help="largest message accepted (default 64 MiB)")
@@ -31,7 +35,8 @@ def bus_config(args: argparse.Namespace) -> BusConfig:
     if not listen and not connect and not args.multicast_scouting:
         endpoint = [f"tcp/127.0.0.1:{DEFAULT_PORT}"]
         listen, connect = (endpoint, []) if args.listen_by_default else ([], endpoint)
-    return BusConfig(namespace=args.namespace, mode=args.mode, listen=tuple(listen), connect=tuple(connect),
+    mode = "peer" if args.mode == "client" and not connect else args.mode  # a client needs somewhere to connect
+    return BusConfig(namespace=args.namespace, mode=mode, listen=tuple(listen), connect=tuple(connect),
                      multicast_scouting=args.multicast_scouting, max_message_bytes=args.max_message_bytes)
 
 

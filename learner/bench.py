@@ -67,7 +67,7 @@ def bench_learner(args: argparse.Namespace) -> int:
 def _measure(args: argparse.Namespace, endpoint: str, namespace: str) -> dict:
     import torch
 
-    from learner.config import AgentConfig
+    from wire.agent_config import AgentConfig
     from learner.data import to_learner_batch
     from learner.learning import D4PGLearner
     from wire.batches import BatchStream

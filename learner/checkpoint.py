@@ -27,7 +27,7 @@ from pathlib import Path
 import safetensors.torch
 import torch
 
-from learner.config import AgentConfig
+from wire.agent_config import AgentConfig
 from learner.learning import D4PGLearner
 from wire.episode_file import fsync_dir
 

@@ -28,8 +28,8 @@ from collections.abc import Iterable, Mapping
 import torch
 
 from learner import losses
-from learner.config import AgentConfig
-from learner.networks import Critic, Policy
+from wire.agent_config import AgentConfig
+from wire.agent_networks import Critic, Policy
 
 Batch = Mapping[str, object]
 

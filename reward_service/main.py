@@ -55,7 +55,7 @@ def main(args: argparse.Namespace) -> int:
         train_steps=args.train_steps, annotate_batch=args.annotate_batch, poll_interval_s=args.poll_interval_s, service_id=args.service_id,
     )
     stop = stop_event_on_signals()
-    with open_session(config.bus) as session:
+    with open_session(config.bus, stop=stop) as session:
         service = RewardService(config, session)
         print(f"reward {config.service_id}: tasks {', '.join(config.tasks)}, models in {config.model_dir}", flush=True)
         try:

@@ -79,6 +79,11 @@ class Cluster:
                 "--connect", self.endpoint, "--poll-interval-s", "0.5", *extra]
         return self._spawn(args, "reward", env)
 
+    def learner(self, *extra: str, task: str = "reach") -> subprocess.Popen:
+        args = ["learner", "--policy-name", task, "--task", task, "--checkpoint-dir", str(self.tmp / "learner"),
+                "--namespace", self.namespace, "--connect", self.endpoint, *extra]
+        return self._spawn(args, "learner")
+
     def run_cli(self, *args: str, timeout_s: float = 120) -> subprocess.CompletedProcess:
         return subprocess.run([*FLYWHEEL, *args, "--namespace", self.namespace, "--connect", self.endpoint],
                               cwd=ROOT, capture_output=True, text=True, timeout=timeout_s,

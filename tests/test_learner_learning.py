@@ -12,10 +12,11 @@ import pytest
 import torch
 
 from learner import checkpoint
-from learner.config import AgentConfig
+from wire.agent_config import AgentConfig
 from learner.learning import D4PGLearner
-from learner.networks import Critic, Policy
-from learner.weights import WeightsError, load_policy_safetensors, policy_spec, policy_to_safetensors
+from wire.agent_networks import Critic, Policy
+from learner.weights import policy_to_safetensors
+from wire.policy_weights import WeightsError, load_policy_safetensors, policy_spec
 
 torch.set_num_threads(1)
 

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from learner import losses
-from learner.config import AgentConfig
+from wire.agent_config import AgentConfig
 
 torch.set_num_threads(1)
 

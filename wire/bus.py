@@ -9,8 +9,11 @@ fsyncing must not be cut off), and delivery is still made certain by acknowledge
 from __future__ import annotations
 
 import json
+import logging
 import re
-from dataclasses import dataclass, field, replace
+import threading
+import time
+from dataclasses import dataclass, replace
 
 import zenoh
 
@@ -20,6 +23,8 @@ from wire.keys import NAMESPACE_RE
 MODES = ("peer", "client", "router")
 ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/[^\s]+$")
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "[::1]")
+
+log = logging.getLogger(__name__)
 
 
 def check_endpoint(name: str, endpoint: object) -> str:
@@ -101,6 +106,9 @@ class BusConfig:
         conf.insert_json5("mode", json.dumps(self.mode))
         conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        # Once connected, keep re-connecting when the other side restarts (a client otherwise waits
+        # for the default retry period); `open_session` retries the first connection itself.
+        conf.insert_json5("connect/retry", json.dumps({"period_init_ms": 200, "period_max_ms": 2000, "period_increase_factor": 2}))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
         conf.insert_json5(
             "transport/link/tx/queue/congestion_control/block/wait_before_close",
@@ -110,9 +118,21 @@ class BusConfig:
         return conf
 
 
-def open_session(config: BusConfig) -> zenoh.Session:
-    """Open a Zenoh session for `config` (use as a context manager: `with open_session(c) as s:`)."""
-    return zenoh.open(config.to_zenoh())
+def open_session(config: BusConfig, *, wait_s: float = 60.0, stop: threading.Event | None = None) -> zenoh.Session:
+    """Open a Zenoh session for `config` (use as a context manager: `with open_session(c) as s:`).
+
+    A client needs its router to be up to open at all; this retries for up to `wait_s` seconds
+    (or until `stop` is set), so a client may start before the router. Peers and routers open at once.
+    """
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            return zenoh.open(config.to_zenoh())
+        except zenoh.ZError as e:
+            if config.mode != "client" or time.monotonic() > deadline or (stop is not None and stop.is_set()):
+                raise
+            log.info("bus: %s; retrying", e)
+            (stop or threading.Event()).wait(0.5)
 
 
 def declare_data_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
@@ -132,8 +152,6 @@ def wait_until_matched(entity: zenoh.Publisher | zenoh.Querier, timeout_s: float
 
     Returns False on timeout. Uses Zenoh's matching listener, so no polling interval is guessed.
     """
-    import threading
-
     matched = threading.Event()
     listener = entity.declare_matching_listener(lambda status: status.matching and matched.set())
     try:

@@ -10,6 +10,8 @@ from actors.policies.experts import EXPERTS, ClothExpert, LiftExpert, ReachExper
 from actors.policies.random_watcher import RandomWatcher
 
 POLICY_NAMES = ("random_watcher", "expert")
+AGENT_PREFIX = "agent:"
+"""`agent:<name>` runs the learner's policy <name>, received over the bus (actors.policies.agent)."""
 
 
 def make_policy(name: str, task: str, seed: int = 0) -> Policy:
@@ -24,6 +26,6 @@ def make_policy(name: str, task: str, seed: int = 0) -> Policy:
 
 
 __all__ = [
-    "EXPERTS", "POLICY_NAMES", "ClothExpert", "LiftExpert", "Policy", "RandomWatcher", "ReachExpert",
+    "AGENT_PREFIX", "EXPERTS", "POLICY_NAMES", "ClothExpert", "LiftExpert", "Policy", "RandomWatcher", "ReachExpert",
     "StackExpert", "make_policy",
 ]

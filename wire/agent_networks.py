@@ -29,7 +29,7 @@ from collections.abc import Mapping
 import torch
 from torch import nn
 
-from learner.config import AgentConfig
+from wire.agent_config import AgentConfig
 from wire.encoders import CameraEncoder, vector_embedding
 
 LSTMState = list[tuple[torch.Tensor, torch.Tensor]]

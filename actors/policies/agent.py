@@ -1,0 +1,107 @@
+"""`agent:<name>`: the learner's policy, received over the bus and switched between episodes.
+
+Weights arrive as PolicyWeights on `flywheel/<ns>/policy/<name>` (and, for a late joiner, from the
+learner's queryable on the same key). Each is checked before anything is loaded: the codec's checks
+(sha256 of the bytes), then the safetensors header — a known AgentConfig in its metadata, exactly the
+tensor names, shapes and dtypes that config's Policy has, a size cap — and only then loaded. A
+rejected payload is logged and counted, and the actor keeps its current policy. New weights take
+effect at the next `reset`, never inside an episode, and only if their version is newer.
+Until the first weights arrive the agent holds still (zero action), as version 0.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+
+import numpy as np
+import torch
+import zenoh
+
+from wire import codec
+from wire.agent_config import AgentConfig
+from wire.agent_networks import Policy
+from wire.errors import WireError
+from wire.keys import Keys
+from wire.messages import PolicyWeights
+from wire.policy_weights import WeightsError, load_policy_safetensors, policy_spec, read_header
+
+log = logging.getLogger(__name__)
+
+MAX_WEIGHTS_BYTES = 64 * 1024 * 1024
+
+
+def policy_from_weights(weights: PolicyWeights, max_bytes: int = MAX_WEIGHTS_BYTES) -> Policy:
+    """Validate received weights and build the policy they describe; raises WeightsError."""
+    metadata = read_header(weights.safetensors).get("__metadata__") or {}
+    try:
+        config = AgentConfig.from_json_dict(json.loads(metadata["config"]))
+    except (KeyError, TypeError, ValueError) as e:
+        raise WeightsError(f"weights carry no valid agent config: {e}") from None
+    tensors = load_policy_safetensors(weights.safetensors, policy_spec(config), max_bytes)
+    policy = Policy(config)
+    policy.load_state_dict(tensors, strict=True)
+    return policy.eval()
+
+
+class AgentPolicy:
+    def __init__(self, policy_name: str, session: zenoh.Session, keys: Keys, *, fetch_timeout_s: float = 3.0) -> None:
+        self.name = policy_name
+        self.version = 0
+        self.rejected = 0
+        self._net: Policy | None = None
+        self._state: list = []
+        self._pending: PolicyWeights | None = None
+        self._lock = threading.Lock()
+        self._sub = session.declare_subscriber(keys.policy(policy_name), self._on_sample)
+        for reply in session.get(keys.policy(policy_name), timeout=fetch_timeout_s):  # late joiner: the latest
+            if reply.ok is not None:
+                self._offer(reply.ok.payload.to_bytes())
+        self._swap()
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        self._offer(sample.payload.to_bytes())
+
+    def _offer(self, payload: bytes) -> None:
+        try:
+            weights = codec.decode(payload, max_bytes=MAX_WEIGHTS_BYTES + (1 << 20))
+            if not isinstance(weights, PolicyWeights) or weights.name != self.name:
+                raise WireError("message", f"expected PolicyWeights of {self.name!r}")
+        except WireError as e:
+            self.rejected += 1
+            log.error("agent %s: rejected weights: %s", self.name, e)
+            return
+        with self._lock:
+            newest = self._pending.version if self._pending else self.version
+            if weights.version > newest:
+                self._pending = weights
+
+    def _swap(self) -> None:
+        with self._lock:
+            weights, self._pending = self._pending, None
+        if weights is None or weights.version <= self.version:
+            return
+        try:
+            self._net = policy_from_weights(weights)
+        except WeightsError as e:
+            self.rejected += 1
+            log.error("agent %s: rejected weights v%d: %s", self.name, weights.version, e)
+            return
+        self.version = weights.version
+        log.info("agent %s: now running v%d", self.name, self.version)
+
+    def reset(self, seed: int) -> None:
+        self._swap()  # between episodes only
+        self._state = []
+
+    def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        if self._net is None:
+            return np.zeros(7, np.float32)
+        with torch.no_grad():
+            obs = {k: torch.from_numpy(np.array(observation[k])).unsqueeze(0) for k in self._net.config.input_keys}
+            action, self._state = self._net.step(obs, self._state)
+        return action[0].numpy().astype(np.float32)
+
+    def close(self) -> None:
+        self._sub.undeclare()

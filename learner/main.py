@@ -1,0 +1,50 @@
+"""`flywheel learner`: train from NES and broadcast the policy to actors."""
+
+from __future__ import annotations
+
+import argparse
+
+from deploy.common import add_bus_arguments, bus_config, stop_event_on_signals
+from wire.bus import open_session
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("learner", help="run the learner: fixed-ratio batches from NES, D4PG updates, "
+                                              "weights broadcast to actors")
+    p.add_argument("--policy-name", default="lift_green", help="actors run it as --policy agent:<name>")
+    p.add_argument("--task", default="lift_green", help="target task (its share of every batch)")
+    p.add_argument("--reward-source", default="env", help="env | sketch:<annotator|any> | annotation:<task>:<version|latest>")
+    p.add_argument("--task-share", type=float, default=0.25)
+    p.add_argument("--checkpoint-dir", default="data/learner")
+    p.add_argument("--publish-every", type=int, default=50, help="updates between checkpoint + broadcast")
+    p.add_argument("--steps", default="forever", help="total learner steps, or 'forever'")
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--sequence-length", type=int, default=20)
+    p.add_argument("--recurrent", action="store_true", help="the LSTM agent (default feed-forward)")
+    p.add_argument("--no-distributional", action="store_true", help="scalar critic (the Table II ablation)")
+    p.add_argument("--seed", type=int, default=0)
+    add_bus_arguments(p, listen_by_default=False)
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    from learner.service import LearnerConfig, LearnerService  # torch: only when the learner runs
+    from wire.agent_config import AgentConfig
+
+    agent = AgentConfig(recurrent=args.recurrent, distributional=not args.no_distributional,
+                        batch_size=args.batch_size, sequence_length=args.sequence_length)
+    config = LearnerConfig(bus=bus_config(args), policy_name=args.policy_name, task=args.task,
+                           reward_source=args.reward_source, task_share=args.task_share, agent=agent,
+                           checkpoint_dir=args.checkpoint_dir, publish_every=args.publish_every,
+                           max_steps=None if args.steps == "forever" else int(args.steps), seed=args.seed)
+    stop = stop_event_on_signals()
+    with open_session(config.bus, stop=stop) as session:
+        service = LearnerService(config, session)
+        print(f"learner: run {service.learner.run_id} at step {service.learner.steps}, policy {config.policy_name}",
+              flush=True)
+        try:
+            service.run(stop)
+        finally:
+            service.close()
+    print(f"learner: stopped at step {service.learner.steps}, {service.published} versions published", flush=True)
+    return 0

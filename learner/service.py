@@ -1,0 +1,155 @@
+"""The learner process: trains from fixed-ratio batches streamed from NES and broadcasts its policy.
+
+Every `publish_every` updates it first saves a checkpoint, then puts the policy's weights
+(`PolicyWeights`, version = learner step) on `flywheel/<ns>/policy/<name>`, and keeps answering
+queries on that key with the latest version, so late-joining actors start from it. Because a
+version is published only once its checkpoint is durable, a learner killed and restarted resumes
+at or after the last version any actor saw: versions only ever rise, the lineage continues.
+
+    with open_session(config.bus) as session:
+        LearnerService(config, session).run(stop_event)
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+import zenoh
+
+from learner.checkpoint import load_latest_checkpoint, save_checkpoint
+from learner.data import to_learner_batch
+from learner.learning import D4PGLearner
+from learner.weights import policy_to_safetensors
+from wire import codec
+from wire.agent_config import AgentConfig
+from wire.batches import BatchStream, BatchTimeout
+from wire.bus import BusConfig, declare_data_publisher
+from wire.keys import Keys
+from wire.messages import PolicyWeights, check_identifier
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    bus: BusConfig
+    """How to reach storage (batches) and the actors (weights)."""
+    policy_name: str = "lift_green"
+    """Weights go to flywheel/<ns>/policy/<policy_name>; actors run it as `agent:<policy_name>`."""
+    task: str = "lift_green"
+    """Target task: 25% of each batch comes from its episodes."""
+    reward_source: str = "env"
+    """"env", "sketch:<annotator|any>" or "annotation:<task>:<version|latest>"."""
+    task_share: float = 0.25
+    """Share of each batch drawn from the target task's episodes; the rest from all of NES."""
+    agent: AgentConfig = field(default_factory=lambda: AgentConfig(recurrent=False, batch_size=32, sequence_length=20))
+    """Networks and losses."""
+    checkpoint_dir: Path = Path("data/learner")
+    """Checkpoints (and so the lineage) live here."""
+    publish_every: int = 50
+    """Updates between checkpoint + broadcast."""
+    max_steps: int | None = None
+    """Stop after this many learner steps in total (None: until stopped)."""
+    prefetch: int = 4
+    """Batches kept in flight from storage."""
+    seed: int = 0
+    learner_id: str = "learner-0"
+
+    def __post_init__(self) -> None:
+        check_identifier("policy_name", self.policy_name)
+        check_identifier("task", self.task)
+        check_identifier("learner_id", self.learner_id)
+        object.__setattr__(self, "checkpoint_dir", Path(self.checkpoint_dir))
+        if self.publish_every < 1 or self.prefetch < 1 or not 0 <= self.task_share <= 1:
+            raise ValueError("publish_every and prefetch must be >= 1, task_share in [0, 1]")
+
+    def sampler(self) -> dict:
+        return {
+            "task_filter": f"task = '{self.task}' AND complete",
+            "task_share": self.task_share,
+            "batch_size": self.agent.batch_size,
+            "sequence_length": self.agent.sequence_length,
+            "reward_source": self.reward_source,
+            "streams": list(self.agent.input_keys),
+            "seed": self.seed,
+        }
+
+
+class LearnerService:
+    def __init__(self, config: LearnerConfig, session: zenoh.Session) -> None:
+        torch.set_num_threads(1)  # small networks on a shared 2-core machine (docs/BENCHMARKS.md)
+        self.config = config
+        self.keys = Keys(config.bus.namespace)
+        self.learner = load_latest_checkpoint(config.checkpoint_dir)
+        if self.learner is None:
+            self.learner = D4PGLearner(config.agent, seed=config.seed)
+            log.info("learner: new run %s", self.learner.run_id)
+        else:
+            log.info("learner: resumed run %s at step %d", self.learner.run_id, self.learner.steps)
+        self.metrics: dict[str, float] = {}
+        self.published = 0
+        self._latest: bytes | None = None
+        self._publisher = declare_data_publisher(session, self.keys.policy(config.policy_name))
+        self._queryable = session.declare_queryable(self.keys.policy(config.policy_name), self._on_latest)
+        self._status = session.declare_queryable(self.keys.status("learner", config.learner_id), self._on_status)
+        self._token = session.liveliness().declare_token(self.keys.alive("learner", config.learner_id))
+        self.stream = BatchStream(session, self.keys, config.sampler(), prefetch=config.prefetch, timeout_s=10.0)
+        if self.learner.steps:
+            self.publish()  # late joiners get the resumed weights at once
+
+    def _on_latest(self, query: zenoh.Query) -> None:
+        latest = self._latest
+        if latest is None:
+            query.reply_err(b"no policy published yet")
+        else:
+            query.reply(query.key_expr, latest)
+
+    def _on_status(self, query: zenoh.Query) -> None:
+        body = {"steps": self.learner.steps, "published": self.published, "run_id": self.learner.run_id,
+                "lineage": self.learner.lineage[-5:], **self.metrics}
+        query.reply(query.key_expr, json.dumps(body).encode())
+
+    def publish(self) -> PolicyWeights:
+        """Checkpoint, then broadcast the policy as version = learner step."""
+        save_checkpoint(self.config.checkpoint_dir, self.learner)
+        weights = PolicyWeights.from_bytes(self.config.policy_name, self.learner.steps, self.learner.steps,
+                                           policy_to_safetensors(self.learner), created_time_ns=time.time_ns())
+        payload = codec.encode(weights)
+        self._latest = payload
+        self._publisher.put(payload)
+        self.published += 1
+        log.info("learner: published %s v%d", self.config.policy_name, weights.version)
+        return weights
+
+    def step(self) -> bool:
+        """One update (waiting at most the stream's timeout for a batch); False if none came."""
+        try:
+            batch = self.stream.next(timeout_s=1.0)
+        except BatchTimeout:
+            return False
+        self.metrics = self.learner.step(to_learner_batch(batch))
+        if self.learner.steps % self.config.publish_every == 0:
+            self.publish()
+        return True
+
+    def done(self) -> bool:
+        return self.config.max_steps is not None and self.learner.steps >= self.config.max_steps
+
+    def run(self, stop: threading.Event) -> None:
+        while not stop.is_set() and not self.done():
+            self.step()
+        if self.learner.steps % self.config.publish_every:
+            self.publish()  # what was learned since the last broadcast is kept, and sent
+
+    def close(self) -> None:
+        self.stream.close()
+        self._token.undeclare()
+        self._status.undeclare()
+        self._queryable.undeclare()
+        self._publisher.undeclare()
