@@ -13,6 +13,7 @@ def build_parser() -> argparse.ArgumentParser:
     from actors import main as actor_main
     from deploy import up
     from learner import bench as bench_learner
+    from learner import bench_broadcast
     from learner import main as learner_main
     from storage_service import bench_ingest, bench_query, query_cli
     from reward_service import bench_annotate
@@ -38,6 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench_query.add_parser(which)
     bench_annotate.add_parser(which)
     bench_learner.add_parser(which)
+    bench_broadcast.add_parser(which)
     return parser
 
 
