@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from wire.bus import BusConfig
-from wire.messages import check_identifier
+from wire.messages import EpisodeType, check_identifier
 
 ALL_CAMERAS = ("front_left", "back_left", "wrist")
 
@@ -29,6 +29,8 @@ class ActorConfig:
     """Cameras rendered and sent; () for state only."""
     condition: str = "train"
     """"train", or an evaluation set whose 10 conditions are cycled."""
+    episode_type: str | None = None
+    """Override the episode type the policy implies (e.g. "evaluation" for `flywheel eval`)."""
     spool_dir: Path = Path("data/spool")
     """Unacknowledged episodes live in <spool_dir>/<actor_id>/."""
     record_dir: Path | None = None
@@ -55,3 +57,5 @@ class ActorConfig:
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive")
         object.__setattr__(self, "spool_dir", Path(self.spool_dir))
+        if self.episode_type is not None:
+            object.__setattr__(self, "episode_type", EpisodeType(self.episode_type))

@@ -41,6 +41,7 @@ class ActorService:
         self.spool = Spool(config.spool_dir / config.actor_id)
         self.recovered = self.spool.recover()
         self.episodes_done = 0
+        self.successes: list[bool] = []  # env success of each episode this run finished
         self.acked = 0
         self.resent = 0
         self._acks: queue.SimpleQueue[str] = queue.SimpleQueue()
@@ -59,6 +60,11 @@ class ActorService:
         else:
             self._policy = make_policy(config.policy, config.task, config.seed)
         self._copy = McapDirectorySink(config.record_dir) if config.record_dir else None
+
+    @property
+    def policy_version(self) -> int:
+        """The version the current policy records on its episodes (0 for scripted policies)."""
+        return getattr(self._policy, "version", 0)
 
     # --- bus callbacks (Zenoh threads): hand over to the actor loop ---------------------------
     def _on_ack(self, sample: zenoh.Sample) -> None:
@@ -124,13 +130,14 @@ class ActorService:
         options = None if self.config.condition == "train" else {"eval_set": self.config.condition, "index": index % 10}
         for msg in run_episode(self._env, self._policy, actor_id=self.config.actor_id, seed=seed,
                                condition=self.config.condition, reset_options=options,
-                               batch_steps=self.config.batch_steps):
+                               episode_type=self.config.episode_type, batch_steps=self.config.batch_steps):
             payload = self.spool.append(msg)
             self._publish(msg, payload)
             if self._copy is not None:
                 self._copy.send(msg)
             if isinstance(msg, EpisodeEnd):
                 self._last_sent[msg.episode_id] = time.monotonic()
+                self.successes.append(msg.env_success)
             else:
                 self.service_spool()
             if stop.is_set() and not isinstance(msg, EpisodeEnd):

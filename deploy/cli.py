@@ -9,7 +9,7 @@ import sys
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from actors import bench, episodes
+    from actors import bench, episodes, evaluate
     from actors import main as actor_main
     from deploy import up
     from learner import bench as bench_learner
@@ -27,6 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_parser(sub)
     episodes.add_parser(sub)
     actor_main.add_parser(sub)
+    evaluate.add_parser(sub)
     storage_main.add_parser(sub)
     learner_main.add_parser(sub)
     query_cli.add_parsers(sub)

@@ -1,0 +1,68 @@
+"""`flywheel eval`: a policy on the evaluation sets, a success table like Table II, episodes stored in NES.
+
+Each set's 10 fixed initial conditions run once (or `--repeats` times with other seeds) through the
+actor process's own path, so every evaluation episode is streamed into NES with episode type
+`evaluation` and its condition (normal / hard / unseen), and only counted once storage acknowledged it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+
+from actors.cage import TASKS
+from actors.config import ActorConfig
+from actors.main import policy_name
+from actors.service import ActorService
+from deploy.common import add_bus_arguments, bus_config, stop_event_on_signals
+from wire.bus import open_session
+
+log = logging.getLogger(__name__)
+
+SETS = ("normal", "hard", "unseen")
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("eval", help="run a policy on the normal / hard / unseen sets; print the success table")
+    p.add_argument("--policy", type=policy_name, required=True, help="expert | random_watcher | agent:<name>")
+    p.add_argument("--task", choices=sorted(TASKS), default="lift_green")
+    p.add_argument("--sets", default=",".join(SETS), help="comma-separated evaluation sets (default all three)")
+    p.add_argument("--repeats", type=int, default=1, help="runs of each of a set's 10 conditions (default 1)")
+    p.add_argument("--actor-id", default="eval-0")
+    p.add_argument("--spool-dir", default="data/spool")
+    p.add_argument("--json", action="store_true")
+    add_bus_arguments(p, listen_by_default=False)
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    sets = [s for s in args.sets.split(",") if s]
+    unknown = set(sets) - set(SETS)
+    if unknown:
+        raise SystemExit(f"unknown evaluation sets {sorted(unknown)}; choose from {SETS}")
+    bus = bus_config(args)
+    stop = stop_event_on_signals()
+    rates, versions, left = {}, set(), 0
+    with open_session(bus, stop=stop) as session:
+        for condition in sets:
+            config = ActorConfig(bus=bus, actor_id=args.actor_id, task=args.task, policy=args.policy,
+                                 episodes=10 * args.repeats, cameras=(), condition=condition,
+                                 episode_type="evaluation", spool_dir=args.spool_dir)
+            service = ActorService(config, session)
+            try:
+                left += service.run(stop)
+                rates[condition] = sum(service.successes) / max(1, len(service.successes))
+                versions.add(service.policy_version)
+            finally:
+                service.close()
+            if stop.is_set():
+                break
+    print(f"{'policy':<24}" + "".join(f"{s:>10}" for s in rates))
+    print(f"{args.policy:<24}" + "".join(f"{rates[s]:>10.0%}" for s in rates))
+    print(f"task {args.task}; {10 * args.repeats} episodes per set, stored in NES as 'evaluation' episodes"
+          + (f"; policy versions {sorted(versions)}" if args.policy.startswith("agent:") else "")
+          + (f"; {left} not yet acknowledged (kept in the spool)" if left else ""))
+    if args.json:
+        print(json.dumps({"policy": args.policy, "task": args.task, "success": rates, "versions": sorted(versions)}))
+    return 0 if not left else 3
