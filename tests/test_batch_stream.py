@@ -3,14 +3,11 @@
 from __future__ import annotations
 
 import json
-import threading
 import time
 
 import pytest
 
-from storage_service.config import StorageConfig
-from storage_service.metadata import open_metadata
-from storage_service.service import StorageService
+from tests.inprocess import running_storage
 from tests.test_sampler import TASK, add_episode
 from wire import codec
 from wire.batches import BatchRefused, BatchStream, BatchTimeout
@@ -25,25 +22,11 @@ SAMPLER = {"task_filter": TASK, "batch_size": 8, "sequence_length": 5, "streams"
 @pytest.fixture
 def store(tmp_path, port):
     """A storage service thread (which owns a BatchServer), 6 reach + 2 lift_green episodes; yields the learner's session."""
-    storage_bus = BusConfig.loopback(port, namespace="batches")
-    learner_bus = BusConfig.loopback(port, listen=False, namespace="batches")
-    config = StorageConfig(bus=storage_bus, data_dir=tmp_path / "nes")
-    stop = threading.Event()
-    with open_session(storage_bus) as storage_session, open_session(learner_bus) as learner_session:
-        metadata = open_metadata(None, config.data_dir)
-        reach = [add_episode(metadata, config.data_dir, 7 + i, seed=i, task="reach") for i in range(6)]
-        lift = [add_episode(metadata, config.data_dir, 9 + i, seed=50 + i) for i in range(2)]
-        service = StorageService(config, storage_session, metadata)
-        server = service.batches  # the storage service owns the batch queryable
-        thread = threading.Thread(target=service.run, args=(stop,))
-        thread.start()
-        try:
-            yield learner_session, server, reach, lift
-        finally:
-            stop.set()
-            thread.join(timeout=30)
-            service.close()
-            metadata.close()
+    with running_storage(tmp_path / "nes", port, "batches") as running:
+        data_dir = running.config.data_dir
+        reach = [add_episode(running.metadata, data_dir, 7 + i, seed=i, task="reach") for i in range(6)]
+        lift = [add_episode(running.metadata, data_dir, 9 + i, seed=50 + i) for i in range(2)]
+        yield running.session, running.service.batches, reach, lift
 
 
 def test_batches_arrive_with_the_ratio(store):

@@ -2,48 +2,25 @@
 
 from __future__ import annotations
 
-import threading
 import uuid
 
 import numpy as np
 import pytest
 
-from actors.config import ActorConfig
-from actors.service import ActorService
 from storage_service.client import NesReader
-from storage_service.config import StorageConfig
+from tests.inprocess import running_storage
 from wire import codec
+from wire.keys import Keys
 from wire.messages import Ack, RewardAnnotation, RewardModelRecord, RewardSketch
 from wire.nes import NesClient, NesError
-from storage_service.metadata import open_metadata
-from storage_service.service import StorageService
-from wire.bus import BusConfig, open_session
-from wire.keys import Keys
 
 
 @pytest.fixture
 def store(tmp_path, port):
     """A running storage service thread, with an actor that has delivered 2 reach episodes."""
-    storage_bus = BusConfig.loopback(port, namespace="inproc")
-    actor_bus = BusConfig.loopback(port, listen=False, namespace="inproc")
-    config = StorageConfig(bus=storage_bus, data_dir=tmp_path / "nes")
-    stop = threading.Event()
-    with open_session(storage_bus) as storage_session, open_session(actor_bus) as actor_session:
-        metadata = open_metadata(None, config.data_dir)
-        service = StorageService(config, storage_session, metadata)
-        thread = threading.Thread(target=service.run, args=(stop,))
-        thread.start()
-        actor = ActorService(ActorConfig(bus=actor_bus, actor_id="a0", task="reach", policy="expert", episodes=2,
-                                         cameras=(), spool_dir=tmp_path / "spool", drain_timeout_s=30), actor_session)
-        try:
-            assert actor.run(threading.Event()) == 0  # everything acknowledged
-            yield config, actor_session, actor
-        finally:
-            actor.close()
-            stop.set()
-            thread.join(timeout=30)
-            service.close()
-            metadata.close()
+    with running_storage(tmp_path / "nes", port, "inproc") as running:
+        actor = running.deliver("a0", 2)
+        yield running.config, running.session, actor
 
 
 def test_python_api_returns_metadata_and_decoded_steps(store):

@@ -8,7 +8,6 @@ import http.client
 import json
 import os
 import shutil
-import threading
 import urllib.error
 import urllib.parse
 import urllib.request
@@ -19,15 +18,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from actors.config import ActorConfig
-from actors.service import ActorService
 from reward_service import sketch_cli
 from reward_service.sketch_ui import CAGE_TASKS, SketchApi, SketchServer, SketchUiConfig
 from storage_service.client import NesReader
-from storage_service.config import StorageConfig
-from storage_service.metadata import open_metadata
-from storage_service.service import StorageService
 from tests.conftest import free_port
+from tests.inprocess import running_storage
 from wire.bus import BusConfig, open_session
 from wire.keys import Keys
 from wire.nes import NesClient
@@ -57,32 +52,12 @@ def store(tmp_path_factory):
     """A storage service thread holding 2 random_watcher reach episodes and then 1 scripted one, with a camera."""
     tmp = tmp_path_factory.mktemp("sketch_nes")
     port = free_port()
-    storage_bus = BusConfig.loopback(port, namespace=NAMESPACE)
-    actor_bus = BusConfig.loopback(port, listen=False, namespace=NAMESPACE)
-    config = StorageConfig(bus=storage_bus, data_dir=tmp / "nes")
-    stop = threading.Event()
-    with open_session(storage_bus) as storage_session, open_session(actor_bus) as actor_session:
-        metadata = open_metadata(None, config.data_dir)
-        service = StorageService(config, storage_session, metadata)
-        thread = threading.Thread(target=service.run, args=(stop,))
-        thread.start()
-        try:
-            for actor_id, policy, episodes in (("a0", "random_watcher", 2), ("a1", "expert", 1)):
-                actor = ActorService(ActorConfig(bus=actor_bus, actor_id=actor_id, task="reach", policy=policy,
-                                                 episodes=episodes, cameras=("front_left",), spool_dir=tmp / "spool",
-                                                 drain_timeout_s=30), actor_session)
-                try:
-                    assert actor.run(threading.Event()) == 0  # everything acknowledged
-                finally:
-                    actor.close()
-            rows = metadata.query("SELECT episode_id, episode_type FROM episodes ORDER BY start_time_ns").rows
-            assert [t for _, t in rows] == ["random_watcher", "random_watcher", "scripted"]
-            yield Store(config.data_dir, port, [rows[0][0], rows[1][0]], rows[2][0])
-        finally:
-            stop.set()
-            thread.join(timeout=30)
-            service.close()
-            metadata.close()
+    with running_storage(tmp / "nes", port, NAMESPACE) as running:
+        for actor_id, policy, episodes in (("a0", "random_watcher", 2), ("a1", "expert", 1)):
+            running.deliver(actor_id, episodes, policy=policy, cameras=("front_left",))
+        rows = running.metadata.query("SELECT episode_id, episode_type FROM episodes ORDER BY start_time_ns").rows
+        assert [t for _, t in rows] == ["random_watcher", "random_watcher", "scripted"]
+        yield Store(running.config.data_dir, port, [rows[0][0], rows[1][0]], rows[2][0])
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,60 @@
+"""In-process testing layer: a real storage service on a thread and a second Zenoh session on loopback."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+
+from actors.config import ActorConfig
+from actors.service import ActorService
+from storage_service.config import StorageConfig
+from storage_service.metadata import MetadataStore, open_metadata
+from storage_service.service import StorageService
+from wire.bus import BusConfig, open_session
+
+
+@dataclass
+class RunningStorage:
+    config: StorageConfig
+    service: StorageService
+    metadata: MetadataStore
+    session: zenoh.Session  # a client session (an actor's, a learner's, a tool's)
+    client_bus: BusConfig
+
+    def deliver(self, actor_id: str, episodes: int, *, policy: str = "expert", task: str = "reach",
+                cameras: tuple[str, ...] = (), spool_dir: Path | None = None) -> ActorService:
+        """Run a real actor on the client session until storage acknowledged all its episodes."""
+        actor = ActorService(ActorConfig(bus=self.client_bus, actor_id=actor_id, task=task, policy=policy,
+                                         episodes=episodes, cameras=cameras,
+                                         spool_dir=spool_dir or self.config.data_dir.parent / "spool",
+                                         drain_timeout_s=30), self.session)
+        try:
+            assert actor.run(threading.Event()) == 0, "storage did not acknowledge every episode"
+        finally:
+            actor.close()
+        return actor
+
+
+@contextmanager
+def running_storage(data_dir: Path, port: int, namespace: str) -> Iterator[RunningStorage]:
+    storage_bus = BusConfig.loopback(port, namespace=namespace)
+    client_bus = BusConfig.loopback(port, listen=False, namespace=namespace)
+    config = StorageConfig(bus=storage_bus, data_dir=data_dir)
+    stop = threading.Event()
+    with open_session(storage_bus) as storage_session, open_session(client_bus) as client_session:
+        metadata = open_metadata(None, config.data_dir)
+        service = StorageService(config, storage_session, metadata)
+        thread = threading.Thread(target=service.run, args=(stop,))
+        thread.start()
+        try:
+            yield RunningStorage(config, service, metadata, client_session, client_bus)
+        finally:
+            stop.set()
+            thread.join(timeout=30)
+            service.close()
+            metadata.close()
