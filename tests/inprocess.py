@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -16,6 +17,7 @@ from storage_service.config import StorageConfig
 from storage_service.metadata import MetadataStore, open_metadata
 from storage_service.service import StorageService
 from wire.bus import BusConfig, open_session
+from wire.keys import Keys
 
 
 @dataclass
@@ -40,6 +42,16 @@ class RunningStorage:
         return actor
 
 
+def _wait_until_visible(session: zenoh.Session, keys: Keys, deadline_s: float) -> None:
+    """Until the client sees storage's liveliness token (declared after its queryables), so a query
+    sent right away is not lost before the declarations have propagated."""
+    deadline = time.monotonic() + deadline_s
+    while time.monotonic() < deadline:
+        if any(r.ok is not None for r in session.liveliness().get(f"{keys.prefix}/alive/storage/*", timeout=1.0)):
+            return
+    raise AssertionError("the client session never saw the storage service")
+
+
 @contextmanager
 def running_storage(data_dir: Path, port: int, namespace: str) -> Iterator[RunningStorage]:
     storage_bus = BusConfig.loopback(port, namespace=namespace)
@@ -52,6 +64,7 @@ def running_storage(data_dir: Path, port: int, namespace: str) -> Iterator[Runni
         thread = threading.Thread(target=service.run, args=(stop,))
         thread.start()
         try:
+            _wait_until_visible(client_session, Keys(namespace), deadline_s=10.0)
             yield RunningStorage(config, service, metadata, client_session, client_bus)
         finally:
             stop.set()
