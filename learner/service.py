@@ -32,6 +32,7 @@ from wire.batches import BatchStream, BatchTimeout
 from wire.bus import BusConfig, declare_data_publisher
 from wire.keys import Keys
 from wire.messages import PolicyWeights, check_identifier
+from wire.nes import NesClient, NesError
 
 log = logging.getLogger(__name__)
 
@@ -99,6 +100,7 @@ class LearnerService:
         self._queryable = session.declare_queryable(self.keys.policy(config.policy_name), self._on_latest)
         self._status = session.declare_queryable(self.keys.status("learner", config.learner_id), self._on_status)
         self._token = session.liveliness().declare_token(self.keys.alive("learner", config.learner_id))
+        self.nes = NesClient(session, self.keys, timeout_s=5.0)
         self.stream = BatchStream(session, self.keys, config.sampler(), prefetch=config.prefetch, timeout_s=10.0)
         if self.learner.steps:
             self.publish()  # late joiners get the resumed weights at once
@@ -124,6 +126,10 @@ class LearnerService:
         self._latest = payload
         self._publisher.put(payload)
         self.published += 1
+        try:
+            self.nes.record(weights)  # the policies table: lineage queryable by SQL
+        except NesError as e:  # storage away: the broadcast stands, the row is missing
+            log.warning("learner: could not record v%d in NES: %s", weights.version, e)
         log.info("learner: published %s v%d", self.config.policy_name, weights.version)
         return weights
 

@@ -40,6 +40,7 @@ from wire.messages import (
     EpisodeEnd,
     EpisodeStart,
     Error,
+    PolicyWeights,
     RewardAnnotation,
     RewardModelRecord,
     RewardSketch,
@@ -153,7 +154,7 @@ class StorageService:
             query.reply_err(f"{type(e).__name__}: {e}".encode())
 
     def _on_nes_record(self, query: zenoh.Query) -> None:
-        """Store a RewardSketch, RewardModelRecord or RewardAnnotation; reply {"status": ...}."""
+        """Store a RewardSketch, RewardModelRecord, RewardAnnotation or PolicyWeights; reply {"status": ...}."""
         try:
             if query.payload is None:
                 raise WireError("message", "empty request")
@@ -162,6 +163,8 @@ class StorageService:
                 stored = self._record_sketch(msg)
             elif isinstance(msg, RewardModelRecord):
                 stored = self.metadata.add_reward_model(msg.task, msg.version, msg.num_sketches, json.loads(msg.metrics_json))
+            elif isinstance(msg, PolicyWeights):  # the policies table: name, version, step, hash (not the bytes)
+                stored = self.metadata.add_policy(msg.name, msg.version, msg.learner_step, msg.sha256)
             elif isinstance(msg, RewardAnnotation):
                 row = self.metadata.get_episode(msg.episode_id)
                 if row is not None and row.num_steps is not None and row.num_steps != len(msg.values):

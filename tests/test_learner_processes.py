@@ -46,5 +46,7 @@ def test_versions_rise_and_survive_a_learner_sigkill(tmp_path):
             mine = [v for a, v in rows if a == actor]
             assert mine == sorted(mine), f"{actor} went back to an older version: {mine}"
             assert mine[-1] > 0
+        policies = [v for (v,) in c.rows("SELECT version FROM policies WHERE name = 'reach' ORDER BY version")]
+        assert policies and all(v % 5 == 0 for v in policies) and step in policies  # every broadcast, by SQL
     finally:
         c.stop_all()

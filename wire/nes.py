@@ -20,9 +20,9 @@ import zenoh
 from wire import codec
 from wire.episode_file import EpisodeData, read_episode_file
 from wire.keys import Keys
-from wire.messages import EPISODE_ID_RE, RewardAnnotation, RewardModelRecord, RewardSketch
+from wire.messages import EPISODE_ID_RE, PolicyWeights, RewardAnnotation, RewardModelRecord, RewardSketch
 
-RECORD_TYPES = (RewardSketch, RewardModelRecord, RewardAnnotation)
+RECORD_TYPES = (RewardSketch, RewardModelRecord, RewardAnnotation, PolicyWeights)
 
 
 class NesError(RuntimeError):
@@ -60,8 +60,9 @@ class NesClient:
             raise ValueError(f"not an episode id: {episode_id!r}")
         return read_episode_file(self._ask(self.keys.nes_episode(), episode_id.encode()))
 
-    def record(self, msg: RewardSketch | RewardModelRecord | RewardAnnotation) -> str:
-        """Store a reward record; returns "stored", or "duplicate" if the store already had it."""
+    def record(self, msg: RewardSketch | RewardModelRecord | RewardAnnotation | PolicyWeights) -> str:
+        """Store a record (a policy version: its name, version, step and hash); returns "stored",
+        or "duplicate" if the store already had it."""
         if not isinstance(msg, RECORD_TYPES):
             raise TypeError(f"cannot record a {type(msg).__name__}")
         return json.loads(self._ask(self.keys.nes_record(), codec.encode(msg)))["status"]
