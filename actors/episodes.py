@@ -68,7 +68,7 @@ def run_episodes(task: str, policy_name: str, episodes: int, *, seed: int = 0, c
     try:
         for i in range(episodes):
             options = None if condition == "train" else {"eval_set": condition, "index": i % 10}
-            began, steps, start_id = time.perf_counter(), 0, None
+            began = time.perf_counter()
             for msg in run_episode(env, policy, actor_id=actor_id, seed=seed + i, condition=condition, reset_options=options):
                 sink.send(msg)
                 if isinstance(msg, EpisodeEnd):

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import json
 import signal
+import socket
 import threading
 
-from wire.bus import BusConfig
+from wire.bus import BusConfig, open_session
+from wire.keys import Keys
 
 DEFAULT_PORT = 7447
 
@@ -50,3 +53,19 @@ def stop_event_on_signals() -> threading.Event:
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
     return stop
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now (for benchmarks and tests)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def storage_status(endpoint: str, namespace: str, *, storage_id: str = "storage-0", timeout_s: float = 1.0) -> dict | None:
+    """The storage service's counters from its status queryable, or None if it does not answer (yet)."""
+    with open_session(BusConfig(namespace=namespace, connect=(endpoint,))) as session:
+        for reply in session.get(Keys(namespace).status("storage", storage_id), timeout=timeout_s):
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+    return None

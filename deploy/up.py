@@ -10,7 +10,6 @@ acknowledged: unacknowledged episodes stay in the actors' spools for the next ru
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import signal
 import subprocess
@@ -19,8 +18,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from wire.bus import BusConfig, open_session
-from wire.keys import Keys
+from deploy.common import storage_status
 
 log = logging.getLogger(__name__)
 
@@ -66,14 +64,6 @@ def _stop(procs: list[subprocess.Popen]) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
-
-
-def storage_status(endpoint: str, namespace: str, timeout_s: float = 1.0) -> dict | None:
-    with open_session(BusConfig(namespace=namespace, connect=(endpoint,))) as session:
-        for reply in session.get(Keys(namespace).status("storage", "storage-0"), timeout=timeout_s):
-            if reply.ok is not None:
-                return json.loads(reply.ok.payload.to_bytes())
-    return None
 
 
 def main(args: argparse.Namespace) -> int:

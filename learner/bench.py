@@ -12,20 +12,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+from deploy.common import free_port
+
 FLYWHEEL = [sys.executable, "-m", "deploy.cli"]
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def add_parser(bench_subparsers) -> None:
@@ -41,7 +37,7 @@ def add_parser(bench_subparsers) -> None:
 def bench_learner(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="flywheel-bench-learner-") as tmp:
         work = Path(tmp)
-        endpoint, namespace = f"tcp/127.0.0.1:{_free_port()}", "bench-learner"
+        endpoint, namespace = f"tcp/127.0.0.1:{free_port()}", "bench-learner"
         bus = ["--namespace", namespace, "--connect", endpoint]
         storage = subprocess.Popen([*FLYWHEEL, "storage", "--data-dir", str(work / "nes"), "--listen", endpoint,
                                     "--namespace", namespace], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

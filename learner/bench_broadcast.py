@@ -13,18 +13,14 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
-import socket
 import statistics
 import time
+
+from deploy.common import free_port
 
 POLICY = "bench"
 NAMESPACE = "bench-broadcast"
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _actor(endpoint: str, versions: int, ready, results) -> None:
@@ -84,7 +80,7 @@ def bench_broadcast(args: argparse.Namespace) -> int:
         policy_from_weights(codec.decode(payload, max_bytes=128 << 20))
     bare_s = (time.perf_counter() - began) / len(payloads)
 
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     ctx = mp.get_context("spawn")
     ready, results = ctx.Queue(), ctx.Queue()
     with open_session(BusConfig(mode="router", namespace=NAMESPACE, listen=(endpoint,))) as hub:

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import subprocess
 import sys
 import tempfile
@@ -26,14 +25,11 @@ from wire.keys import Keys
 from wire.messages import RewardModelRecord
 from wire.nes import NesClient, NesError
 
+from deploy.common import free_port
+
 FLYWHEEL = [sys.executable, "-m", "deploy.cli"]
 TASK = "lift_green"
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def add_parser(bench_subparsers) -> None:
@@ -51,7 +47,7 @@ def bench_annotate(args: argparse.Namespace) -> int:
     cameras = ",".join(model_config.cameras) if args.variant == "pixel" else "none"
     with tempfile.TemporaryDirectory(prefix="flywheel-bench-annotate-") as tmp:
         work = Path(tmp)
-        endpoint, namespace = f"tcp/127.0.0.1:{_free_port()}", "bench-annotate"
+        endpoint, namespace = f"tcp/127.0.0.1:{free_port()}", "bench-annotate"
         bus = ["--namespace", namespace]
         storage = subprocess.Popen([*FLYWHEEL, "storage", "--data-dir", str(work / "nes"), "--listen", endpoint, *bus],
                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

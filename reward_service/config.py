@@ -5,11 +5,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from wire.agent_config import VARIANTS  # the agent's two variants: state features, or cameras
 from wire.bus import BusConfig
 from wire.messages import check_identifier
-
-VARIANTS = ("state", "pixel")
-"""Reward network variants: proprio + privileged state (fast on CPU), or cameras + proprio."""
 
 
 @dataclass(frozen=True)

@@ -27,9 +27,9 @@ import torch
 from torch import nn
 
 from reward_service.config import VARIANTS
+from wire.agent_config import check_camera_encoder
 from wire.encoders import CameraEncoder, vector_embedding
 
-CAMERA_NAMES = ("front_left", "back_left", "wrist")
 
 
 @dataclass(frozen=True)
@@ -71,13 +71,7 @@ class RewardModelConfig:
         if self.variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
         if self.variant == "pixel":
-            if not self.cameras or len(set(self.cameras)) != len(self.cameras):
-                raise ValueError(f"the pixel variant needs distinct cameras, got {self.cameras}")
-            unknown = set(self.cameras) - set(CAMERA_NAMES)
-            if unknown:
-                raise ValueError(f"unknown cameras {sorted(unknown)}; the cage has {CAMERA_NAMES}")
-            if not self.resnet_channels or min(self.resnet_channels) < 1:
-                raise ValueError("resnet_channels must be positive and non-empty")
+            check_camera_encoder(self.cameras, self.resnet_channels)
         for name in ("proprio_dim", "privileged_dim", "embed_dim", "keypoints"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")

@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from deploy.common import free_port, storage_status
+
 PUBLISHER_COUNTS = (1, 2, 4, 8)
 
 
@@ -118,34 +120,15 @@ def _publisher(template: str, endpoint: str, namespace: str, actor_id: str, coun
                  "episode_ids": [m[0][0].episode_id for m in episodes]})
 
 
-def _storage_status(endpoint: str, namespace: str) -> dict | None:
-    from wire.bus import BusConfig, open_session
-    from wire.keys import Keys
-
-    with open_session(BusConfig(namespace=namespace, connect=(endpoint,))) as session:
-        for reply in session.get(Keys(namespace).status("storage", "storage-0"), timeout=1.0):
-            if reply.ok is not None:
-                return json.loads(reply.ok.payload.to_bytes())
-    return None
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def measure_service(template: Path, publishers: int, episodes: int, work: Path) -> dict:
     data_dir = work / f"nes-{publishers}"
-    endpoint, namespace = f"tcp/127.0.0.1:{_free_port()}", f"bench{publishers}"
+    endpoint, namespace = f"tcp/127.0.0.1:{free_port()}", f"bench{publishers}"
     storage = subprocess.Popen([sys.executable, "-m", "deploy.cli", "storage", "--data-dir", str(data_dir),
                                 "--namespace", namespace, "--listen", endpoint],
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 30
-        while _storage_status(endpoint, namespace) is None:
+        while storage_status(endpoint, namespace) is None:
             if time.monotonic() > deadline or storage.poll() is not None:
                 raise RuntimeError("storage did not start")
         ctx = mp.get_context("spawn")

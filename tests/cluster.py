@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import sqlite3
@@ -12,11 +11,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import zenoh
 
-from tests.conftest import free_port
-from wire.bus import BusConfig, open_session
-from wire.keys import Keys
+from deploy.common import free_port, storage_status
 
 ROOT = Path(__file__).resolve().parents[1]
 FLYWHEEL = [sys.executable, "-m", "deploy.cli"]
@@ -120,12 +116,7 @@ class Cluster:
             conn.close()
 
     def storage_status(self, storage_id: str = "storage-0", timeout_s: float = 5.0) -> dict | None:
-        conf = BusConfig(namespace=self.namespace, connect=(self.endpoint,))
-        with open_session(conf) as session:
-            for reply in session.get(Keys(self.namespace).status("storage", storage_id), timeout=timeout_s):
-                if reply.ok is not None:
-                    return json.loads(reply.ok.payload.to_bytes())
-        return None
+        return storage_status(self.endpoint, self.namespace, storage_id=storage_id, timeout_s=timeout_s)
 
     def kill(self, proc: subprocess.Popen) -> None:
         proc.send_signal(signal.SIGKILL)

@@ -391,7 +391,7 @@ def test_migrations_are_idempotent_and_upgrade_step_by_step(db_url, tmp_path):
 
 
 def test_older_code_refuses_newer_database(db_url, tmp_path):
-    with open_metadata(db_url, tmp_path) as s:
+    with open_metadata(db_url, tmp_path):
         pass
     if db_url is None:
         with sqlite3.connect(tmp_path / "nes.sqlite3") as raw:

@@ -20,6 +20,17 @@ CAMERA_NAMES = ("front_left", "back_left", "wrist")
 """Cameras of the cage (the pixel variant reads a subset)."""
 
 CRITIC_LOSSES = ("huber", "mse")
+
+
+def check_camera_encoder(cameras: tuple[str, ...], resnet_channels: tuple[int, ...]) -> None:
+    """The settings of `wire.encoders.CameraEncoder` every pixel network shares; ValueError if wrong."""
+    if not cameras or len(set(cameras)) != len(cameras):
+        raise ValueError(f"the pixel variant needs distinct cameras, got {cameras}")
+    unknown = set(cameras) - set(CAMERA_NAMES)
+    if unknown:
+        raise ValueError(f"unknown cameras {sorted(unknown)}; the cage has {CAMERA_NAMES}")
+    if not resnet_channels or min(resnet_channels) < 1:
+        raise ValueError("resnet_channels must be positive and non-empty")
 """TD losses of the non-distributional (scalar) critic ablation."""
 
 
@@ -86,13 +97,7 @@ class AgentConfig:
         if self.critic_loss not in CRITIC_LOSSES:
             raise ValueError(f"critic_loss must be one of {CRITIC_LOSSES}, got {self.critic_loss!r}")
         if self.variant == "pixel":
-            if not self.cameras or len(set(self.cameras)) != len(self.cameras):
-                raise ValueError(f"the pixel variant needs distinct cameras, got {self.cameras}")
-            unknown = set(self.cameras) - set(CAMERA_NAMES)
-            if unknown:
-                raise ValueError(f"unknown cameras {sorted(unknown)}; the cage has {CAMERA_NAMES}")
-            if not self.resnet_channels or min(self.resnet_channels) < 1:
-                raise ValueError("resnet_channels must be positive and non-empty")
+            check_camera_encoder(self.cameras, self.resnet_channels)
         if self.num_atoms < 2:
             raise ValueError(f"num_atoms must be >= 2, got {self.num_atoms}")
         if not (math.isfinite(self.v_min) and math.isfinite(self.v_max) and self.v_min < self.v_max):
