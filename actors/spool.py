@@ -62,10 +62,12 @@ class Spool:
         elif self._part is None or getattr(msg, "episode_id", None) != self._part_id:
             raise RuntimeError("message for an episode that is not in progress")
         self._part.write(FRAME.pack(len(payload)) + payload)
+        # Every frame reaches the OS before it is published, so a SIGKILLed actor's `.part` holds all
+        # it sent (fsync on top guards against a machine crash; the start and end always get one).
+        self._part.flush()
         if isinstance(msg, EpisodeEnd):
             self._seal()
-        elif self.fsync_batches:
-            self._part.flush()
+        elif self.fsync_batches or isinstance(msg, EpisodeStart):
             os.fsync(self._part.fileno())
         return payload
 

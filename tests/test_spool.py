@@ -73,7 +73,7 @@ def test_sigkill_mid_episode_leaves_a_recoverable_part(tmp_path):
         import os, signal
         from actors.spool import Spool
         from tests import samples
-        spool = Spool({str(tmp_path)!r}, fsync_batches=True)
+        spool = Spool({str(tmp_path)!r})  # the default, as actors run it
         eid = samples.episode_id(6)
         spool.append(samples.start(eid=eid))
         spool.append(samples.batch(eid=eid, first_step=0, n=4))
