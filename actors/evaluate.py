@@ -17,6 +17,7 @@ from actors.main import policy_name
 from actors.service import ActorService
 from deploy.common import add_bus_arguments, bus_config, stop_event_on_signals
 from wire.bus import open_session
+from wire.telemetry import Telemetry
 
 log = logging.getLogger(__name__)
 
@@ -44,16 +45,18 @@ def main(args: argparse.Namespace) -> int:
     bus = bus_config(args)
     stop = stop_event_on_signals()
     rates, versions, left = {}, set(), 0
+    telemetry = Telemetry.from_env(args.actor_id)
     with open_session(bus, stop=stop) as session:
         for condition in sets:
             config = ActorConfig(bus=bus, actor_id=args.actor_id, task=args.task, policy=args.policy,
                                  episodes=10 * args.repeats, cameras=(), condition=condition,
                                  episode_type="evaluation", spool_dir=args.spool_dir)
-            service = ActorService(config, session)
+            service = ActorService(config, session, telemetry)
             try:
                 left += service.run(stop)
                 rates[condition] = sum(service.successes) / max(1, len(service.successes))
                 versions.add(service.policy_version)
+                telemetry.evaluation(condition, service.policy_version, rates[condition])
             finally:
                 service.close()
             if stop.is_set():

@@ -174,7 +174,10 @@ def run_episode(
     while True:
         last = step_type == StepType.LAST
         action = np.zeros(action_dim, np.float32) if last else np.asarray(policy.act(obs), np.float32).reshape(action_dim)
-        rows.add(step_type, reward, discount, _as_streams(obs, env.observation_space, names), info, action, Actor.POLICY)
+        # A policy that can hand over to a person says who chose this step's action (actors.teleop);
+        # the LAST row, where nothing is chosen, records whoever held the controls.
+        acted_by = getattr(policy, "acted_by", Actor.POLICY)
+        rows.add(step_type, reward, discount, _as_streams(obs, env.observation_space, names), info, action, acted_by)
         if last or len(rows) == batch_steps:
             yield rows.to_batch(episode_id, batch_index, first_step)
             first_step, batch_index, rows = first_step + len(rows), batch_index + 1, _Rows()

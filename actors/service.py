@@ -10,7 +10,9 @@ when storage (re)appears on the bus, after `resend_after_s` without an answer, a
 
 from __future__ import annotations
 
+import json
 import logging
+import os
 import queue
 import threading
 import time
@@ -29,13 +31,15 @@ from wire.bus import put_data
 from wire.errors import WireError
 from wire.keys import Keys
 from wire.messages import Ack, AckStatus, EpisodeEnd, EpisodeStart, Message, StepBatch
+from wire.telemetry import Telemetry
 
 log = logging.getLogger(__name__)
 
 
 class ActorService:
-    def __init__(self, config: ActorConfig, session: zenoh.Session) -> None:
+    def __init__(self, config: ActorConfig, session: zenoh.Session, telemetry: Telemetry | None = None) -> None:
         self.config = config
+        self.telemetry = telemetry or Telemetry.from_env(config.actor_id)  # live view (docs/RERUN.md)
         self.session = session
         self.keys = Keys(config.bus.namespace)
         self.spool = Spool(config.spool_dir / config.actor_id)
@@ -52,21 +56,47 @@ class ActorService:
             f"{self.keys.prefix}/alive/storage/*", self._on_storage_liveliness, history=True
         )
         self._token = session.liveliness().declare_token(self.keys.alive("actor", config.actor_id))
-        self._env = CageEnv(task=config.task, cameras=config.cameras, condition=config.condition)
-        if config.policy.startswith(AGENT_PREFIX):
+        self.steps = 0  # environment steps produced by this process
+        self._began = time.monotonic()
+        self._status = session.declare_queryable(self.keys.status("actor", config.actor_id), self._on_status)
+        self._env = self.make_env()
+        self._policy = self.make_policy()
+        self._copy = McapDirectorySink(config.record_dir) if config.record_dir else None
+
+    # --- what a variant of the actor may change (actors.teleop wraps both) ---------------------
+    def make_env(self):
+        return CageEnv(task=self.config.task, cameras=self.config.cameras, condition=self.config.condition)
+
+    def make_policy(self):
+        if self.config.policy.startswith(AGENT_PREFIX):
             from actors.policies.agent import AgentPolicy  # torch: only for agent actors
 
-            self._policy = AgentPolicy(config.policy[len(AGENT_PREFIX):], session, self.keys)
-        else:
-            self._policy = make_policy(config.policy, config.task, config.seed)
-        self._copy = McapDirectorySink(config.record_dir) if config.record_dir else None
+            return AgentPolicy(self.config.policy[len(AGENT_PREFIX):], self.session, self.keys)
+        return make_policy(self.config.policy, self.config.task, self.config.seed)
+
+    def episode_messages(self, seed: int, options: dict | None) -> Iterator[Message]:
+        """One episode's messages, as they are spooled and published."""
+        return run_episode(self._env, self._policy, actor_id=self.config.actor_id, seed=seed,
+                           condition=self.config.condition, reset_options=options,
+                           episode_type=self.config.episode_type, batch_steps=self.config.batch_steps)
 
     @property
     def policy_version(self) -> int:
         """The version the current policy records on its episodes (0 for scripted policies)."""
         return getattr(self._policy, "version", 0)
 
+    def status(self) -> dict:
+        """What `flywheel up` and other tools see on the actor's status key."""
+        elapsed = max(time.monotonic() - self._began, 1e-9)
+        return {"actor_id": self.config.actor_id, "policy": self.config.policy, "task": self.config.task,
+                "episodes": self.episodes_done, "acknowledged": self.acked, "in_spool": len(self.spool),
+                "successes": sum(self.successes), "steps": self.steps, "steps_per_s": self.steps / elapsed,
+                "policy_version": self.policy_version, "pid": os.getpid()}
+
     # --- bus callbacks (Zenoh threads): hand over to the actor loop ---------------------------
+    def _on_status(self, query: zenoh.Query) -> None:
+        query.reply(self.keys.status("actor", self.config.actor_id), json.dumps(self.status()).encode())  # its own key: who answers a wildcard
+
     def _on_ack(self, sample: zenoh.Sample) -> None:
         try:
             ack = codec.decode(sample.payload.to_bytes())
@@ -128,13 +158,14 @@ class ActorService:
         """Stream one episode; False if stopped mid-way (the spool then seals it as aborted)."""
         seed = self.config.seed + index
         options = None if self.config.condition == "train" else {"eval_set": self.config.condition, "index": index % 10}
-        for msg in run_episode(self._env, self._policy, actor_id=self.config.actor_id, seed=seed,
-                               condition=self.config.condition, reset_options=options,
-                               episode_type=self.config.episode_type, batch_steps=self.config.batch_steps):
+        for msg in self.episode_messages(seed, options):
             payload = self.spool.append(msg)
             self._publish(msg, payload)
+            self.telemetry.actor_message(self.config.actor_id, msg)
             if self._copy is not None:
                 self._copy.send(msg)
+            if isinstance(msg, StepBatch):
+                self.steps += msg.num_steps
             if isinstance(msg, EpisodeEnd):
                 self._last_sent[msg.episode_id] = time.monotonic()
                 self.successes.append(msg.env_success)
@@ -179,6 +210,8 @@ class ActorService:
             self._copy.close()
         self.spool.close()
         self._env.close()
+        self.telemetry.flush()
+        self._status.undeclare()
         self._token.undeclare()
         self._storage_watch.undeclare()
         self._ack_sub.undeclare()

@@ -9,12 +9,14 @@ import sys
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from actors import bench, episodes, evaluate
+    from actors import bench, bench_telemetry, episodes, evaluate
     from actors import main as actor_main
-    from deploy import up
+    from actors.teleop import main as teleop_main
+    from deploy import rerun_screenshot, up
     from learner import bench as bench_learner
     from learner import bench_broadcast
     from learner import main as learner_main
+    from learner import online_experiment
     from storage_service import bench_ingest, bench_query, query_cli
     from reward_service import bench_annotate
     from reward_service import main as reward_main
@@ -27,12 +29,15 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_parser(sub)
     episodes.add_parser(sub)
     actor_main.add_parser(sub)
+    teleop_main.add_parser(sub)
     evaluate.add_parser(sub)
     storage_main.add_parser(sub)
     learner_main.add_parser(sub)
+    online_experiment.add_parser(sub)
     query_cli.add_parsers(sub)
     reward_main.add_parsers(sub)
     sketch_cli.add_parser(sub)
+    rerun_screenshot.add_parser(sub)
     benches = sub.add_parser("bench", help="benchmarks; each prints one JSON object as its last line")
     which = benches.add_subparsers(dest="bench", required=True)
     bench.add_parser(which)
@@ -41,6 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench_annotate.add_parser(which)
     bench_learner.add_parser(which)
     bench_broadcast.add_parser(which)
+    bench_telemetry.add_parser(which)
     return parser
 
 

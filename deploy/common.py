@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import signal
 import socket
@@ -69,3 +70,17 @@ def storage_status(endpoint: str, namespace: str, *, storage_id: str = "storage-
             if reply.ok is not None:
                 return json.loads(reply.ok.payload.to_bytes())
     return None
+
+
+def die_with_parent() -> None:
+    """Run in a child between fork and exec (`preexec_fn`): it gets SIGTERM when its parent dies (Linux
+    PR_SET_PDEATHSIG), so a SIGKILLed `flywheel up` leaves no orphans holding ports; and SIGINT/SIGTERM
+    act by default again (a shell's background job inherits SIGINT ignored, and the `rerun` hub is
+    stopped with SIGINT)."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            libc.signal(signum, 0)  # SIG_DFL; libc, not signal.signal: no Python-level handler state here
+    except (OSError, AttributeError):
+        pass

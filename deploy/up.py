@@ -1,115 +1,628 @@
-"""`flywheel up`: the local cluster as separate OS processes, on embedded defaults.
+"""`flywheel up`: the whole cycle as separate OS processes on one machine, supervised.
 
-Now: one storage service (SQLite and MCAP files under `<data-dir>`) listening on loopback, and N
-actor processes streaming their episodes to it; the run ends when every actor has produced its
-episodes and storage has acknowledged them all. The reward service and learner join as they are
-built. Ctrl-C (SIGINT) or SIGTERM stops every process within a few seconds, losing nothing
-acknowledged: unacknowledged episodes stay in the actors' spools for the next run.
+Processes (each also runnable alone, with the same flags, on another machine):
+  storage      the NES hub: Zenoh router on loopback, SQLite + MCAP files under <data-dir>
+  sketcher     `flywheel oracle-sketch --follow`: stands in for people at `flywheel sketch`
+  reward       trains the task's reward model from the sketches, annotates every stored episode
+  learner      fixed-ratio batches from NES with the learned rewards, D4PG updates, weights broadcast
+  actor-<i>    one per actor: scripted experts, random_watcher, agent:<task> (the learner's policy)
+
+The embedded defaults are a short run that ends by itself: it ends when every process with a finite
+amount of work (actors with an episode count, a learner with a step count) has exited 0, after the
+reward service has annotated what was stored (at most `settle_s`). Processes without an end (storage,
+reward, sketcher, `forever` actors) are then stopped. A process that dies is restarted with
+exponential backoff (0.5 s doubling to 10 s, reset after 30 s of running), and the event is printed.
+Ctrl-C or SIGTERM stops everything in order: producers first (actors seal and drain their spools),
+storage last; nothing acknowledged is lost. Children run in their own process group (a terminal's
+Ctrl-C reaches only `up`, which orders the shutdown) and get SIGTERM if `up` itself dies.
+
+Everything the run writes goes under --data-dir: the store, spools, logs/, learner/, reward_models/,
+up-status.json (what the status line shows, machine-readable) and run.rrd (the Rerun recording).
+A TOML file (--config) can set everything; flags override it. See docs/CLUSTER.md.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import os
 import signal
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+import tomllib
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
-from deploy.common import storage_status
+from deploy.common import die_with_parent
+from wire.bus import BusConfig, open_session
+from wire.keys import Keys
 
 log = logging.getLogger(__name__)
 
-DEFAULT_ACTORS = ("expert", "random_watcher")
-STOP_GRACE_S = 5.0
-FLYWHEEL = [sys.executable, "-m", "deploy.cli"]
+FLYWHEEL = (sys.executable, "-m", "deploy.cli")
+ROLES = ("storage", "sketcher", "reward", "learner", "actor")
+BACKOFF_FIRST_S, BACKOFF_MAX_S, STABLE_AFTER_S = 0.5, 10.0, 30.0
+PRODUCER_GRACE_S = 8.0  # actors: finish the step, seal the episode, drain 3 s
+STORAGE_GRACE_S = 6.0
+
+
+# ---------------------------------------------------------------------------------------------------
+# configuration
 
 
 @dataclass(frozen=True)
-class ActorPlan:
-    actor_id: str
+class ActorGroup:
     policy: str
-    task: str
-    episodes: int
-    seed: int
+    episodes: int | None = 2  # None: forever (stopped when the finite work is done)
+    count: int = 1
+    task: str | None = None  # None: the cluster's task
+
+
+@dataclass(frozen=True)
+class RewardSettings:
+    enabled: bool = True
+    variant: str = "state"
+    min_sketches: int = 6
+    retrain_every: int = 20
+    train_steps: int = 300
+
+
+@dataclass(frozen=True)
+class SketcherSettings:
+    enabled: bool = True
+    annotators: int = 1
+
+
+@dataclass(frozen=True)
+class LearnerSettings:
+    enabled: bool = True
+    steps: int | None = 200  # None: forever
+    publish_every: int = 50
+    batch_size: int = 16
+    sequence_length: int = 10
+    reward_source: str | None = None  # None: the reward model's annotations when a reward service runs, else env
+
+
+DEFAULT_ACTORS = (ActorGroup("expert", 3), ActorGroup("random_watcher", 2), ActorGroup("agent", None))
+
+
+@dataclass(frozen=True)
+class ClusterConfig:
+    task: str = "lift_green"
+    cameras: str = "all"
+    namespace: str = "local"
+    port: int = 7447
+    settle_s: float = 30.0
+    status_every_s: float = 3.0
+    rerun: bool = True  # every process logs into one Rerun recording, saved to <data-dir>/run.rrd
+    actors: tuple[ActorGroup, ...] = DEFAULT_ACTORS
+    reward: RewardSettings = field(default_factory=RewardSettings)
+    sketcher: SketcherSettings = field(default_factory=SketcherSettings)
+    learner: LearnerSettings = field(default_factory=LearnerSettings)
+
+    def __post_init__(self) -> None:
+        if not self.actors:
+            raise ValueError("a cluster needs at least one actor")
+        for group in self.actors:
+            if group.count < 1:
+                raise ValueError(f"actors: count must be at least 1, got {group.count}")
+            if group.episodes is not None and group.episodes < 1:
+                raise ValueError(f"actors: episodes must be at least 1 or 'forever', got {group.episodes}")
+
+    def policy_of(self, group: ActorGroup) -> str:
+        """`agent` alone means the learner's policy for the cluster's task."""
+        return f"agent:{self.task}" if group.policy == "agent" else group.policy
+
+    @property
+    def reward_source(self) -> str:
+        if self.learner.reward_source is not None:
+            return self.learner.reward_source
+        return f"annotation:{self.task}:latest" if self.reward.enabled else "env"
+
+
+def _episodes(value) -> int | None:
+    if value in (None, "forever"):
+        return None
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ValueError(f"episodes/steps must be an integer or 'forever', got {value!r}")
+    return value
+
+
+def _section(cls, table: dict, name: str):
+    known = {f.name for f in fields(cls)}
+    unknown = set(table) - known
+    if unknown:
+        raise ValueError(f"[{name}]: unknown setting {sorted(unknown)[0]!r} (known: {', '.join(sorted(known))})")
+    if "steps" in table:
+        table = {**table, "steps": _episodes(table["steps"])}
+    return cls(**table)
+
+
+def config_from_toml(text: str) -> ClusterConfig:
+    """A ClusterConfig from TOML text; unknown keys are errors, so a typo never goes unnoticed."""
+    data = tomllib.loads(text)
+    sections = {"reward": RewardSettings, "sketcher": SketcherSettings, "learner": LearnerSettings}
+    kwargs = {}
+    for key, value in data.items():
+        if key in sections:
+            kwargs[key] = _section(sections[key], value, key)
+        elif key == "actors":
+            kwargs["actors"] = tuple(
+                ActorGroup(**{**a, "episodes": _episodes(a.get("episodes", 2))}) if set(a) <= {f.name for f in fields(ActorGroup)}
+                else _bad_actor(a) for a in value)
+        elif key in {f.name for f in fields(ClusterConfig)}:
+            kwargs[key] = value
+        else:
+            raise ValueError(f"unknown setting {key!r}")
+    return ClusterConfig(**kwargs)
+
+
+def _bad_actor(table: dict):
+    unknown = set(table) - {f.name for f in fields(ActorGroup)}
+    raise ValueError(f"[[actors]]: unknown setting {sorted(unknown)[0]!r}")
+
+
+def parse_actor_list(text: str, episodes: int | None) -> tuple[ActorGroup, ...]:
+    """`expert,random_watcher,agent*2` -> actor groups with `episodes` each (agent ones run until the end)."""
+    groups = []
+    for item in (x.strip() for x in text.split(",")):
+        if not item:
+            continue
+        policy, _, count = item.partition("*")
+        groups.append(ActorGroup(policy, None if policy.startswith("agent") else episodes, int(count or 1)))
+    return tuple(groups)
+
+
+# ---------------------------------------------------------------------------------------------------
+# the processes
+
+
+@dataclass(frozen=True)
+class ProcessSpec:
+    name: str
+    role: str
+    argv: tuple[str, ...]
+    finite: bool  # it exits 0 when its work is done; the others run until stopped
+
+
+def plan(config: ClusterConfig, data_dir: Path) -> list[ProcessSpec]:
+    """The processes of the cluster, in start order."""
+    endpoint = f"tcp/127.0.0.1:{config.port}"
+    client = ("--connect", endpoint, "--namespace", config.namespace)
+    specs = [ProcessSpec("storage", "storage", ("storage", "--data-dir", str(data_dir), "--listen", endpoint,
+                                                "--namespace", config.namespace), False)]
+    if config.sketcher.enabled:
+        specs.append(ProcessSpec("sketcher", "sketcher", (
+            "oracle-sketch", "--follow", "--task", config.task, "--annotators", str(config.sketcher.annotators),
+            *client), False))
+    if config.reward.enabled:
+        r = config.reward
+        specs.append(ProcessSpec("reward", "reward", (
+            "reward", "--tasks", config.task, "--model-dir", str(data_dir / "reward_models"), "--variant", r.variant,
+            "--min-sketches", str(r.min_sketches), "--retrain-every", str(r.retrain_every),
+            "--train-steps", str(r.train_steps), *client), False))
+    if config.learner.enabled:
+        lc = config.learner
+        specs.append(ProcessSpec("learner", "learner", (
+            "learner", "--policy-name", config.task, "--task", config.task, "--reward-source", config.reward_source,
+            "--checkpoint-dir", str(data_dir / "learner"), "--publish-every", str(lc.publish_every),
+            "--steps", "forever" if lc.steps is None else str(lc.steps), "--batch-size", str(lc.batch_size),
+            "--sequence-length", str(lc.sequence_length), *client), lc.steps is not None))
+    i = 0
+    for group in config.actors:
+        for _ in range(group.count):
+            policy = config.policy_of(group)
+            specs.append(ProcessSpec(f"actor-{i}", "actor", (
+                "actor", "--actor-id", f"actor-{i}", "--policy", policy, "--task", group.task or config.task,
+                "--episodes", "forever" if group.episodes is None else str(group.episodes), "--seed", str(1000 * i),
+                "--cameras", config.cameras, "--spool-dir", str(data_dir / "spool"), *client), group.episodes is not None))
+            i += 1
+    return specs
+
+
+class Managed:
+    """One supervised process: its current OS process, restarts and exits."""
+
+    def __init__(self, spec: ProcessSpec, log_path: Path, env: dict[str, str],
+                 command: tuple[str, ...] = (*FLYWHEEL, "--log-level", "INFO")) -> None:
+        self.spec, self.log_path, self.env, self.command = spec, log_path, env, command
+        self.proc: subprocess.Popen | None = None
+        self.restarts = 0
+        self.exits: list[int] = []
+        self.done = False  # a finite process that exited 0
+        self.started_at = 0.0
+        self.restart_at: float | None = None
+        self._backoff = BACKOFF_FIRST_S
+
+    @property
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def start(self) -> None:
+        with open(self.log_path, "ab") as out:
+            self.proc = subprocess.Popen([*self.command, *self.spec.argv], stdout=out,
+                                         stderr=subprocess.STDOUT, env=self.env, process_group=0,
+                                         preexec_fn=die_with_parent)
+        self.started_at = time.monotonic()
+        self.restart_at = None
+
+    def signal(self, signum: int) -> None:
+        if self.alive:
+            try:
+                self.proc.send_signal(signum)
+            except ProcessLookupError:
+                pass
+
+
+class Supervisor:
+    """Starts the processes, restarts the ones that die, and stops them in order."""
+
+    def __init__(self, specs: list[ProcessSpec], logs: Path, env: dict[str, str], events_path: Path,
+                 command: tuple[str, ...] = (*FLYWHEEL, "--log-level", "INFO")) -> None:
+        self.processes = {s.name: Managed(s, logs / f"{s.name}.log", env, command) for s in specs}
+        self.events: list[str] = []
+        self._events_path = events_path
+        self.stopping = False
+
+    def event(self, text: str) -> None:
+        line = f"{time.strftime('%H:%M:%S')} {text}"
+        self.events.append(line)
+        print(f"event: {text}", flush=True)
+        with open(self._events_path, "a") as f:
+            f.write(line + "\n")
+
+    def start(self, names: list[str] | None = None) -> None:
+        for name, m in self.processes.items():
+            if names is None or name in names:
+                m.start()
+
+    def poll(self) -> None:
+        """Notice exits; restart what died (after its backoff) unless it finished its work."""
+        now = time.monotonic()
+        for name, m in self.processes.items():
+            if m.done or self.stopping:
+                continue
+            if m.restart_at is not None:
+                if now >= m.restart_at:
+                    m.restarts += 1
+                    m.start()
+                continue
+            code = m.proc.poll() if m.proc is not None else None
+            if code is None:
+                continue
+            m.exits.append(code)
+            if code == 0 and m.spec.finite:
+                m.done = True
+                self.event(f"{name} finished its work")
+                continue
+            if now - m.started_at >= STABLE_AFTER_S:
+                m._backoff = BACKOFF_FIRST_S
+            delay, m._backoff = m._backoff, min(m._backoff * 2, BACKOFF_MAX_S)
+            m.restart_at = now + delay
+            self.event(f"{name} exited ({_describe(code)}); restarting in {delay:.1f} s (restart {m.restarts + 1}, "
+                       f"log {m.log_path})")
+
+    def finite_work_done(self) -> bool:
+        finite = [m for m in self.processes.values() if m.spec.finite]
+        return bool(finite) and all(m.done for m in finite)
+
+    def stop(self) -> None:
+        """Producers first, storage last; SIGKILL whatever outlives its grace."""
+        self.stopping = True
+        groups = ([m for m in self.processes.values() if m.spec.role != "storage"],
+                  [m for m in self.processes.values() if m.spec.role == "storage"])
+        for group, grace in zip(groups, (PRODUCER_GRACE_S, STORAGE_GRACE_S)):
+            for m in group:
+                m.signal(signal.SIGTERM)
+            deadline = time.monotonic() + grace
+            for m in group:
+                if m.proc is None:
+                    continue
+                try:
+                    m.proc.wait(timeout=max(0.05, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    self.event(f"{m.spec.name} did not stop within {grace:.0f} s; killed")
+                    m.proc.kill()
+                    m.proc.wait()
+
+    def snapshot(self, statuses: dict[str, dict]) -> dict:
+        return {name: {"role": m.spec.role, "pid": m.proc.pid if m.proc else None, "alive": m.alive,
+                       "restarts": m.restarts, "exits": m.exits, "done": m.done,
+                       "status": statuses.get(name)} for name, m in self.processes.items()}
+
+
+def _describe(code: int) -> str:
+    if code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"signal {-code}"
+    return f"exit code {code}"
+
+
+# ---------------------------------------------------------------------------------------------------
+# status
+
+
+class StatusBoard:
+    """Every process's status queryable (flywheel/<ns>/status/<role>/<id>), read over one client session."""
+
+    def __init__(self, endpoint: str, namespace: str) -> None:
+        self.keys = Keys(namespace)
+        self._session_cm = open_session(BusConfig(namespace=namespace, mode="client", connect=(endpoint,)))
+        self.session = self._session_cm.__enter__()
+
+    def read(self, timeout_s: float = 1.0) -> dict[str, dict]:
+        """{process name: its status}; storage is `storage`, the reward service `reward`, actors by id."""
+        out = {}
+        for reply in self.session.get(self.keys.all_status(), timeout=timeout_s):
+            if reply.ok is None:
+                continue
+            role, process_id = str(reply.ok.key_expr).split("/")[-2:]
+            try:
+                body = json.loads(reply.ok.payload.to_bytes())
+            except ValueError:
+                continue
+            out[{"storage": "storage", "reward": "reward", "learner": "learner"}.get(role, process_id)] = body
+        return out
+
+    def nes(self):
+        from wire.nes import NesClient
+
+        return NesClient(self.session, self.keys, timeout_s=5.0)
+
+    def close(self) -> None:
+        self._session_cm.__exit__(None, None, None)
+
+
+def status_line(elapsed_s: float, supervisor: Supervisor, statuses: dict[str, dict]) -> str:
+    parts = [f"{elapsed_s:6.0f}s"]
+    for name, m in supervisor.processes.items():
+        s = statuses.get(name) or {}
+        state = "done" if m.done else ("up" if m.alive else "DOWN")
+        restarts = f" r{m.restarts}" if m.restarts else ""
+        if m.spec.role == "storage" and s:
+            detail = f"{s.get('stored', 0)} stored, {s.get('steps_stored', 0)} steps"
+        elif m.spec.role == "reward" and s:
+            detail = f"{s.get('models_trained', 0)} models, {s.get('annotations_stored', 0)} annotated"
+        elif m.spec.role == "learner" and s:
+            loss = f" critic {s['critic_loss']:.3f}" if "critic_loss" in s else ""
+            detail = f"step {int(s.get('steps', 0))}{_of(m.spec, '--steps')}{loss}" + (" (waiting for data)" if s.get("waiting_for") else "")
+        elif m.spec.role == "actor" and s:
+            version = f" v{s['policy_version']}" if s.get("policy", "").startswith("agent:") else ""
+            detail = f"{s.get('episodes', 0)}{_of(m.spec, '--episodes')} ep {s.get('steps_per_s', 0):.0f} st/s{version}"
+        else:
+            detail = ""
+        parts.append(f"{name} {state}{restarts}" + (f": {detail}" if detail else ""))
+    return " | ".join(parts)
+
+
+def _of(spec: ProcessSpec, flag: str) -> str:
+    """'/N' for a process with N units of work (its progress), '' for one that runs until stopped."""
+    value = spec.argv[spec.argv.index(flag) + 1] if flag in spec.argv else "forever"
+    return "" if value == "forever" else f"/{value}"
+
+
+ANNOTATION_BACKLOG_SQL = (
+    "SELECT count(*) FROM episodes e WHERE e.complete AND e.file_path <> '' AND NOT EXISTS ("
+    "SELECT 1 FROM reward_annotations a WHERE a.episode_id = e.episode_id AND a.task = ? AND a.version = "
+    "(SELECT max(version) FROM reward_models WHERE task = ?))"
+)
+
+
+def annotation_backlog(board: StatusBoard, task: str) -> int | None:
+    """Complete stored episodes without an annotation by the task's newest reward model; None if unknown."""
+    try:
+        if not board.nes().query("SELECT 1 FROM reward_models WHERE task = ?", [task]).rows:
+            return None
+        return int(board.nes().query(ANNOTATION_BACKLOG_SQL, [task, task]).rows[0][0])
+    except Exception as e:  # storage busy or away: unknown this round
+        log.info("up: annotation backlog unknown: %s", e)
+        return None
+
+
+def _write_json(path: Path, body: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(body, indent=1, default=str))
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------------------------------------
+# the command
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("up", help="run the local cluster on embedded defaults (storage + actor processes)")
-    p.add_argument("--data-dir", default="data", help="where everything the run writes goes (default ./data)")
-    p.add_argument("--task", default="lift_green")
-    p.add_argument("--actors", default=",".join(DEFAULT_ACTORS),
-                   help="comma-separated policy of each actor process (default: expert,random_watcher)")
-    p.add_argument("--episodes", type=int, default=2, help="episodes per actor (default 2)")
-    p.add_argument("--cameras", default="all", help="all | none | comma-separated cameras")
-    p.add_argument("--port", type=int, default=7447, help="storage's loopback port (default 7447)")
-    p.add_argument("--namespace", default="local")
+    p = subparsers.add_parser("up", help="run the whole cluster on this machine (storage, sketcher, reward, learner, "
+                                         "actors), supervised; a short run on the embedded defaults")
+    p.add_argument("--data-dir", default="data", help="everything the run writes goes here (default ./data)")
+    p.add_argument("--config", metavar="TOML", help="cluster config file (docs/CLUSTER.md); flags override it")
+    p.add_argument("--task", help="target task (default lift_green)")
+    p.add_argument("--actors", metavar="LIST",
+                   help="actor policies, e.g. expert,random_watcher,agent*2 (agent = the learner's policy, runs until "
+                        "the end); default expert,random_watcher,agent")
+    p.add_argument("--episodes", type=_count_arg, help="episodes per scripted actor (default 2-3), or forever")
+    p.add_argument("--learner-steps", type=_count_arg, help="learner updates (default 200), or forever")
+    p.add_argument("--cameras", help="all | none | comma-separated cameras (default all)")
+    p.add_argument("--no-reward", action="store_true", help="no reward service or sketcher (the learner uses env rewards)")
+    p.add_argument("--no-learner", action="store_true", help="no learner (actors and storage only)")
+    p.add_argument("--port", type=int, help="storage's loopback port (default 7447)")
+    p.add_argument("--namespace")
+    p.add_argument("--status-every-s", type=float, help="seconds between status lines (default 3)")
+    p.add_argument("--viewer", action="store_true", help="open Rerun's native viewer on the run (needs a display)")
+    p.add_argument("--web", action="store_true", help="serve Rerun's web viewer on loopback and print its address")
+    p.add_argument("--no-rerun", action="store_true", help="no Rerun recording (no run.rrd)")
     p.set_defaults(func=main)
+
+
+def _count_arg(text: str) -> int | str:
+    """An integer >= 1, or the string 'forever' (kept apart from an absent flag, which is None)."""
+    if text == "forever":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: an integer or 'forever'") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: at least 1")
+    return value
+
+
+def config_from_args(args: argparse.Namespace) -> ClusterConfig:
+    config = config_from_toml(Path(args.config).read_text()) if args.config else ClusterConfig()
+    changes = {k: getattr(args, k) for k in ("task", "cameras", "port", "namespace", "status_every_s")
+               if getattr(args, k) is not None}
+    config = replace(config, **changes)
+    if args.actors is not None or args.episodes is not None:
+        text = args.actors if args.actors is not None else ",".join(
+            f"{g.policy}*{g.count}" for g in config.actors)
+        episodes = {None: 2, "forever": None}.get(args.episodes, args.episodes)
+        if args.actors is None:  # only the count changes
+            config = replace(config, actors=tuple(g if g.episodes is None else replace(g, episodes=episodes)
+                                                  for g in config.actors))
+        else:
+            config = replace(config, actors=parse_actor_list(text, episodes))
+    if args.no_rerun:
+        config = replace(config, rerun=False)
+    if args.no_reward:
+        config = replace(config, reward=replace(config.reward, enabled=False),
+                         sketcher=replace(config.sketcher, enabled=False))
+    if args.no_learner:
+        config = replace(config, learner=replace(config.learner, enabled=False),
+                         actors=tuple(g for g in config.actors if not g.policy.startswith("agent")) or config.actors)
+    if args.learner_steps is not None:
+        steps = None if args.learner_steps == "forever" else args.learner_steps
+        config = replace(config, learner=replace(config.learner, steps=steps))
+    return config
 
 
 def _interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
-def _stop(procs: list[subprocess.Popen]) -> None:
-    for proc in procs:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-    deadline = time.monotonic() + STOP_GRACE_S
-    for proc in procs:
-        try:
-            proc.wait(timeout=max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
 def main(args: argparse.Namespace) -> int:
-    data_dir = Path(args.data_dir)
-    data_dir.mkdir(parents=True, exist_ok=True)
-    logs = data_dir / "logs"
-    logs.mkdir(exist_ok=True)
-    endpoint = f"tcp/127.0.0.1:{args.port}"
-    bus = ["--namespace", args.namespace]
-    plans = [ActorPlan(f"actor-{i}", policy, args.task, args.episodes, seed=1000 * i)
-             for i, policy in enumerate(p for p in args.actors.split(",") if p)]
-    print(f"flywheel up: storage + {len(plans)} actors ({', '.join(p.policy for p in plans)}), "
-          f"{args.episodes} episodes each of {args.task}; data in {data_dir}", flush=True)
-    previous = signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM stops the cluster like Ctrl-C
-    procs: list[subprocess.Popen] = []
-    began = time.monotonic()
+    from actors.episodes import parse_cameras
+
     try:
-        storage = subprocess.Popen([*FLYWHEEL, "--log-level", "INFO", "storage", "--data-dir", str(data_dir),
-                                    "--listen", endpoint, *bus],
-                                   stdout=open(logs / "storage.log", "ab"), stderr=subprocess.STDOUT)
-        procs.append(storage)
-        deadline = time.monotonic() + 30
-        while storage_status(endpoint, args.namespace) is None:
-            if storage.poll() is not None or time.monotonic() > deadline:
-                print(f"storage did not start; see {logs / 'storage.log'}")
+        config = config_from_args(args)
+        parse_cameras(config.cameras)
+    except (ValueError, OSError, tomllib.TOMLDecodeError, argparse.ArgumentTypeError) as e:
+        print(f"flywheel up: bad config: {e}", file=sys.stderr)
+        return 2
+    if not config.learner.enabled and any(g.policy.startswith("agent") for g in config.actors):
+        print("flywheel up: agent actors need the learner", file=sys.stderr)
+        return 2
+    data_dir = Path(args.data_dir)
+    logs = data_dir / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    endpoint = f"tcp/127.0.0.1:{config.port}"
+    specs = plan(config, data_dir)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    hub = None
+    if config.rerun:
+        hub = _start_rerun(config, specs, data_dir, viewer=args.viewer, web=args.web)
+        if hub is not None:
+            env.update(hub.env)
+    supervisor = Supervisor(specs, logs, env, logs / "events.log")
+    print(f"flywheel up: {', '.join(s.name + ('' if s.role != 'actor' else ' ' + s.argv[4]) for s in specs)}; "
+          f"task {config.task}; data in {data_dir}; logs in {logs}", flush=True)
+    # SIGTERM stops the cluster like Ctrl-C; SIGINT explicitly too (a background job inherits it ignored)
+    previous = {s: signal.signal(s, _interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
+    board: StatusBoard | None = None
+    began = time.monotonic()
+    interrupted = False
+    statuses: dict[str, dict] = {}
+    policies: dict = {}
+    try:
+        supervisor.start(["storage"])
+        board = StatusBoard(endpoint, config.namespace)
+        deadline = time.monotonic() + 60
+        while "storage" not in (statuses := board.read(0.5)):
+            supervisor.poll()
+            if time.monotonic() > deadline:
+                print(f"flywheel up: storage did not start; see {logs / 'storage.log'}", file=sys.stderr)
                 return 1
-        actors = {}
-        for plan in plans:
-            actors[plan.actor_id] = subprocess.Popen(
-                [*FLYWHEEL, "--log-level", "INFO", "actor", "--actor-id", plan.actor_id, "--policy", plan.policy,
-                 "--task", plan.task, "--episodes", str(plan.episodes), "--seed", str(plan.seed),
-                 "--cameras", args.cameras, "--spool-dir", str(data_dir / "spool"), "--connect", endpoint, *bus],
-                stdout=open(logs / f"{plan.actor_id}.log", "ab"), stderr=subprocess.STDOUT)
-            procs.append(actors[plan.actor_id])
-        failed = [name for name, proc in actors.items() if proc.wait() != 0]
-        status = storage_status(endpoint, args.namespace) or {}
+        supervisor.start([s.name for s in specs if s.name != "storage"])
+        next_status = time.monotonic()
+        settle_deadline = None
+        while True:
+            supervisor.poll()
+            now = time.monotonic()
+            if now >= next_status:
+                statuses.update(board.read(1.0))  # a process that has exited keeps its last status
+                print(status_line(now - began, supervisor, statuses), flush=True)
+                _write_json(data_dir / "up-status.json", {"elapsed_s": now - began,
+                                                          "processes": supervisor.snapshot(statuses),
+                                                          "events": supervisor.events[-50:]})
+                next_status = time.monotonic() + config.status_every_s
+            if supervisor.finite_work_done():
+                if settle_deadline is None:
+                    settle_deadline = now + (config.settle_s if config.reward.enabled else 0.0)
+                backlog = annotation_backlog(board, config.task) if config.reward.enabled else 0
+                if backlog == 0 or now >= settle_deadline:
+                    if backlog:
+                        print(f"flywheel up: {backlog} episodes still unannotated after {config.settle_s:.0f} s",
+                              flush=True)
+                    break
+            time.sleep(0.2)
     except KeyboardInterrupt:
-        print("stopping: interrupted", flush=True)
-        _stop(procs)
-        return 130
+        interrupted = True
+        print("flywheel up: stopping (interrupted)", flush=True)
     finally:
-        signal.signal(signal.SIGTERM, previous)
-    _stop(procs)
-    print(f"done in {time.monotonic() - began:.1f} s: storage made {status.get('stored', 0)} episodes durable "
-          f"({status.get('steps_stored', 0)} steps, {status.get('bytes_stored', 0) / 1e6:.1f} MB) in {data_dir}"
-          + (f"; failed actors: {', '.join(failed)} (see {logs})" if failed else ""), flush=True)
+        for signum in previous:  # a second signal must not cut the orderly stop short
+            signal.signal(signum, signal.SIG_IGN)
+        try:
+            if board is not None:
+                try:
+                    statuses.update(board.read(1.0))
+                    rows = board.nes().query("SELECT count(*), max(version) FROM policies WHERE name = ?",
+                                             [config.task]).rows
+                    policies = {"versions": rows[0][0], "newest": rows[0][1]}
+                except Exception:  # the final figures are a nicety; stopping matters more
+                    pass
+            supervisor.stop()
+        finally:
+            if board is not None:
+                board.close()
+            if hub is not None:  # after every logging process has gone: the file is then complete
+                print(f"flywheel up: Rerun recording saved to {hub.stop(keep_viewer=args.viewer)}", flush=True)
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
+    _write_json(data_dir / "up-status.json", {"elapsed_s": time.monotonic() - began,
+                                              "processes": supervisor.snapshot(statuses),
+                                              "events": supervisor.events[-50:], "finished": not interrupted})
+    summary = _summary(data_dir, statuses, policies)
+    print(f"flywheel up: {'stopped' if interrupted else 'done'} after {time.monotonic() - began:.1f} s; {summary}",
+          flush=True)
     print(f"try: flywheel query --data-dir {data_dir} "
-          "\"SELECT task, episode_type, count(*), avg(env_success) FROM episodes GROUP BY 1, 2\"")
-    return 1 if failed else 0
+          "\"SELECT policy_name, episode_type, count(*), avg(env_success), max(policy_version) FROM episodes GROUP BY 1, 2\"")
+    return 130 if interrupted else 0
+
+
+def _start_rerun(config: ClusterConfig, specs: list[ProcessSpec], data_dir: Path, *, viewer: bool, web: bool):
+    """The Rerun hub (docs/RERUN.md), or None if it cannot start (the run goes on without the live view)."""
+    from actors.episodes import parse_cameras
+    from deploy.rerun_hub import start_hub
+
+    try:
+        hub = start_hub(data_dir, viewer=viewer, web=web, actor_ids=[s.name for s in specs if s.role == "actor"],
+                        cameras=tuple(parse_cameras(config.cameras)), tasks=(config.task,))
+    except Exception as e:  # a missing display or binary must not stop the cluster
+        print(f"flywheel up: no Rerun recording: {e}", file=sys.stderr, flush=True)
+        return None
+    print(f"flywheel up: Rerun recording -> {hub.rrd_path}; live: rerun --connect {hub.url}"
+          + (f"; web viewer: {hub.web_url}" if hub.web_url else ""), flush=True)
+    return hub
+
+
+def _summary(data_dir: Path, statuses: dict[str, dict], policies: dict) -> str:
+    s = statuses.get("storage") or {}
+    text = (f"storage made {s.get('stored', 0)} episodes durable ({s.get('steps_stored', 0)} steps, "
+            f"{s.get('bytes_stored', 0) / 1e6:.1f} MB)")
+    if policies.get("versions"):  # from NES's policies table: the learner's status may be gone by now
+        text += f"; {policies['versions']} policy versions recorded, the newest v{policies['newest']}"
+    reward = statuses.get("reward")
+    if reward:
+        text += f"; reward: {reward.get('models_trained', 0)} models, {reward.get('annotations_stored', 0)} annotations"
+    return text + f"; in {data_dir}"

@@ -125,7 +125,12 @@ class D4PGLearner:
         # actor: ascend Q(x_t, h_t, pi(x_t)) of the updated critic on every real step
         policy_action = self.policy(obs)  # (B, T, A)
         q_policy = self._q(self.critic(obs, action, eval_actions=policy_action))  # (B, T)
-        actor_loss = losses.dpg_actor_loss(q_policy.reshape(-1), mask.reshape(-1))
+        if cfg.bc_alpha > 0:  # TD3+BC's regulariser (off by default: the paper's actor is plain DPG)
+            a_dim = action.shape[-1]
+            actor_loss = losses.bc_regularised_actor_loss(q_policy.reshape(-1), policy_action.reshape(-1, a_dim),
+                                                          action.reshape(-1, a_dim), cfg.bc_alpha, mask.reshape(-1))
+        else:
+            actor_loss = losses.dpg_actor_loss(q_policy.reshape(-1), mask.reshape(-1))
         self.policy_optimizer.zero_grad(set_to_none=True)
         actor_loss.backward()
         actor_grad_norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.max_grad_norm)
@@ -141,7 +146,7 @@ class D4PGLearner:
             "critic_loss": critic_loss.item(),
             "actor_loss": actor_loss.item(),
             "q_mean": float(losses.masked_mean(q_data, valid)),
-            "q_policy_mean": -actor_loss.item(),
+            "q_policy_mean": float(losses.masked_mean(q_policy.detach(), mask)),
             "target_mean": float(losses.masked_mean(returns, valid)),
             "critic_grad_norm": float(critic_grad_norm),
             "actor_grad_norm": float(actor_grad_norm),
@@ -162,6 +167,14 @@ class D4PGLearner:
         """Copy the online weights into the target networks."""
         self.target_policy.load_state_dict(self.policy.state_dict())
         self.target_critic.load_state_dict(self.critic.state_dict())
+
+    def set_input_normalisation(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        """Standardise the state inputs of all four networks by mean and std (vector_dim,) (config.normalise_inputs)."""
+        if not self.config.normalise_inputs:
+            raise ValueError("the config has normalise_inputs=False")
+        for net in self.modules().values():
+            net.encoder.vector_mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
+            net.encoder.vector_std.copy_(torch.as_tensor(std, dtype=torch.float32))
 
     def policy_state_dict(self) -> dict[str, torch.Tensor]:
         """The online policy's tensors (detached, contiguous, CPU): what actors load into a `Policy`."""

@@ -118,6 +118,19 @@ def dpg_actor_loss(q_values: torch.Tensor, mask: torch.Tensor | None = None) -> 
     return -masked_mean(q_values, mask)
 
 
+def bc_regularised_actor_loss(q_values: torch.Tensor, policy_actions: torch.Tensor, data_actions: torch.Tensor,
+                              alpha: float, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """TD3+BC's actor loss (Fujimoto & Gu 2021): -lambda * mean Q(x, pi(x)) + mean_x mean_i (pi(x)_i - a_i)^2.
+
+    lambda = alpha / mean |Q| with the mean detached, so the DPG term keeps its scale whatever the
+    return scale. q_values (B,), policy_actions and data_actions (B, A) -> (). An offline regulariser
+    that is not part of the sketching paper's D4PG (AgentConfig.bc_alpha = 0 turns it off).
+    """
+    scale = alpha / masked_mean(q_values.abs(), mask).detach().clamp(min=1e-6)
+    bc = masked_mean(((policy_actions - data_actions) ** 2).mean(dim=-1), mask)
+    return -scale * masked_mean(q_values, mask) + bc
+
+
 def expected_q(logits: torch.Tensor, atoms: torch.Tensor) -> torch.Tensor:
     """Mean of the categorical value distribution: logits (..., K), atoms (K,) -> (...)."""
     return (torch.softmax(logits, dim=-1) * atoms).sum(dim=-1)

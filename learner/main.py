@@ -23,11 +23,17 @@ def add_parser(subparsers) -> None:
     p.add_argument("--recurrent", action="store_true", help="the LSTM agent (default feed-forward)")
     p.add_argument("--no-distributional", action="store_true", help="scalar critic (the Table II ablation)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--samples-per-insert", type=float, default=None, metavar="R",
+                   help="online runs: at most R trained sequences per time step stored in NES (default: no limit)")
+    p.add_argument("--min-steps-to-sample", type=int, default=1, help="stored steps before the first update (with R)")
+    p.add_argument("--rate-tolerance", type=float, default=None,
+                   help="sequences the learner may run ahead of the ratio (default: 2 batches)")
     add_bus_arguments(p, listen_by_default=False)
     p.set_defaults(func=main)
 
 
 def main(args: argparse.Namespace) -> int:
+    from learner.rate_limiter import RateLimit
     from learner.service import LearnerConfig, LearnerService  # torch: only when the learner runs
     from wire.agent_config import AgentConfig
 
@@ -36,7 +42,10 @@ def main(args: argparse.Namespace) -> int:
     config = LearnerConfig(bus=bus_config(args), policy_name=args.policy_name, task=args.task,
                            reward_source=args.reward_source, task_share=args.task_share, agent=agent,
                            checkpoint_dir=args.checkpoint_dir, publish_every=args.publish_every,
-                           max_steps=None if args.steps == "forever" else int(args.steps), seed=args.seed)
+                           max_steps=None if args.steps == "forever" else int(args.steps), seed=args.seed,
+                           rate_limit=None if args.samples_per_insert is None else RateLimit(
+                               args.samples_per_insert, args.min_steps_to_sample,
+                               2 * args.batch_size if args.rate_tolerance is None else args.rate_tolerance))
     stop = stop_event_on_signals()
     with open_session(config.bus, stop=stop) as session:
         service = LearnerService(config, session)

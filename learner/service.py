@@ -25,6 +25,7 @@ import zenoh
 from learner.checkpoint import load_latest_checkpoint, save_checkpoint
 from learner.data import to_learner_batch
 from learner.learning import D4PGLearner
+from learner.rate_limiter import RateLimit, can_sample
 from learner.weights import policy_to_safetensors
 from wire import codec
 from wire.agent_config import AgentConfig
@@ -33,6 +34,7 @@ from wire.bus import BusConfig, declare_data_publisher
 from wire.keys import Keys
 from wire.messages import PolicyWeights, check_identifier
 from wire.nes import NesClient, NesError
+from wire.telemetry import Telemetry
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +63,8 @@ class LearnerConfig:
     """Batches kept in flight from storage."""
     seed: int = 0
     learner_id: str = "learner-0"
+    rate_limit: RateLimit | None = None
+    """Online runs: at most `samples_per_insert` trained rows per step durable in NES (learner/rate_limiter.py)."""
 
     def __post_init__(self) -> None:
         check_identifier("policy_name", self.policy_name)
@@ -83,9 +87,10 @@ class LearnerConfig:
 
 
 class LearnerService:
-    def __init__(self, config: LearnerConfig, session: zenoh.Session) -> None:
+    def __init__(self, config: LearnerConfig, session: zenoh.Session, telemetry: Telemetry | None = None) -> None:
         torch.set_num_threads(1)  # small networks on a shared 2-core machine (docs/BENCHMARKS.md)
         self.config = config
+        self.telemetry = telemetry or Telemetry.from_env(config.learner_id)  # live view (docs/RERUN.md)
         self.keys = Keys(config.bus.namespace)
         self.learner = load_latest_checkpoint(config.checkpoint_dir)
         if self.learner is None:
@@ -102,6 +107,9 @@ class LearnerService:
         self._token = session.liveliness().declare_token(self.keys.alive("learner", config.learner_id))
         self.nes = NesClient(session, self.keys, timeout_s=5.0)
         self.stream = BatchStream(session, self.keys, config.sampler(), prefetch=config.prefetch, timeout_s=10.0)
+        self.rate_limited = 0
+        """step() calls that found the rate limit reached."""
+        self._inserted, self._inserted_at = 0, float("-inf")
         if self.learner.steps:
             self.publish()  # late joiners get the resumed weights at once
 
@@ -114,8 +122,8 @@ class LearnerService:
 
     def _on_status(self, query: zenoh.Query) -> None:
         body = {"steps": self.learner.steps, "published": self.published, "run_id": self.learner.run_id,
-                "lineage": self.learner.lineage[-5:], **self.metrics}
-        query.reply(query.key_expr, json.dumps(body).encode())
+                "lineage": self.learner.lineage[-5:], "waiting_for": self.stream.waiting_for, "rate_limited": self.rate_limited, **self.metrics}
+        query.reply(self.keys.status("learner", self.config.learner_id), json.dumps(body).encode())  # its own key: who answers a wildcard
 
     def publish(self) -> PolicyWeights:
         """Checkpoint, then broadcast the policy as version = learner step."""
@@ -126,6 +134,7 @@ class LearnerService:
         self._latest = payload
         self._publisher.put(payload)
         self.published += 1
+        self.telemetry.learner_published(self.learner.steps, weights.version)
         try:
             self.nes.record(weights)  # the policies table: lineage queryable by SQL
         except NesError as e:  # storage away: the broadcast stands, the row is missing
@@ -133,13 +142,38 @@ class LearnerService:
         log.info("learner: published %s v%d", self.config.policy_name, weights.version)
         return weights
 
+    def inserted_steps(self, max_age_s: float = 1.0) -> int:
+        """Time steps of complete episodes in NES (what the sampler draws from), re-asked at most every max_age_s."""
+        if time.monotonic() - self._inserted_at >= max_age_s:
+            try:
+                rows = self.nes.query("SELECT coalesce(sum(num_steps), 0) FROM episodes WHERE complete "
+                                      "AND file_path <> ''").rows
+                self._inserted, self._inserted_at = int(rows[0][0]), time.monotonic()
+            except NesError as e:  # storage away: keep the last count (the stream waits for storage anyway)
+                log.warning("learner: cannot count inserted steps: %s", e)
+        return self._inserted
+
+    def rate_allows(self) -> bool:
+        """True if the rate limit (if any) allows one more update of batch_size rows."""
+        limit, rows = self.config.rate_limit, self.config.agent.batch_size
+        if limit is None:
+            return True
+        sampled = self.learner.steps * rows  # checkpoints restore steps, so a restart keeps the ratio
+        return can_sample(limit, self._inserted, sampled, rows) or can_sample(limit, self.inserted_steps(), sampled, rows)
+
     def step(self) -> bool:
-        """One update (waiting at most the stream's timeout for a batch); False if none came."""
+        """One update (waiting at most the stream's timeout for a batch); False if none came or the
+        rate limit holds the learner back (then it waits up to 0.2 s for new episodes first)."""
+        if not self.rate_allows():
+            self.rate_limited += 1
+            time.sleep(0.2)  # a bounded wait for actors to insert; stop requests are checked between steps
+            return False
         try:
             batch = self.stream.next(timeout_s=1.0)
         except BatchTimeout:
             return False
         self.metrics = self.learner.step(to_learner_batch(batch))
+        self.telemetry.learner_update(self.learner.steps, self.metrics)
         if self.learner.steps % self.config.publish_every == 0:
             self.publish()
         return True
@@ -155,6 +189,7 @@ class LearnerService:
 
     def close(self) -> None:
         self.stream.close()
+        self.telemetry.flush()
         self._token.undeclare()
         self._status.undeclare()
         self._queryable.undeclare()

@@ -11,7 +11,7 @@ from reward_service.config import VARIANTS, RewardServiceConfig
 from wire.bus import open_session
 from wire.keys import Keys
 from wire.messages import RewardSketch
-from wire.nes import NesClient
+from wire.nes import NesClient, NesError
 
 log = logging.getLogger(__name__)
 
@@ -41,7 +41,10 @@ def add_parsers(subparsers) -> None:
                                                     "(simulated annotators, for experiments and tests)")
     o.add_argument("--task", required=True)
     o.add_argument("--annotators", type=int, default=2, help="simulated annotators per episode (default 2)")
-    o.add_argument("--limit", type=int, default=1000, help="episodes to sketch at most (default 1000)")
+    o.add_argument("--limit", type=int, default=1000, help="episodes to sketch at most (default 1000; per round with --follow)")
+    o.add_argument("--follow", action="store_true",
+                   help="keep sketching episodes as they land until stopped (stands in for people at `flywheel sketch`)")
+    o.add_argument("--poll-interval-s", type=float, default=2.0, help="with --follow: seconds between rounds")
     add_bus_arguments(o, listen_by_default=False)
     o.set_defaults(func=oracle_main)
 
@@ -81,7 +84,22 @@ def sketch_with_oracle(nes: NesClient, task: str, annotators: int, limit: int) -
 
 
 def oracle_main(args: argparse.Namespace) -> int:
-    with open_session(bus_config(args)) as session:
-        n = sketch_with_oracle(NesClient(session, Keys(args.namespace)), args.task, args.annotators, args.limit)
-    print(f"oracle-sketch: {n} sketches stored for {args.task}")
+    stop = stop_event_on_signals() if args.follow else None
+    total = 0
+    with open_session(bus_config(args), stop=stop) as session:
+        nes = NesClient(session, Keys(args.namespace))
+        while True:
+            try:
+                n = sketch_with_oracle(nes, args.task, args.annotators, args.limit)
+            except NesError as e:
+                if not args.follow:
+                    raise
+                log.warning("oracle-sketch: storage did not answer (%s); trying again", e)
+                n = 0
+            total += n
+            if n and args.follow:
+                print(f"oracle-sketch: {n} sketches stored for {args.task} ({total} in all)", flush=True)
+            if not args.follow or stop.wait(args.poll_interval_s):
+                break
+    print(f"oracle-sketch: {total} sketches stored for {args.task}")
     return 0

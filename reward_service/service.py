@@ -35,6 +35,7 @@ from reward_service.training import RewardExample, load_reward_model, save_rewar
 from wire.keys import Keys
 from wire.messages import RewardAnnotation, RewardModelRecord
 from wire.nes import NesClient, NesError
+from wire.telemetry import Telemetry
 
 log = logging.getLogger(__name__)
 
@@ -56,12 +57,13 @@ def values_from_blob(value) -> np.ndarray:
 
 
 class RewardService:
-    def __init__(self, config: RewardServiceConfig, session: zenoh.Session) -> None:
+    def __init__(self, config: RewardServiceConfig, session: zenoh.Session, telemetry: Telemetry | None = None) -> None:
         if config.variant == "state":
             # The state MLP is tiny: on a shared 2-core machine two OpenMP threads made a training step
             # ~40x slower than one (docs/REWARD.md).
             torch.set_num_threads(1)
         self.config = config
+        self.telemetry = telemetry or Telemetry.from_env(config.service_id)  # live view (docs/RERUN.md)
         self.keys = Keys(config.bus.namespace)
         self.nes = NesClient(session, self.keys, timeout_s=config.nes_timeout_s)
         self.stats: collections.Counter[str] = collections.Counter()
@@ -72,7 +74,7 @@ class RewardService:
         self._token = session.liveliness().declare_token(self.keys.alive("reward", config.service_id))
 
     def _on_status(self, query: zenoh.Query) -> None:
-        query.reply(query.key_expr, json.dumps(dict(self.stats)).encode())
+        query.reply(self.keys.status("reward", self.config.service_id), json.dumps(dict(self.stats)).encode())  # its own key
 
     # --- models ------------------------------------------------------------------------------
     def latest_model(self, task: str) -> tuple[int, int] | None:
@@ -122,9 +124,22 @@ class RewardService:
                                           created_time_ns=time.time_ns()))
         self._models[(task, version)] = model
         self.stats["models_trained"] += 1
+        self._show_model(task, version, model, examples, report.val_episode_ids, metrics)
         log.info("reward: %s v%d trained on %d sketches of %d episodes in %.1f s", task, version, len(examples),
                  metrics["episodes"], metrics["wall_s"])
         return version
+
+    def _show_model(self, task: str, version: int, model: RewardNet, examples: list[RewardExample],
+                    val_ids: list[str], metrics: dict) -> None:
+        """Live view: the model's metrics, and one sketched episode's sketch vs prediction: a held-out one if
+        any, the one whose sketch rises most (a flat sketch says little about the model)."""
+        if not self.telemetry.enabled:
+            return
+        self.telemetry.reward_model(task, version, metrics)
+        held_out = [x for x in examples if x.episode_id in set(val_ids)] or examples
+        shown = max(held_out, key=lambda x: float(np.ptp(x.sketch)))
+        predicted = predict_rewards(model, {k: shown.observations[k] for k in model.config.input_keys})
+        self.telemetry.reward_curves(task, version, shown.episode_id, shown.sketch, predicted)
 
     def model(self, task: str, version: int) -> RewardNet | None:
         if (task, version) not in self._models:
@@ -155,6 +170,7 @@ class RewardService:
             status = self.nes.record(RewardAnnotation(episode_id, task, version, values, created_time_ns=time.time_ns()))
             self.stats[f"annotations_{status}"] += 1
             self.stats["frames_annotated"] += len(values)
+            self.telemetry.reward_annotated(task, version, self.stats["annotations_stored"])
             done += 1
             if self._kill_after and self.stats["annotations_stored"] >= self._kill_after:
                 # Test hook (FLYWHEEL_REWARD_KILL_AFTER=<n>): die like a crash right after the n-th annotation.
@@ -185,5 +201,6 @@ class RewardService:
                 stop.wait(self.config.poll_interval_s)
 
     def close(self) -> None:
+        self.telemetry.flush()
         self._token.undeclare()
         self._status.undeclare()

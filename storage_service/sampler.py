@@ -41,6 +41,13 @@ class SamplerError(ValueError):
     """The sampler cannot produce batches for this config (bad filter, empty subset, bad source)."""
 
 
+class SamplerEmpty(SamplerError):
+    """The config is fine but the store holds nothing it can draw yet (no episode, no reward model).
+
+    Transient: a learner started before its data keeps asking until episodes or a model arrive.
+    """
+
+
 @dataclass(frozen=True)
 class SamplerConfig:
     """What a learner asks storage to sample. Every field travels as JSON in a batch request."""
@@ -202,7 +209,7 @@ class FixedRatioSampler:
         if source["task"] is not None and source["version"] == "latest":
             model = self.metadata.latest_reward_model(source["task"])
             if model is None:
-                raise SamplerError(f"reward_source {self.config.reward_source}: task {source['task']!r} has no reward model")
+                raise SamplerEmpty(f"reward_source {self.config.reward_source}: task {source['task']!r} has no reward model")
             if model.version != self._annotation_version:
                 self._cache.clear()  # cached rewards are the previous version's
             self._annotation_version = model.version
@@ -211,9 +218,9 @@ class FixedRatioSampler:
         self._all = self._query(self.config.all_filter, "all_filter")
         self._task = self._query(self.config.task_filter, "task_filter")
         if not self._all.episode_ids and self.config.task_rows < self.config.batch_size:
-            raise SamplerError(f"all_filter {self.config.all_filter!r} selects no episode with {self._reward_text()}")
+            raise SamplerEmpty(f"all_filter {self.config.all_filter!r} selects no episode with {self._reward_text()}")
         if not self._task.episode_ids and self.config.task_rows > 0:
-            raise SamplerError(f"task_filter {self.config.task_filter!r} selects no episode with {self._reward_text()}")
+            raise SamplerEmpty(f"task_filter {self.config.task_filter!r} selects no episode with {self._reward_text()}")
         self._refreshed_at = self._clock()
         self.stats["refreshes"] += 1
 
@@ -267,7 +274,7 @@ class FixedRatioSampler:
         self._all, self._task = keep(self._all), keep(self._task)
         if (not self._all.episode_ids and self.config.task_rows < self.config.batch_size) or (
                 not self._task.episode_ids and self.config.task_rows > 0):
-            raise SamplerError("no episode left that fits the batch (see the storage log for the excluded ones)")
+            raise SamplerEmpty("no episode left that fits the batch (see the storage log for the excluded ones)")
 
     @property
     def cached_episodes(self) -> int:

@@ -46,6 +46,7 @@ from wire.messages import (
     RewardSketch,
     StepBatch,
 )
+from wire.telemetry import Telemetry
 
 log = logging.getLogger(__name__)
 
@@ -73,8 +74,10 @@ def remove_temporary_files(episodes_dir: Path) -> int:
 
 
 class StorageService:
-    def __init__(self, config: StorageConfig, session: zenoh.Session, metadata: MetadataStore) -> None:
+    def __init__(self, config: StorageConfig, session: zenoh.Session, metadata: MetadataStore,
+                 telemetry: Telemetry | None = None) -> None:
         self.config = config
+        self.telemetry = telemetry or Telemetry.from_env(config.storage_id)  # live view (docs/RERUN.md)
         self.session = session
         self.metadata = metadata
         self.keys = Keys(config.bus.namespace)
@@ -116,7 +119,7 @@ class StorageService:
         self._inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
 
     def _on_status(self, query: zenoh.Query) -> None:
-        query.reply(query.key_expr, json.dumps(self.status()).encode())
+        query.reply(self.keys.status("storage", self.config.storage_id), json.dumps(self.status()).encode())  # its own key: who answers a wildcard
 
     def _on_nes_query(self, query: zenoh.Query) -> None:
         """Read-only SQL for remote tools: JSON {"sql", "params", "max_rows"} in, {"columns", "rows"} out."""
@@ -217,8 +220,11 @@ class StorageService:
             self.step()
             if time.monotonic() - last_expiry > 1.0:
                 self.expire_stale()
+                self.telemetry.storage_stats(self.status())
                 last_expiry = time.monotonic()
         self.flush()
+        self.telemetry.storage_stats(self.status())
+        self.telemetry.flush()
 
     def flush(self) -> None:
         """Wait until every episode handed to the commit thread is durable and acknowledged."""

@@ -59,7 +59,6 @@ def test_prefetch_keeps_batches_ready(store):
 def test_refusals_carry_storage_reason(store):
     session, _, _, _ = store
     for sampler, reason in (({**SAMPLER, "task_filter": "no_such_column = 1"}, "task_filter"),
-                            ({**SAMPLER, "task_filter": "task = 'stack' AND complete"}, "selects no episode"),
                             ({**SAMPLER, "batch_size": 0}, "batch_size"),
                             ({**SAMPLER, "bogus": 1}, "unknown sampler setting")):
         with BatchStream(session, KEYS, sampler, timeout_s=10) as stream:
@@ -71,6 +70,21 @@ def test_refusals_carry_storage_reason(store):
                     json.dumps({"sampler": SAMPLER, "count": 1000}).encode()):
         replies = list(session.get(KEYS.nes_batches(), payload=payload, timeout=5.0))
         assert len(replies) == 1 and replies[0].err is not None, payload
+
+
+def test_a_stream_waits_for_data_that_is_not_there_yet(tmp_path, port):
+    """An empty task subset is not a refusal: the stream says what it waits for and starts when episodes land."""
+    with running_storage(tmp_path / "nes", port, "batches") as running:
+        data_dir = running.config.data_dir
+        add_episode(running.metadata, data_dir, 7, seed=1, task="reach")
+        sampler = {**SAMPLER, "refresh_every_s": 0.1}
+        with BatchStream(running.session, KEYS, sampler, prefetch=2, timeout_s=5) as stream:
+            with pytest.raises(BatchTimeout):
+                stream.next(timeout_s=2.5)
+            assert stream.waiting_for is not None and "selects no episode" in stream.waiting_for
+            lift = add_episode(running.metadata, data_dir, 9, seed=50)
+            batch = stream.next(timeout_s=10)
+            assert batch.episode_ids[0] == lift and stream.waiting_for is None
 
 
 def test_one_query_gets_many_replies(store):

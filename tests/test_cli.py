@@ -73,9 +73,14 @@ def test_bench_sim_prints_json_last():
 
 @pytest.mark.slow
 def test_up_runs_the_cluster_to_completion(tmp_path, port):
-    out = run("up", "--data-dir", str(tmp_path), "--episodes", "1", "--cameras", "none", "--port", str(port))
+    out = run("up", "--data-dir", str(tmp_path), "--actors", "expert,random_watcher", "--episodes", "1",
+              "--no-learner", "--no-reward", "--cameras", "none", "--port", str(port))
     assert out.returncode == 0, out.stdout + out.stderr
     assert "storage made 2 episodes durable" in out.stdout
+    assert "event: actor-0 finished its work" in out.stdout and "event: actor-1 finished its work" in out.stdout
+    status = json.loads((tmp_path / "up-status.json").read_text())
+    assert status["finished"] and sorted(status["processes"]) == ["actor-0", "actor-1", "storage"]
+    assert all(p["restarts"] == 0 for p in status["processes"].values())
     files = list((tmp_path / "episodes").glob("*/*.mcap"))
     assert len(files) == 2
     assert sorted(read_episode_file(f).start.policy_name for f in files) == ["expert", "random_watcher"]
@@ -88,7 +93,8 @@ def test_up_runs_the_cluster_to_completion(tmp_path, port):
 
 @pytest.mark.slow
 def test_up_stops_cleanly_on_sigterm(tmp_path, port):
-    proc = subprocess.Popen([*FLYWHEEL, "up", "--data-dir", str(tmp_path), "--episodes", "1000", "--cameras", "none",
+    proc = subprocess.Popen([*FLYWHEEL, "up", "--data-dir", str(tmp_path), "--actors", "expert,random_watcher",
+                             "--episodes", "forever", "--no-learner", "--no-reward", "--cameras", "none",
                              "--port", str(port)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     deadline = time.monotonic() + 60

@@ -187,3 +187,18 @@ def test_agent_config_validation():
             AgentConfig(**bad)
     with pytest.raises(ValueError):
         AgentConfig.from_json_dict({"bogus": 1})
+
+
+def test_bc_regularised_actor_loss_by_hand():
+    from learner.losses import bc_regularised_actor_loss
+
+    q = torch.tensor([2.0, -4.0], requires_grad=True)
+    pi = torch.tensor([[1.0, 0.0], [0.0, 0.0]])
+    a = torch.tensor([[0.0, 0.0], [0.0, 2.0]])
+    # scale = 1.5 / mean|q| = 1.5 / 3 = 0.5; -0.5 * mean q (-1) = 0.5; bc = mean(0.5, 2.0) = 1.25
+    loss = bc_regularised_actor_loss(q, pi, a, alpha=1.5)
+    assert loss.item() == pytest.approx(1.75)
+    loss.backward()
+    assert q.grad.tolist() == pytest.approx([-0.25, -0.25])  # the scale is detached: -0.5 / 2 each
+    # masked to row 0: scale 1.5 / 2 = 0.75, -0.75 * 2 = -1.5, bc 0.5
+    assert bc_regularised_actor_loss(q.detach(), pi, a, 1.5, torch.tensor([1.0, 0.0])).item() == pytest.approx(-1.0)

@@ -88,10 +88,23 @@ class AgentConfig:
     """Spatial-softmax channels per camera; each gives one (x, y) keypoint."""
     logit_noise: float = 0.1
     """Half width of the U[-noise, noise] noise added to the keypoint logits in training mode."""
+    normalise_inputs: bool = False
+    """State variant: standardise [proprio, privileged] by a mean and std held as weights (set from the
+    data before training, `learner.learning.set_input_normalisation`); False: raw inputs, no such tensors."""
+    bc_alpha: float = 0.0
+    """0: the paper's DPG actor. > 0: TD3+BC's actor loss with this alpha (2.5 in TD3+BC), an offline
+    regulariser outside the paper's method (learner.losses.bc_regularised_actor_loss)."""
+    held_actions: tuple[int, ...] = ()
+    """Action indices the policy always outputs as 0, e.g. (3, 4) (roll and pitch rates) when the training
+    data never varies them beyond noise, so that the critic cannot rank them (docs/LEARNER.md, Results)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "cameras", tuple(self.cameras))
         object.__setattr__(self, "resnet_channels", tuple(int(c) for c in self.resnet_channels))
+        object.__setattr__(self, "held_actions", tuple(self.held_actions))
+        if any(isinstance(i, bool) or not isinstance(i, int) or not 0 <= i < self.action_dim for i in self.held_actions) \
+                or len(set(self.held_actions)) != len(self.held_actions):
+            raise ValueError(f"held_actions must be distinct indices in [0, {self.action_dim}), got {self.held_actions}")
         if self.variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
         if self.critic_loss not in CRITIC_LOSSES:
@@ -116,6 +129,8 @@ class AgentConfig:
                      "embed_dim", "torso_dim", "core_dim", "keypoints"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not (math.isfinite(self.bc_alpha) and self.bc_alpha >= 0):
+            raise ValueError(f"bc_alpha must be finite and >= 0, got {self.bc_alpha}")
         if not 0.0 <= self.logit_noise < 10.0:
             raise ValueError(f"logit_noise must be in [0, 10), got {self.logit_noise}")
 

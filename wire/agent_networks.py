@@ -51,12 +51,17 @@ class ObservationEncoder(nn.Module):
             )
             vector_dim = config.proprio_dim
         self.embed = vector_embedding(vector_dim, config.embed_dim)
+        if config.normalise_inputs and config.variant == "state":  # weights, so that actors standardise alike
+            self.register_buffer("vector_mean", torch.zeros(vector_dim))
+            self.register_buffer("vector_std", torch.ones(vector_dim))
         self.feature_dim = config.embed_dim + 2 * config.keypoints * len(self.cameras)
 
     def forward(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
         b, t = obs["proprio"].shape[:2]
         if self.config.variant == "state":
             vector = torch.cat((obs["proprio"].to(torch.float32), obs["privileged"].to(torch.float32)), dim=-1)
+            if self.config.normalise_inputs:
+                vector = (vector - self.vector_mean) / self.vector_std
         else:
             vector = obs["proprio"].to(torch.float32)
         features = [self.embed(vector)]  # (B, T, embed_dim)
@@ -156,12 +161,15 @@ class Policy(nn.Module):
         else:
             self.core = feedforward_core(config.torso_dim, config.core_dim)
         self.head = nn.Linear(config.core_dim, config.action_dim)
+        keep = torch.ones(config.action_dim)
+        keep[list(config.held_actions)] = 0.0
+        self.register_buffer("keep", keep, persistent=False)  # (A,): 0 at held actions; not in the weights
 
     def forward(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """obs (B, T, ...) -> actions (B, T, action_dim), recurrent state from zero at t = 0."""
         x = self.torso(self.encoder(obs))
         x = self.core.unroll(x)[0] if self.config.recurrent else self.core(x)
-        return torch.tanh(self.head(x))
+        return torch.tanh(self.head(x)) * self.keep
 
     def step(self, obs: Mapping[str, torch.Tensor], state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
         """One control step: obs (B, ...) -> action (B, action_dim) and the next state ([] for a zero start).
@@ -173,7 +181,7 @@ class Policy(nn.Module):
             x, state = self.core.step(x, state or [])
         else:
             x, state = self.core(x), []
-        return torch.tanh(self.head(x)), state
+        return torch.tanh(self.head(x)) * self.keep, state
 
 
 class Critic(nn.Module):

@@ -8,9 +8,11 @@
 A background thread keeps `prefetch` batches ready or requested: whenever the learner takes one, the
 thread asks storage for as many as are missing (one Zenoh get answered by several replies), decodes
 them and queues them. `next()` waits at most `timeout_s`. Storage refusing the request (a bad
-filter, an empty subset) is final: `next()` raises BatchRefused with storage's reason from then on.
-No answer (storage absent or slow) raises BatchTimeout; the thread keeps asking, so the stream
-recovers when storage comes back. The request format is in docs/BATCHES.md.
+filter, a malformed config) is final: `next()` raises BatchRefused with storage's reason from then
+on. A store with nothing to draw yet (an empty subset, no reward model: storage's `SamplerEmpty`)
+is not: `next()` raises BatchTimeout, `waiting_for` holds the reason, and the thread asks again
+every second. No answer (storage absent or slow) raises BatchTimeout too; the thread keeps asking,
+so the stream recovers when storage comes back. The request format is in docs/BATCHES.md.
 """
 
 from __future__ import annotations
@@ -59,6 +61,7 @@ class BatchStream:
         self.max_message_bytes = max_message_bytes
         json.dumps(self.sampler_config)  # fail here, not on the thread, if it is not JSON
         self.received = 0
+        self.waiting_for: str | None = None  # storage's reason while it has nothing to draw from yet
         # Batches in arrival order; a BatchRefused, if storage refuses, is the last item ever queued.
         self._ready: queue.Queue[TrainingBatch | BatchRefused] = queue.Queue()
         self._wanted = threading.Condition()  # notified when the learner takes a batch, or on close
@@ -141,6 +144,10 @@ class BatchStream:
                 reason = reply.err.payload.to_string()
                 if reason.startswith("BatchServerBusy"):  # transient: the next request may be served
                     log.warning("batch stream: %s", reason)
+                elif reason.startswith("SamplerEmpty"):  # transient: nothing to draw from yet
+                    if reason != self.waiting_for:
+                        log.info("batch stream: waiting for data: %s", reason)
+                    self.waiting_for = reason
                 elif self._refused is None:
                     log.error("batch stream: storage refused the request: %s", reason)
                     self._refused = BatchRefused(f"storage refused the batch request: {reason}")
@@ -155,6 +162,7 @@ class BatchStream:
                 return
             arrived += 1
             self.received += 1
+            self.waiting_for = None
             self._queue(msg)
 
         payload = json.dumps({"sampler": self.sampler_config, "count": count}).encode()

@@ -28,6 +28,7 @@ GYM_IDS = {
     "stack_green_on_red": "flywheel/StackGreenOnRed-v0",
     "lift_cloth": "flywheel/LiftCloth-v0",
     "reach": "flywheel/Reach-v0",
+    "push_button": "flywheel/PushButton-v0",
 }
 """gymnasium id of each task (no TimeLimit wrapper: CageEnv ends its own episodes)."""
 

@@ -39,7 +39,7 @@ UNSEEN_SHAPES = ("l_block", "t_block", "dumbbell")
 """Compound shapes used only by the unseen condition."""
 SHAPES = RIGID_SHAPES + UNSEEN_SHAPES
 
-TASK_NAMES = ("lift_green", "stack_green_on_red", "lift_cloth", "reach")
+TASK_NAMES = ("lift_green", "stack_green_on_red", "lift_cloth", "reach", "push_button")
 CONDITIONS = ("train", "normal", "hard", "unseen")
 EVAL_SETS = ("normal", "hard", "unseen")
 EVAL_SET_SIZE = 10
@@ -102,7 +102,7 @@ class SceneConfig:
     objects: tuple[ObjectConfig, ...]
     cloth: ClothConfig | None = None
     target: tuple[float, float, float] | None = None
-    """Reach marker position (m), reach task only."""
+    """reach: the marker's position (m); push_button: the button cap's top centre at rest (m)."""
     gripper_start: tuple[float, float, float] = (0.0, 0.0, 0.13)
 
     def __post_init__(self) -> None:
@@ -262,6 +262,8 @@ def sample_config(
     if condition not in CONDITIONS:
         raise ValueError(f"unknown condition {condition!r}; expected one of {CONDITIONS}")
     rng = _as_rng(rng_or_seed)
+    if task == "push_button":
+        return _button_config(rng, condition)
     roles = ("red", "blue") if task == "lift_cloth" else ("red", "green", "blue")
     drafts = []
     for role in roles:
@@ -301,6 +303,26 @@ def sample_config(
         t = rng.uniform(lo + margin + [0, 0, 0.05], hi - margin)
         target = tuple(round(float(v), 5) for v in t)
     return SceneConfig(task=task, condition=condition, objects=objects, cloth=cloth, target=target)
+
+
+BUTTON_CAP_TOP_M = 0.026
+"""push_button: height of the button cap's top at rest (housing top 1 cm + cap 1.6 cm)."""
+BUTTON_HOUSING_RADIUS_M = 0.032
+
+
+def _button_config(rng: np.random.Generator, condition: str) -> SceneConfig:
+    """push_button: the basket holds only the button (like RLBench's push-button scene); "hard" puts
+    it along a wall or in a corner; "unseen" draws from the normal placement (there is no shape to
+    hold out)."""
+    lim = BASKET_HALF_M - BUTTON_HOUSING_RADIUS_M - 0.005
+    if condition == "hard":
+        xy = rng.uniform(lim - 0.025, lim, 2) * rng.choice([-1.0, 1.0], 2)
+        if rng.random() < 0.5:
+            xy[rng.integers(2)] = rng.uniform(-lim, lim)
+    else:
+        xy = rng.uniform(-0.12, 0.12, 2)
+    target = (round(float(xy[0]), 5), round(float(xy[1]), 5), BUTTON_CAP_TOP_M)
+    return SceneConfig(task="push_button", condition=condition, objects=(), target=target)
 
 
 _EVAL_SEED_BASE = {"normal": 10_000, "hard": 20_000, "unseen": 30_000}

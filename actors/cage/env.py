@@ -311,6 +311,7 @@ class CageEnv(gym.Env):
             "gripper_geoms": {m.geom(n).id for n in ("finger_left", "finger_right", "palm")},
             "objects": {},
             "cloth": mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_FLEX, "cloth") if config.cloth is not None else None,
+            "button": m.joint("button_cap").qposadr[0] if config.task == "push_button" else None,
         }
         for obj in config.objects:
             body = m.body(obj.name)
@@ -398,6 +399,7 @@ class CageEnv(gym.Env):
             objects=objects,
             cloth=cloth,
             target=None if config.target is None else np.array(config.target),
+            button_press_m=None if self._ids["button"] is None else max(0.0, -float(d.qpos[self._ids["button"]])),
         )
 
     def _unsafe(self, state: CageState) -> bool:

@@ -158,12 +158,40 @@ def _cloth_xml(cloth: ClothConfig) -> str:
 </flexcomp>"""
 
 
+BUTTON_TRAVEL_M = 0.01
+"""push_button: how far the cap slides down before it meets the floor (joint range)."""
+BUTTON_CAP_RADIUS_M = 0.02
+
+
+def _button_xml(target: tuple[float, float, float]) -> str:
+    """A static housing on the floor and a spring-loaded cap on a vertical slide joint (push_button).
+
+    The cap's top is at `target` at rest; the joint's qpos is minus the press depth. The cap is a
+    child of the housing, so MuJoCo filters their contact; its bottom meets the floor at full travel."""
+    from actors.cage.configs import BUTTON_HOUSING_RADIUS_M
+
+    x, y, top = target
+    housing_half = 0.005
+    cap_half = (top - 2 * housing_half) / 2
+    return f"""
+<body name="button" pos="{_f(x, y, 0)}">
+  <geom name="button_housing" type="cylinder" pos="0 0 {_f(housing_half)}" size="{_f(BUTTON_HOUSING_RADIUS_M, housing_half)}" rgba="0.25 0.25 0.28 1"/>
+  <body name="button_cap" pos="0 0 {_f(2 * housing_half + cap_half)}" gravcomp="1">
+    <joint name="button_cap" type="slide" axis="0 0 1" range="{_f(-BUTTON_TRAVEL_M)} 0" stiffness="300" damping="3" armature="0.001"/>
+    <geom name="button_cap" type="cylinder" size="{_f(BUTTON_CAP_RADIUS_M, cap_half)}" rgba="0.85 0.1 0.1 1" mass="0.02"/>
+  </body>
+</body>"""
+
+
 def build_mjcf(config: SceneConfig) -> str:
     """The MJCF (XML) text of the scene described by `config`."""
     objects = "\n".join(_object_xml(o) for o in config.objects)
+    button_exclude = '\n    <exclude body1="basket" body2="button_cap"/>' if config.task == "push_button" else ""
     cloth = _cloth_xml(config.cloth) if config.cloth is not None else ""
     target = ""
-    if config.target is not None:
+    if config.task == "push_button":
+        target = _button_xml(config.target)
+    elif config.target is not None:
         # visual only: contype/conaffinity 0 so it never collides with the gripper or objects
         target = (
             f'<body name="target" pos="{_f(*config.target)}">'
@@ -211,7 +239,7 @@ def build_mjcf(config: SceneConfig) -> str:
   <contact>
     <exclude body1="finger_left" body2="finger_right"/>
     <exclude body1="hand" body2="finger_left"/>
-    <exclude body1="hand" body2="finger_right"/>
+    <exclude body1="hand" body2="finger_right"/>{button_exclude}
   </contact>
   <equality>
     <weld name="gripper_weld" body1="gripper_mocap" body2="gripper" solref="0.01 1"/>

@@ -7,6 +7,7 @@ Reward conventions:
 - lift_green, stack_green_on_red, lift_cloth: 1.0 on every step where success holds, else 0;
   episodes end by time limit (truncation) after `max_steps`.
 - reach: +100 on the step that reaches the target, 0 otherwise; success is a true terminal.
+- push_button: +100 on the step the button is pressed down far enough, 0 otherwise; a true terminal.
 """
 
 from __future__ import annotations
@@ -24,6 +25,9 @@ REACH_RADIUS_M = 0.03
 STACK_HEIGHT_TOL_M = 0.02
 STACK_SPEED_MAX_M_S = 0.05
 REACH_REWARD = 100.0
+BUTTON_PRESS_M = 0.006
+"""push_button: the cap must be pressed this far down (of its 1 cm travel)."""
+BUTTON_REWARD = 100.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,6 +69,8 @@ class CageState:
     objects: dict[str, ObjectState]
     cloth: ClothState | None = None
     target: np.ndarray | None = None
+    button_press_m: float | None = None
+    """push_button: how far the cap is pressed down (m, 0 at rest)."""
 
 
 def _clip01(x: float) -> float:
@@ -185,6 +191,22 @@ def reach_progress(state: CageState) -> float:
     )
 
 
+# --- push_button ------------------------------------------------------------------------------
+
+
+def push_button_success(state: CageState) -> bool:
+    assert state.button_press_m is not None, "push_button needs the button's press depth in the state"
+    return state.button_press_m >= BUTTON_PRESS_M
+
+
+def push_button_progress(state: CageState) -> float:
+    """Approach of the pinch point to the cap's top (0.5) plus the press depth (0.5); >= 0.95 on success."""
+    assert state.target is not None and state.button_press_m is not None
+    press = _clip01(state.button_press_m / BUTTON_PRESS_M)
+    value = 0.5 * _approach(state, state.target) + 0.5 * press
+    return max(value, 0.95) if push_button_success(state) else min(value, 0.94)
+
+
 # --- registry ---------------------------------------------------------------------------------
 
 
@@ -210,4 +232,6 @@ TASKS: dict[str, Task] = {
     ),
     "lift_cloth": Task("lift_cloth", 200, lift_cloth_success, lift_cloth_progress),
     "reach": Task("reach", 100, reach_success, reach_progress, REACH_REWARD, terminal_on_success=True),
+    "push_button": Task("push_button", 100, push_button_success, push_button_progress, BUTTON_REWARD,
+                        terminal_on_success=True),
 }

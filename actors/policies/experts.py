@@ -233,4 +233,30 @@ class ReachExpert(_Expert):
         return self._servo(p, self._aim, 0.0, close=False)
 
 
-EXPERTS = {cls.task: cls for cls in (LiftExpert, StackExpert, ClothExpert, ReachExpert)}
+class PushButtonExpert(_Expert):
+    """Close the fingers, hover above the button, press straight down until it clicks. A sloppy
+    demonstrator misjudges the button's position sideways and presses beside the cap."""
+
+    task = "push_button"
+    hover_m = 0.035
+    """Height of the fingertips above the cap's top while lining up."""
+
+    def __init__(self, seed: int = 0, **kwargs) -> None:
+        kwargs.setdefault("sloppy_offset_m", (0.035, 0.06))
+        kwargs.setdefault("sloppy_probability", 0.2)
+        super().__init__(seed, **kwargs)
+
+    def _act(self, p: dict, s: dict) -> np.ndarray:
+        cap_top = s["target"].astype(np.float64) + self._bias
+        tip_below_pinch = 0.012  # the fingertips are 12 mm below the pinch point
+        pos = p["pinch_pos"]
+        if self._phase == "approach":
+            hover = cap_top + [0.0, 0.0, tip_below_pinch + self.hover_m]
+            if np.linalg.norm(pos[:2] - hover[:2]) < 0.006 or self._phase_steps > 40:
+                self._goto("press")
+            return self._servo(p, hover, 0.0, close=True)
+        # aim 1 cm below the cap's top: its full travel
+        return self._servo(p, cap_top + [0.0, 0.0, tip_below_pinch - 0.01], 0.0, close=True)
+
+
+EXPERTS = {cls.task: cls for cls in (LiftExpert, StackExpert, ClothExpert, ReachExpert, PushButtonExpert)}

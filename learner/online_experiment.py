@@ -1,0 +1,291 @@
+"""Experiment: online learning from demonstrations in the cage (thesis Table 5.1), in one process.
+
+    python -m learner.online_experiment run --task reach --method sac-stir2 --seed 0 --updates 20000 --out runs/online
+    python -m learner.online_experiment report --out runs/online        # results.json, curves_<task>.png, table
+
+`run` writes `<out>/<task>__<method>__s<seed>.json`: the config, every agent episode (updates,
+env steps, success, rolling success rate, R2 bonus, wall time), and the compute used. `report`
+reads every run in `<out>` and writes `results.json` (per task and method: final training success
+over the last 100 episodes, updates and env steps to reach 90%, wall time, seeds) and one learning
+curve PNG per task (rolling success rate against updates, the mean over seeds, one colour per method),
+and prints the table in the layout of the thesis's Table 5.1.
+
+This is a script, not library code: it imports actors/ to run the cage and reward_service's PNG writer.
+State features: the robot's pose, velocities and gripper (18 of proprio's 24) and the task's target
+position (3), as the thesis's 19 + x.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from actors.cage import PRIVILEGED_LAYOUT, PROPRIO_LAYOUT, CageEnv, unpack_proprio
+from actors.policies.experts import EXPERTS
+from learner.online import OnlineLoop, OnlineTask
+from learner.online_config import METHODS, method_config
+from reward_service.experiment import draw_panel, new_canvas, write_png
+
+log = logging.getLogger(__name__)
+
+TASKS = ("reach", "push_button")
+THRESHOLD = 0.9
+COLOURS = {"demo": (90, 90, 90), "bc": (230, 150, 0), "sail": (150, 80, 200), "fd": (0, 150, 220),
+           "r2": (220, 40, 40), "stir2": (20, 160, 60)}
+THESIS_TABLE = {  # Table 5.1 (RLBench), final training success / iterations to converge
+    "reach": {"demo": "1.0 / 95k", "bc": "1.0 / 95k", "sail": "1.0 / 90k", "fd": "1.0 / 70k", "r2": "1.0 / 70k",
+              "stir2": "1.0 / 50k"},
+    "push_button": {"demo": ".60 / 170k", "bc": ".70 / 170k", "sail": ".95 / 140k", "fd": ".95 / 140k",
+                    "r2": ".95 / 140k", "stir2": ".95 / 110k"},
+}
+_TARGET = PRIVILEGED_LAYOUT["target"]
+_ROBOT = np.r_[tuple(PROPRIO_LAYOUT[k] for k in ("pinch_pos", "pinch_quat", "pinch_euler", "pinch_linvel", "pinch_angvel",
+                                                  "finger_width", "gripper_command"))]
+"""The robot's pose, velocities and gripper (18): RLBench's proprio has no wrist force/torque, and ours
+is heavy-tailed noise from the finger actuators (std 4-45 N, 20-sigma spikes) that the tasks never need."""
+
+
+def state_features(obs: dict) -> np.ndarray:
+    """Robot state (18) + target / button position (3), float32 (21,): the thesis's 19 + x."""
+    return np.concatenate((obs["proprio"][_ROBOT], obs["privileged"][_TARGET])).astype(np.float32)
+
+
+def demo_reset_options(env: CageEnv, observations: list) -> list[dict]:
+    """Reset options that start an episode at each state of a demo: the same goal, the gripper where
+    the demonstrator's pinch point was (SAC-BC's reset to demonstrations)."""
+    config = env.config
+    return [{"config": dataclasses.replace(config, gripper_start=tuple(float(v) for v in unpack_proprio(o["proprio"])["pinch_pos"]))}
+            for o in observations]
+
+
+def cage_task(task: str) -> OnlineTask:
+    return OnlineTask(make_env=lambda: CageEnv(task, cameras=()), features=state_features,
+                      make_expert=lambda seed: EXPERTS[task](seed=seed), demo_reset_options=demo_reset_options)
+
+
+def compute_info() -> dict:
+    return {"machine": platform.machine(), "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+            "python": platform.python_version(), "torch": torch.__version__,
+            "load_average": list(os.getloadavg())}
+
+
+def run_one(args: argparse.Namespace) -> Path:
+    torch.set_num_threads(1)
+    overrides = {"seed": args.seed}
+    if args.hidden:
+        overrides["hidden_dims"] = tuple(int(h) for h in args.hidden.split(","))
+    if args.no_demos:
+        overrides["num_initial_demos"] = 0
+    if args.pretrain_updates is not None:
+        overrides["pretrain_updates"] = args.pretrain_updates
+    config = method_config(args.method, **overrides)
+    name = args.method + ("-nodemo" if args.no_demos else "")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"{args.task}__{name}__s{args.seed}.json"
+    loop = OnlineLoop(config, cage_task(args.task))
+    started = time.time()
+    cpu0 = time.process_time()
+
+    def checkpoint(record) -> None:  # partial results survive an interrupted run
+        if record.episode % 50 == 0:
+            write(partial=True)
+
+    def write(partial: bool) -> None:
+        doc = {"task": args.task, "method": name, "seed": args.seed, "partial": partial,
+               "config": config.to_json_dict(), "summary": loop.summary.to_json_dict(),
+               "cpu_s": time.process_time() - cpu0, "wall_s": time.time() - started, "compute": compute_info()}
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(doc))
+        tmp.replace(path)
+
+    summary = loop.run(args.updates, log_every_episodes=args.log_every, on_episode=checkpoint)
+    write(partial=False)
+    last = summary.history[-1] if summary.history else None
+    print(json.dumps({"file": str(path), "updates": summary.updates, "env_steps": summary.env_steps,
+                      "episodes": len(summary.history), "final_success_rate": last.success_rate if last else None,
+                      "wall_s": round(summary.wall_s, 1), "updates_per_s": round(summary.updates_per_s, 1)}))
+    return path
+
+
+# --- report ------------------------------------------------------------------------------------
+
+
+def first_reaching(history: list[dict], threshold: float, min_episodes: int) -> dict | None:
+    """The first episode at which the rolling success rate reached `threshold` (after `min_episodes`)."""
+    for h in history:
+        if h["episode"] + 1 >= min_episodes and h["success_rate"] >= threshold:
+            return h
+    return None
+
+
+def curve_on_grid(history: list[dict], grid: np.ndarray) -> np.ndarray:
+    """Rolling success rate as a step function of updates, sampled on `grid` (NaN before the first episode)."""
+    updates = np.array([h["updates"] for h in history], np.float64)
+    rates = np.array([h["success_rate"] for h in history], np.float64)
+    idx = np.searchsorted(updates, grid, side="right") - 1
+    return np.where(idx >= 0, rates[np.clip(idx, 0, None)], np.nan)
+
+
+def summarise(runs: list[dict], min_episodes: int) -> dict:
+    out: dict = {}
+    for run in runs:
+        hist = run["summary"]["history"]
+        if not hist:
+            continue
+        hit = first_reaching(hist, THRESHOLD, min_episodes)
+        entry = out.setdefault(run["task"], {}).setdefault(run["method"], {"seeds": []})
+        entry["seeds"].append({
+            "seed": run["seed"], "partial": run.get("partial", False), "updates": run["summary"]["updates"],
+            "env_steps": run["summary"]["env_steps"], "episodes": len(hist),
+            "final_success_rate": hist[-1]["success_rate"],
+            "best_success_rate": max(h["success_rate"] for h in hist if h["episode"] + 1 >= min(min_episodes, len(hist))),
+            "successes": int(sum(h["success"] for h in hist)),
+            "updates_to_90": hit["updates"] if hit else None, "env_steps_to_90": hit["env_steps"] if hit else None,
+            "wall_s": run["summary"]["wall_s"], "cpu_s": run.get("cpu_s"),
+            "demo_episodes": run["summary"]["demo_episodes"], "updates_per_s": run["summary"]["updates_per_s"],
+        })
+    for methods in out.values():
+        for entry in methods.values():
+            seeds = entry["seeds"]
+            entry["final_success_rate_mean"] = float(np.mean([s["final_success_rate"] for s in seeds]))
+            entry["best_success_rate_mean"] = float(np.mean([s["best_success_rate"] for s in seeds]))
+            reached = [s["updates_to_90"] for s in seeds if s["updates_to_90"] is not None]
+            entry["seeds_reaching_90"] = len(reached)
+            entry["updates_to_90_mean"] = float(np.mean(reached)) if reached else None
+    return out
+
+
+def plot_task(path: Path, runs: list[dict]) -> None:
+    """Rolling success (y, 0-1) against updates (x, 0 to the longest run, ticks every 1000, long every
+    5000); the mean over seeds per method in COLOURS; the dashed line is 90%."""
+    max_updates = max(r["summary"]["updates"] for r in runs)
+    grid = np.linspace(0, max_updates, 300)
+    canvas = new_canvas(262, 520)
+    series = []
+    by_method: dict[str, list[np.ndarray]] = {}
+    for run in runs:
+        if run["summary"]["history"]:
+            by_method.setdefault(run["method"], []).append(curve_on_grid(run["summary"]["history"], grid))
+    for method, curves in sorted(by_method.items()):
+        # before a run's first episode (pre-training) it has had no success: 0
+        values = np.nan_to_num(np.vstack(curves), nan=0.0).mean(axis=0)
+        component = method.split("-", 1)[1].replace("-nodemo", "")
+        series.append((values, COLOURS.get(component, (0, 0, 0))))
+    top, left, height, width = 10, 10, 240, 500
+    draw_panel(canvas, (top, left, height, width), series, hlines=[(THRESHOLD, (180, 180, 180))])
+    for tick in range(0, int(max_updates) + 1, 1000):  # a tick every 1000 updates, a long one every 5000
+        x = left + int(round((width - 1) * tick / max(1, max_updates)))
+        canvas[top + height: top + height + (8 if tick % 5000 == 0 else 4), x] = 0
+    write_png(path, canvas)
+
+
+def _cell(entry: dict | None) -> str:
+    if entry is None:
+        return "-"
+    to90 = f"{entry['updates_to_90_mean'] / 1000:.1f}k" if entry["updates_to_90_mean"] is not None else "not reached"
+    n, hit = len(entry["seeds"]), entry["seeds_reaching_90"]
+    partial = sum(s["partial"] for s in entry["seeds"])
+    budget = max(s["updates"] for s in entry["seeds"]) / 1000
+    note = f", {partial} still running" if partial else ""
+    return f"{entry['final_success_rate_mean']:.2f} / {to90} ({hit}/{n} seeds, {budget:.0f}k budget{note})"
+
+
+def markdown_table(results: dict) -> str:
+    """Table 5.1's layout: rows tasks (ours, then the thesis's), columns methods; cells final training
+    success rate / updates to 90% (ours: the mean over the seeds that reached it)."""
+    components = [c for c in ("demo", "bc", "sail", "fd", "r2", "stir2")
+                  if any(f"sac-{c}" in methods for methods in results.values())]
+    names = {"demo": "SAC-Demo", "bc": "SAC-BC", "sail": "SAC-SAIL", "fd": "SAC-fD", "r2": "SAC-R2", "stir2": "SAC-STIR2"}
+    lines = ["| task | " + " | ".join(names[c] for c in components) + " |",
+             "|---|" + "---|" * len(components)]
+    for task, methods in sorted(results.items()):
+        lines.append(f"| {task} (ours) | " + " | ".join(_cell(methods.get(f"sac-{c}")) for c in components) + " |")
+        lines.append(f"| {task} (thesis, RLBench) | " + " | ".join(THESIS_TABLE.get(task, {}).get(c, "-") for c in components) + " |")
+    return "\n".join(lines)
+
+
+def per_run_table(results: dict) -> str:
+    """One row per run: final and best rolling success, successes, env steps, wall and CPU time."""
+    lines = ["| task | method | seed | updates | final | best | successful episodes | env steps | demos | wall s | CPU s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for task, methods in sorted(results.items()):
+        for method, entry in sorted(methods.items()):
+            for s in sorted(entry["seeds"], key=lambda s: s["seed"]):
+                lines.append(f"| {task} | {method} | {s['seed']} | {s['updates']} | {s['final_success_rate']:.2f} | "
+                             f"{s['best_success_rate']:.2f} | {s['successes']} / {s['episodes']} | {s['env_steps']} | "
+                             f"{s['demo_episodes']} | {s['wall_s']:.0f} | {s['cpu_s'] or 0:.0f} |")
+    return "\n".join(lines)
+
+
+def report(args: argparse.Namespace) -> dict:
+    out = Path(args.out)
+    runs = [json.loads(p.read_text()) for p in sorted(out.glob("*__*__s*.json"))]
+    results = summarise(runs, args.min_episodes)
+    for task in {r["task"] for r in runs}:
+        plot_task(out / f"curves_{task}.png", [r for r in runs if r["task"] == task])
+    (out / "results.json").write_text(json.dumps(results, indent=1))
+    print(markdown_table(results))
+    print()
+    print(per_run_table(results))
+    for task, methods in sorted(results.items()):
+        print(f"\n{task}: final training success (last 100 episodes) / updates to 90%  [thesis Table 5.1]")
+        for method, e in sorted(methods.items()):
+            component = method.split("-", 1)[1].replace("-nodemo", "")
+            to90 = f"{e['updates_to_90_mean'] / 1000:.1f}k" if e["updates_to_90_mean"] is not None else "not reached"
+            thesis = THESIS_TABLE.get(task, {}).get(component, "-") if "nodemo" not in method else "-"
+            print(f"  {method:22s} {e['final_success_rate_mean']:.2f} / {to90:12s} seeds {len(e['seeds'])} "
+                  f"(reached 90%: {e['seeds_reaching_90']})  thesis {thesis}")
+    return results
+
+
+def _add_arguments(sub) -> None:
+    run = sub.add_parser("run", help="one online run in one process")
+    run.add_argument("--task", choices=TASKS, default="reach")
+    run.add_argument("--method", choices=METHODS, default="sac-stir2")
+    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--updates", type=int, default=20_000, help="total updates, pre-training included")
+    run.add_argument("--hidden", default="", help="hidden widths, e.g. 256,256 (default: the config's)")
+    run.add_argument("--pretrain-updates", type=int, default=None)
+    run.add_argument("--no-demos", action="store_true", help="no demonstrations (R2 relabels successes only)")
+    run.add_argument("--log-every", type=int, default=20, help="log a line every N episodes")
+    run.add_argument("--out", default="runs/online")
+    run.set_defaults(func=lambda a: run_one(a) and 0)
+    rep = sub.add_parser("report", help="table, results.json and learning curves from the runs in --out")
+    rep.add_argument("--out", default="runs/online")
+    rep.add_argument("--min-episodes", type=int, default=100, help="episodes before 90%% may count (default 100)")
+    rep.set_defaults(func=lambda a: report(a) and 0)
+
+
+def add_parser(subparsers) -> None:
+    """`flywheel online run|report`."""
+    p = subparsers.add_parser("online", help="online SAC/DDPG from demonstrations (R2, STIR2) in one process")
+    _add_arguments(p.add_subparsers(dest="online_command", required=True))
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    _add_arguments(parser.add_subparsers(dest="command", required=True))
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s", force=True)
+    args = parse_args(argv)
+    args.func(args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,230 @@
+"""Prioritised replay of whole episodes' transitions, with 1-step and n-step samples.
+
+Proportional prioritisation (Schaul et al. 2016): transition i is drawn with probability
+P(i) = p_i^alpha / sum_k p_k^alpha and weighted by w_i = (N P(i))^-beta / max_j w_j in the loss.
+Priorities follow sacr2 Sec. 6: p_i = delta_i^2 + epsilon (+ epsilon_D for demonstrations, SAC-fD).
+New transitions get the largest priority seen so far, so each is replayed at least once soon.
+
+Episodes are added whole, once they have ended, so R2's hindsight bonuses are known. Every stored
+transition keeps its environment reward and its R2 bonus apart, whether it is its episode's final
+transition, whether it was a true terminal (discount 0 after it), its episode, and the discounted
+return-to-go of each reward part (SAIL's G_t). n-step windows are read at sample time and stop at
+the episode's end:
+
+    G^n_t = sum_{k<m} gamma^k r_{t+k},  m = min(n, T - t),  bootstrap gamma^m (1 - terminal_{t+m-1}) from s_{t+m}
+
+    buffer = ReplayBuffer(obs_dim=27, action_dim=7, capacity=100_000)
+    buffer.add_episode(obs (T+1, D), actions (T, A), env_rewards (T,), terminated, bonuses (T,), is_demo=False)
+    sample = buffer.sample(64, rng, beta=0.4, n_step=5, discount=0.99, bonus_active=True)
+    buffer.update_priorities(sample.indices, td_errors, priority_eps=1e-3)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from learner.r2 import sampled_rewards
+
+
+class SumTree:
+    """Binary tree of non-negative values over `capacity` leaves: O(log N) update and prefix search."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = int(capacity)
+        self._size = 1
+        while self._size < self.capacity:
+            self._size *= 2
+        self._tree = np.zeros(2 * self._size, np.float64)  # node k has children 2k, 2k+1; leaves at size + i
+
+    @property
+    def total(self) -> float:
+        return float(self._tree[1])
+
+    def get(self, indices: np.ndarray) -> np.ndarray:
+        return self._tree[self._size + np.asarray(indices)]
+
+    def set(self, indices: np.ndarray, values: np.ndarray) -> None:
+        for i, v in zip(np.asarray(indices).reshape(-1), np.asarray(values, np.float64).reshape(-1)):
+            node = self._size + int(i)
+            delta = v - self._tree[node]
+            while node >= 1:
+                self._tree[node] += delta
+                node //= 2
+
+    def find(self, prefix: np.ndarray) -> np.ndarray:
+        """Leaf index i of each prefix sum u in [0, total): the first i with sum_{k<=i} v_k > u."""
+        prefix = np.array(prefix, np.float64)
+        node = np.ones(len(prefix), np.int64)
+        while node[0] < self._size:
+            left = 2 * node
+            go_right = prefix >= self._tree[left]
+            prefix = np.where(go_right, prefix - self._tree[left], prefix)
+            node = np.where(go_right, left + 1, left)
+        return np.minimum(node - self._size, self.capacity - 1)
+
+
+@dataclass
+class Sample:
+    """A batch of B transitions, numpy arrays; `weights` are the normalised IS weights."""
+
+    indices: np.ndarray       # (B,) int, positions in the buffer
+    obs: np.ndarray           # (B, D)
+    action: np.ndarray        # (B, A)
+    reward: np.ndarray        # (B,) r_t as the update sees it (env + active bonus)
+    next_obs: np.ndarray      # (B, D) s_{t+1}
+    discount: np.ndarray      # (B,) gamma (1 - terminal_t)
+    n_reward: np.ndarray      # (B,) G^n_t
+    n_obs: np.ndarray         # (B, D) s_{t+m}
+    n_discount: np.ndarray    # (B,) gamma^m (1 - terminal_{t+m-1})
+    return_to_go: np.ndarray  # (B,) G_t = sum_{t'>=t} gamma^{t'-t} r_{t'} with the same reward parts
+    is_demo: np.ndarray       # (B,) bool
+    weights: np.ndarray       # (B,) IS weights in (0, 1], all 1 without prioritisation
+
+
+def concat_samples(parts: list[Sample]) -> Sample:
+    """One batch from the samples of several buffers; IS weights renormalised by the batch's max."""
+    fields = {k: np.concatenate([getattr(p, k) for p in parts]) for k in Sample.__dataclass_fields__}
+    fields["weights"] = fields["weights"] / max(1e-12, float(fields["weights"].max()))
+    return Sample(**fields)
+
+
+def discounted_return_to_go(rewards: np.ndarray, discount: float) -> np.ndarray:
+    """G_t = r_t + gamma G_{t+1}, G_T = 0, for one episode's (T,) rewards."""
+    out = np.zeros(len(rewards), np.float64)
+    running = 0.0
+    for t in range(len(rewards) - 1, -1, -1):
+        running = float(rewards[t]) + discount * running
+        out[t] = running
+    return out.astype(np.float32)
+
+
+def importance_weights(probabilities: np.ndarray, size: int, beta: float) -> np.ndarray:
+    """w_i = (N P(i))^-beta / max_j w_j (Schaul et al. 2016), over the drawn transitions."""
+    weights = (size * np.maximum(np.asarray(probabilities, np.float64), 1e-12)) ** (-beta)
+    return weights / weights.max()
+
+
+class ReplayBuffer:
+    """A ring of transitions with a sum tree over their priorities (see the module docstring)."""
+
+    def __init__(self, obs_dim: int, action_dim: int, capacity: int, *, prioritized: bool = True,
+                 priority_exponent: float = 0.6, discount: float = 0.99) -> None:
+        self.capacity = int(capacity)
+        self.prioritized = prioritized
+        self.alpha = priority_exponent
+        self.discount = discount
+        c = self.capacity
+        self.obs = np.zeros((c, obs_dim), np.float32)
+        self.next_obs = np.zeros((c, obs_dim), np.float32)
+        self.action = np.zeros((c, action_dim), np.float32)
+        self.env_reward = np.zeros(c, np.float32)
+        self.bonus = np.zeros(c, np.float32)
+        self.return_env = np.zeros(c, np.float32)
+        self.return_bonus = np.zeros(c, np.float32)
+        self.terminal = np.zeros(c, bool)
+        self.final = np.zeros(c, bool)
+        self.is_demo = np.zeros(c, bool)
+        self.episode = np.full(c, -1, np.int64)
+        self.tree = SumTree(c)
+        self.size = 0
+        self._next = 0
+        self._episodes = 0
+        self._max_priority = 1.0
+        self.demo_transitions = 0
+
+    def __len__(self) -> int:
+        return self.size
+
+    def add_episode(self, obs: np.ndarray, actions: np.ndarray, env_rewards: np.ndarray, terminated: bool,
+                    bonuses: np.ndarray | None = None, *, is_demo: bool = False) -> np.ndarray:
+        """Store an ended episode: obs (T+1, D) including the last observation, actions (T, A),
+        env_rewards (T,), whether it ended in a true terminal, R2 bonuses (T,). Returns the positions."""
+        steps = len(actions)
+        if steps == 0:
+            return np.zeros(0, np.int64)
+        if obs.shape[0] != steps + 1 or len(env_rewards) != steps:
+            raise ValueError(f"need T+1 observations and T rewards for T={steps} actions, got {obs.shape[0]}, {len(env_rewards)}")
+        bonuses = np.zeros(steps, np.float32) if bonuses is None else np.asarray(bonuses, np.float32)
+        idx = (self._next + np.arange(steps)) % self.capacity
+        self.demo_transitions -= int(self.is_demo[idx][self.episode[idx] >= 0].sum())
+        self.obs[idx] = obs[:-1]
+        self.next_obs[idx] = obs[1:]
+        self.action[idx] = actions
+        self.env_reward[idx] = env_rewards
+        self.bonus[idx] = bonuses
+        self.return_env[idx] = discounted_return_to_go(np.asarray(env_rewards, np.float32), self.discount)
+        self.return_bonus[idx] = discounted_return_to_go(bonuses, self.discount)
+        self.terminal[idx] = False
+        self.terminal[idx[-1]] = bool(terminated)
+        self.final[idx] = False
+        self.final[idx[-1]] = True
+        self.is_demo[idx] = is_demo
+        self.episode[idx] = self._episodes
+        self.tree.set(idx, np.full(steps, self._max_priority**self.alpha if self.prioritized else 1.0))
+        self._episodes += 1
+        self._next = int((self._next + steps) % self.capacity)
+        self.size = min(self.capacity, self.size + steps)
+        self.demo_transitions += steps if is_demo else 0
+        return idx
+
+    def _rewards(self, idx: np.ndarray, bonus_active: bool) -> np.ndarray:
+        return sampled_rewards(self.env_reward[idx], self.bonus[idx], bonus_active)
+
+    def sample(self, batch_size: int, rng: np.random.Generator, *, beta: float, n_step: int,
+               bonus_active: bool) -> Sample:
+        """B transitions drawn by priority (stratified over B equal slices of the total), or uniformly."""
+        if self.size == 0:
+            raise ValueError("cannot sample from an empty buffer")
+        if self.prioritized:
+            total = self.tree.total
+            bounds = (np.arange(batch_size) + rng.random(batch_size)) * (total / batch_size)
+            # float round-off can walk past the last filled leaf; those leaves hold priority 0
+            idx = np.minimum(self.tree.find(bounds), self.size - 1)
+            weights = importance_weights(self.tree.get(idx) / total, self.size, beta)
+        else:
+            idx = rng.integers(0, self.size, batch_size)
+            weights = np.ones(batch_size)
+        return self.gather(idx, weights, n_step=n_step, bonus_active=bonus_active)
+
+    def gather(self, idx: np.ndarray, weights: np.ndarray, *, n_step: int, bonus_active: bool) -> Sample:
+        """The transitions at positions `idx` with their 1-step and n-step targets' ingredients."""
+        idx = np.asarray(idx, np.int64)
+        batch_size = len(idx)
+        gamma = self.discount
+        n_reward = np.zeros(batch_size, np.float64)
+        last = idx.copy()
+        count = np.zeros(batch_size, np.int64)
+        alive = np.ones(batch_size, bool)
+        for k in range(n_step):
+            j = (idx + k) % self.capacity
+            if k > 0:  # the window stops after its episode's final transition
+                alive &= ~self.final[(idx + k - 1) % self.capacity] & (self.episode[j] == self.episode[idx])
+            n_reward += np.where(alive, gamma**k * self._rewards(j, bonus_active), 0.0)
+            last = np.where(alive, j, last)
+            count = np.where(alive, k + 1, count)
+        return_to_go = self.return_env[idx] + (self.return_bonus[idx] if bonus_active else 0.0)
+        return Sample(
+            indices=idx,
+            obs=self.obs[idx],
+            action=self.action[idx],
+            reward=self._rewards(idx, bonus_active),
+            next_obs=self.next_obs[idx],
+            discount=(gamma * ~self.terminal[idx]).astype(np.float32),
+            n_reward=n_reward.astype(np.float32),
+            n_obs=self.next_obs[last],
+            n_discount=(gamma**count * ~self.terminal[last]).astype(np.float32),
+            return_to_go=np.asarray(return_to_go, np.float32),
+            is_demo=self.is_demo[idx].copy(),
+            weights=np.asarray(weights, np.float32),
+        )
+
+    def update_priorities(self, indices: np.ndarray, td_errors: np.ndarray, *, priority_eps: float,
+                          demo_bonus: float = 0.0) -> None:
+        """p_i = delta_i^2 + epsilon (+ epsilon_D for demonstrations), stored as p_i^alpha."""
+        if not self.prioritized:
+            return
+        priority = np.asarray(td_errors, np.float64) ** 2 + priority_eps + demo_bonus * self.is_demo[indices]
+        self._max_priority = max(self._max_priority, float(priority.max()))
+        self.tree.set(indices, priority**self.alpha)

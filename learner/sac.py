@@ -1,0 +1,259 @@
+"""SAC and DDPG learners for online learning from demonstrations, with every STIR2 component.
+
+    learner = OnlineLearner(config, obs_dim=27, action_dim=7)
+    action = learner.act(features, explore=True)          # float32 (A,) in [-1, 1]
+    metrics = learner.update(sample)                      # one gradient step on a replay.Sample
+
+SAC (Haarnoja et al. 2018): tanh-squashed Gaussian actor, twin critics with Polyak-averaged targets,
+entropy temperature tuned towards -|A|. DDPG (Lillicrap et al. 2016): tanh deterministic actor, one
+critic, target actor and critic, Gaussian exploration noise. On top, switched by `OnlineConfig`:
+n-step critic loss (lambda_n), Q-filtered BC actor loss on the batch's demonstrations (lambda_BC),
+SAIL's modified reward (lambda_SAIL; SAC trains a value network V_psi with a target copy for it),
+L2 on the weight matrices. The losses themselves are `learner.online_losses`.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+from learner import online_losses as L
+from learner.online_config import OnlineConfig
+from learner.replay import Sample
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for width in hidden:
+        layers += [nn.Linear(in_dim, width), nn.ReLU()]
+        in_dim = width
+    layers.append(nn.Linear(in_dim, out_dim))
+    return nn.Sequential(*layers)
+
+
+class GaussianActor(nn.Module):
+    """obs (B, D) -> tanh(N(mu, sigma)) actions (B, A) with their log-probabilities (B,)."""
+
+    def __init__(self, obs_dim: int, action_dim: int, hidden: tuple[int, ...]) -> None:
+        super().__init__()
+        self.net = mlp(obs_dim, hidden, 2 * action_dim)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self.net(obs).chunk(2, dim=-1)
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self(obs)
+        std = log_std.exp()
+        pre = mean + std * torch.randn_like(mean)  # reparameterised
+        action = torch.tanh(pre)
+        # log N(pre) minus the log-Jacobian of tanh, in the stable form 2 (log 2 - x - softplus(-2x))
+        log_prob = (-0.5 * ((pre - mean) / std).pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        log_prob = log_prob - (2 * (math.log(2.0) - pre - nn.functional.softplus(-2 * pre))).sum(-1)
+        return action, log_prob
+
+    def mode(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self(obs)[0])
+
+
+class DeterministicActor(nn.Module):
+    """obs (B, D) -> tanh actions (B, A)."""
+
+    def __init__(self, obs_dim: int, action_dim: int, hidden: tuple[int, ...]) -> None:
+        super().__init__()
+        self.net = mlp(obs_dim, hidden, action_dim)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net(obs))
+
+    def mode(self, obs: torch.Tensor) -> torch.Tensor:
+        return self(obs)
+
+
+class QNetwork(nn.Module):
+    """(obs (B, D), action (B, A)) -> Q (B,)."""
+
+    def __init__(self, obs_dim: int, action_dim: int, hidden: tuple[int, ...]) -> None:
+        super().__init__()
+        self.net = mlp(obs_dim + action_dim, hidden, 1)
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat((obs, action), dim=-1)).squeeze(-1)
+
+
+class ValueNetwork(nn.Module):
+    """obs (B, D) -> V (B,)."""
+
+    def __init__(self, obs_dim: int, hidden: tuple[int, ...]) -> None:
+        super().__init__()
+        self.net = mlp(obs_dim, hidden, 1)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs).squeeze(-1)
+
+
+def _adam(module_or_params, lr: float) -> torch.optim.Adam:
+    params = module_or_params.parameters() if isinstance(module_or_params, nn.Module) else module_or_params
+    return torch.optim.Adam(params, lr=lr)
+
+
+class OnlineLearner:
+    """One SAC or DDPG agent; `update` is one gradient step of every network it has."""
+
+    def __init__(self, config: OnlineConfig, obs_dim: int, action_dim: int) -> None:
+        self.config = config
+        self.action_dim = action_dim
+        torch.manual_seed(config.seed)
+        hidden = config.hidden_dims
+        self.sac = config.algorithm == "sac"
+        if self.sac:
+            self.actor: nn.Module = GaussianActor(obs_dim, action_dim, hidden)
+            self.critics = nn.ModuleList([QNetwork(obs_dim, action_dim, hidden) for _ in range(2)])
+            self.log_alpha = torch.tensor(math.log(config.initial_temperature), requires_grad=True)
+            self.alpha_opt = _adam([self.log_alpha], config.temperature_lr)
+            self.target_entropy = -float(action_dim) if config.target_entropy is None else config.target_entropy
+        else:
+            self.actor = DeterministicActor(obs_dim, action_dim, hidden)
+            self.critics = nn.ModuleList([QNetwork(obs_dim, action_dim, hidden)])
+        self.target_critics = copy.deepcopy(self.critics).requires_grad_(False)
+        self.target_actor = copy.deepcopy(self.actor).requires_grad_(False)  # DDPG's mu'; unused by SAC
+        self.actor_opt = _adam(self.actor, config.actor_lr)
+        self.critic_opt = _adam(self.critics, config.critic_lr)
+        self.value = self.target_value = None
+        if self.sac and config.sail_weight > 0:
+            self.value = ValueNetwork(obs_dim, hidden)
+            self.target_value = copy.deepcopy(self.value).requires_grad_(False)
+            self.value_opt = _adam(self.value, config.value_lr)
+        self.steps = 0
+        self.obs_mean = torch.zeros(obs_dim)
+        self.obs_std = torch.ones(obs_dim)
+
+    def set_normaliser(self, mean: np.ndarray, std: np.ndarray) -> None:
+        """Every observation the networks see becomes (x - mean) / max(std, min_feature_std)."""
+        self.obs_mean = torch.as_tensor(mean, dtype=torch.float32)
+        self.obs_std = torch.as_tensor(np.maximum(std, self.config.min_feature_std), dtype=torch.float32)
+
+    def _norm(self, obs) -> torch.Tensor:
+        return (torch.as_tensor(obs, dtype=torch.float32) - self.obs_mean) / self.obs_std
+
+    @property
+    def alpha(self) -> torch.Tensor:
+        return self.log_alpha.exp().detach() if self.sac else torch.zeros(())
+
+    # --- acting ---------------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def act(self, features: np.ndarray, explore: bool, rng: np.random.Generator | None = None) -> np.ndarray:
+        obs = self._norm(features).reshape(1, -1)
+        if self.sac:
+            action = self.actor.sample(obs)[0] if explore else self.actor.mode(obs)
+            return action[0].numpy().astype(np.float32)
+        action = self.actor(obs)[0].numpy()
+        if explore:
+            rng = rng or np.random.default_rng()
+            action = action + rng.normal(0.0, self.config.exploration_noise, action.shape)
+        return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+    # --- learning -------------------------------------------------------------------------------
+
+    def _next_values(self, next_obs: torch.Tensor) -> torch.Tensor:
+        """V'(s) of the bootstrap states, without gradient."""
+        if self.sac:
+            action, log_prob = self.actor.sample(next_obs)
+            q1, q2 = (q(next_obs, action) for q in self.target_critics)
+            return L.soft_state_value(q1, q2, log_prob, self.alpha)
+        return self.target_critics[0](next_obs, self.target_actor(next_obs))
+
+    def _sail_correction(self, obs: torch.Tensor, action: torch.Tensor, return_to_go: torch.Tensor) -> torch.Tensor:
+        """lambda (max(G_t, Q'(s, a)) - V^(s)), the SAIL term added to r_t (eq. 5.4), without gradient."""
+        if self.sac:
+            target_q = torch.minimum(*(q(obs, action) for q in self.target_critics))
+            state_value = self.target_value(obs)
+        else:
+            target_q = self.target_critics[0](obs, action)
+            state_value = self.target_critics[0](obs, self.target_actor(obs))
+        return L.sail_reward(torch.zeros_like(return_to_go), return_to_go, target_q, state_value, self.config.sail_weight)
+
+    def update(self, sample: Sample) -> dict:
+        """One step of the critics, the actor, the temperature and the value network. Returns metrics,
+        with "td_errors" (B,) numpy: the 1-step TD errors for the priorities."""
+        c = self.config
+        t = lambda x: torch.as_tensor(x)  # noqa: E731
+        obs, action = self._norm(sample.obs), t(sample.action)
+        weights, is_demo = t(sample.weights), t(sample.is_demo)
+        use_n = c.n_step_weight > 0
+        with torch.no_grad():
+            boot_obs = self._norm(np.concatenate((sample.next_obs, sample.n_obs)) if use_n else sample.next_obs)
+            boot = self._next_values(boot_obs)
+            reward, n_reward = t(sample.reward), t(sample.n_reward)
+            if c.sail_weight > 0:
+                correction = self._sail_correction(obs, action, t(sample.return_to_go))
+                reward, n_reward = reward + correction, n_reward + correction
+            b = len(obs)
+            target_1 = L.td_target(reward, t(sample.discount), boot[:b])
+            target_n = L.td_target(n_reward, t(sample.n_discount), boot[b:]) if use_n else None
+
+        # critics
+        critic_loss = torch.zeros(())
+        deltas = []
+        for q in self.critics:
+            loss, delta = L.critic_loss(q(obs, action), target_1, target_n, weights, c.n_step_weight)
+            critic_loss = critic_loss + loss
+            deltas.append(delta.abs())
+        critic_total = critic_loss + c.l2_weight * L.l2_penalty(self.critics)
+        self.critic_opt.zero_grad()
+        critic_total.backward()
+        nn.utils.clip_grad_norm_(self.critics.parameters(), c.max_grad_norm)
+        self.critic_opt.step()
+
+        # actor (+ BC on the batch's demonstrations)
+        metrics: dict = {}
+        if self.sac:
+            new_action, log_prob = self.actor.sample(obs)
+            q_new = [q(obs, new_action) for q in self.critics]
+            actor_loss = L.sac_actor_loss(q_new[0], q_new[1], log_prob, self.alpha)
+        else:
+            new_action = self.actor(obs)
+            actor_loss = L.ddpg_actor_loss(self.critics[0](obs, new_action))
+        bc = torch.zeros(())
+        if c.bc_weight > 0 and bool(is_demo.any()):
+            policy_action = self.actor.mode(obs)
+            q_demo = q_policy = None
+            if c.bc_q_filter:
+                with torch.no_grad():
+                    q_demo = torch.minimum(*(q(obs, action) for q in self.critics)) if self.sac else self.critics[0](obs, action)
+                    q_policy = (torch.minimum(*(q(obs, policy_action) for q in self.critics)) if self.sac
+                                else self.critics[0](obs, policy_action))
+            bc = L.bc_loss(policy_action, action, is_demo, q_demo, q_policy)
+        actor_total = actor_loss + c.bc_weight * bc + c.l2_weight * L.l2_penalty(self.actor)
+        self.actor_opt.zero_grad()
+        actor_total.backward()
+        nn.utils.clip_grad_norm_(self.actor.parameters(), c.max_grad_norm)
+        self.actor_opt.step()
+
+        if self.sac:
+            alpha_loss = L.temperature_loss(self.log_alpha, log_prob, self.target_entropy)
+            self.alpha_opt.zero_grad()
+            alpha_loss.backward()
+            self.alpha_opt.step()
+            metrics["alpha"] = float(self.alpha)
+            if self.value is not None:
+                v_loss = L.value_loss(self.value(obs), q_new[0].detach(), q_new[1].detach(), log_prob.detach(), self.alpha)
+                self.value_opt.zero_grad()
+                v_loss.backward()
+                self.value_opt.step()
+                L.polyak_update(self.target_value, self.value, c.target_smoothing)
+                metrics["value_loss"] = float(v_loss.detach())
+        else:
+            L.polyak_update(self.target_actor, self.actor, c.target_smoothing)
+        L.polyak_update(self.target_critics, self.critics, c.target_smoothing)
+        self.steps += 1
+        metrics.update(critic_loss=float(critic_loss.detach()), actor_loss=float(actor_loss.detach()), bc_loss=float(bc.detach()),
+                       q_mean=float(target_1.mean()), td_errors=torch.stack(deltas).mean(0).numpy())
+        return metrics

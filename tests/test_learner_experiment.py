@@ -1,0 +1,228 @@
+"""learner/experiment.py: ablation subsets on a real store of cage episodes, the eval policy, tables, curves, a smoke run."""
+
+from __future__ import annotations
+
+import json
+import struct
+
+import numpy as np
+import pytest
+import torch
+
+from learner import experiment
+from learner.experiment import RunSettings, agent_config_for, sampler_config_for, subset_filters, summarise_runs
+from learner.learning import D4PGLearner
+from wire.agent_config import AgentConfig
+
+torch.set_num_threads(1)
+
+TINY_AGENT = dict(embed_dim=8, torso_dim=16, core_dim=16, num_atoms=11)
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    """A real NES directory: cage episodes (state only) of two tasks and two policies, written as storage does."""
+    from actors.cage import CageEnv
+    from actors.policies import make_policy
+    from actors.runner import run_episode
+    from storage_service.metadata import EpisodeRow, open_metadata
+    from storage_service.service import episode_path
+    from wire.episode_file import write_episode_file
+    from wire.messages import EpisodeEnd, EpisodeStart
+
+    data_dir = tmp_path_factory.mktemp("nes")
+    plan = [("lift_green", "expert"), ("lift_green", "random_watcher"), ("reach", "expert")]
+    with open_metadata(None, data_dir) as metadata:
+        for seed, (task, policy_name) in enumerate(plan):
+            env = CageEnv(task=task, cameras=())
+            try:
+                msgs = list(run_episode(env, make_policy(policy_name, task, seed), actor_id="test", seed=seed))
+            finally:
+                env.close()
+            start, end = msgs[0], msgs[-1]
+            assert isinstance(start, EpisodeStart) and isinstance(end, EpisodeEnd)
+            path = episode_path(data_dir / "episodes", start.episode_id)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_episode_file(path, start, msgs[1:-1], end)
+            metadata.record_episode(EpisodeRow.from_messages(
+                start, end, file_path=str(path.relative_to(data_dir)), file_bytes=path.stat().st_size,
+                complete=True, stored_time_ns=1))
+        types = dict(metadata.query("SELECT episode_id, task || '/' || episode_type FROM episodes").rows)
+    return data_dir, types
+
+
+@pytest.mark.parametrize("ablation, allowed_all, allowed_task", [
+    ("full", {"lift_green/scripted", "lift_green/random_watcher", "reach/scripted"},
+     {"lift_green/scripted", "lift_green/random_watcher"}),
+    ("scalar_critic", {"lift_green/scripted", "lift_green/random_watcher", "reach/scripted"},
+     {"lift_green/scripted", "lift_green/random_watcher"}),
+    ("task_only", {"lift_green/scripted"}, {"lift_green/scripted"}),
+    ("no_random_watcher", {"lift_green/scripted", "reach/scripted"}, {"lift_green/scripted"}),
+])
+def test_each_ablation_samples_exactly_its_subsets(store, ablation, allowed_all, allowed_task):
+    from storage_service.metadata import open_metadata
+    from storage_service.sampler import FixedRatioSampler
+
+    data_dir, types = store
+    settings = RunSettings(ablation=ablation, reward_source="env", batch_size=64, sequence_length=6, seed=1)
+    with open_metadata(None, data_dir) as metadata:
+        sampler = FixedRatioSampler(metadata, data_dir, sampler_config_for(settings))
+        seen_all, seen_task = set(), set()
+        for _ in range(4):
+            batch = sampler.sample()
+            seen_task |= {types[e] for e in batch.episode_ids[:batch.task_rows]}
+            seen_all |= {types[e] for e in batch.episode_ids[batch.task_rows:]}
+    assert batch.task_rows == 16  # 25% of 64
+    assert seen_task == allowed_task
+    assert seen_all == allowed_all  # every allowed kind drawn in 4 x 48 rows, and nothing else
+
+
+def test_subset_filters_reject_unknown_ablation():
+    with pytest.raises(ValueError):
+        subset_filters("no_such", "lift_green")
+    with pytest.raises(ValueError):
+        RunSettings(ablation="no_such")
+
+
+def test_agent_config_changes_only_the_critic_for_the_scalar_ablation():
+    full = agent_config_for(RunSettings(ablation="full", n_step=3, v_max=50.0))
+    scalar = agent_config_for(RunSettings(ablation="scalar_critic", n_step=3, v_max=50.0))
+    assert full.distributional and not scalar.distributional
+    assert {k: v for k, v in full.to_json_dict().items() if k != "distributional"} == \
+        {k: v for k, v in scalar.to_json_dict().items() if k != "distributional"}
+    assert (full.n_step, full.v_max, full.variant, full.recurrent) == (3, 50.0, "state", False)
+    assert RunSettings(task="stack_green_on_red").rewards == "annotation:stack_green_on_red:latest"
+
+
+def test_eval_policy_acts_like_the_learners_policy():
+    learner = D4PGLearner(AgentConfig(recurrent=True, **TINY_AGENT), seed=3)
+    agent = experiment.eval_policy(learner)
+    rng = np.random.default_rng(0)
+    obs = [{"proprio": rng.normal(size=24).astype(np.float32), "privileged": rng.normal(size=60).astype(np.float32)}
+           for _ in range(3)]
+    agent.reset(0)
+    got = np.stack([agent.act(o) for o in obs])
+    with torch.no_grad():
+        want = learner.policy.eval()({k: torch.from_numpy(np.stack([o[k] for o in obs]))[None] for k in obs[0]})[0]
+    np.testing.assert_allclose(got, want.numpy(), atol=1e-5)  # recurrent: each step carries the state on
+    agent.reset(2)
+    first = agent.act(obs[0])
+    np.testing.assert_allclose(first, got[0], atol=1e-5)  # reset gave a zero state again
+
+
+def _run(task, ablation, seed, normal, hard, unseen, steps=100, train_s=60.0):
+    return {"settings": {"task": task, "ablation": ablation, "seed": seed, "steps": steps},
+            "final": {"normal": {"success": normal}, "hard": {"success": hard}, "unseen": {"success": unseen}},
+            "timings_s": {"train": train_s}}
+
+
+def test_summarise_runs_averages_seeds_in_table_order():
+    runs = [_run("lift_green", "scalar_critic", 0, 0.3, 0.2, 0.1),
+            _run("lift_green", "full", 1, 0.7, 0.5, 0.2, train_s=120.0),
+            _run("lift_green", "full", 0, 0.9, 0.6, 0.4, train_s=60.0),  # gets peak progress below
+            _run("lift_green", "task_only", 0, 0.0, 0.0, 0.1)]
+    runs[2]["final"]["normal"]["peak_progress"] = [0.2, 0.4, 0.9]
+    rows = summarise_runs(runs)
+    assert [r["ablation"] for r in rows] == ["full", "task_only", "scalar_critic"]
+    full = rows[0]
+    assert full["seeds"] == [0, 1]
+    assert full["normal"] == pytest.approx(0.8) and full["hard"] == pytest.approx(0.55)
+    assert full["unseen"] == pytest.approx(0.3)
+    assert full["normal_each"] == [0.9, 0.7]  # by seed
+    assert full["train_s"] == pytest.approx(90.0)
+    table = experiment.table_markdown(rows)
+    assert ("| lift_green | full | 80% (90%, 70%) | 55% (60%, 50%) | 30% (40%, 20%) | 0.50 / - / - | 0, 1 | 100 "
+            "| 1.5 min |") in table  # peak progress: episodes 0.2, 0.4 and 0.9 of seed 0's normal set
+    assert "| lift_green | scalar_critic | 30% | 20% | 10% | - / - / - | 0 | 100 | 1.0 min |" in table
+
+
+def test_mean_metrics():
+    assert experiment.mean_metrics([]) == {}
+    assert experiment.mean_metrics([{"q_mean": 1.0, "steps": 1.0}, {"q_mean": 3.0, "steps": 2.0}]) == {"q_mean": 2.0}
+
+
+def test_curve_image_puts_points_where_they_belong():
+    curve = [{"step": 0, "normal": 0.0, "q_mean": 0.0, "q_policy_mean": 0.0},
+             {"step": 100, "normal": 1.0, "q_mean": 100.0, "q_policy_mean": 50.0}]
+    image = experiment.curve_image([curve], max_step=100, v_max=100.0)
+    assert image.dtype == np.uint8 and image.shape == (268, 2 * 434 + 14, 3)
+    pad, h, w = 14, 240, 420
+    # success panel: (0, 0) at the bottom-left corner, (100, 1.0) at the top-right corner, in black
+    assert (image[pad + h - 2, pad + 1] == 0).all() and (image[pad + 1, pad + w - 2] == 0).all()
+    # Q panel: data Q reaches v_max (top) in the curve's colour; policy Q ends at half height, lighter
+    q_left = pad + w + pad
+    assert (image[pad + 1, q_left + w - 2] == 0).all()
+    mid = image[pad + (h - 1) // 2, q_left + w - 3]
+    assert mid.min() > 0 and mid.max() < 255  # the light shade of black
+    blank = experiment.curve_image([[]], max_step=100, with_q=False)
+    assert (blank[pad + h // 3, pad + w // 3] == 255).all()
+
+
+def test_train_smoke_writes_metrics_curve_and_checkpoint(store, tmp_path):
+    data_dir, _ = store
+    settings = RunSettings(ablation="full", reward_source="env", steps=2, batch_size=4, sequence_length=4, n_step=2,
+                           seed=0)
+    summary = experiment.train(settings, data_dir, tmp_path / "run", eval_every=1, eval_conditions=1)
+    saved = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert saved["final"].keys() == {"normal", "hard", "unseen"}
+    assert all(v["episodes"] == 1 for v in saved["final"].values())
+    assert [p["step"] for p in saved["curve"]] == [0, 1, 2]
+    assert {"critic_loss", "q_mean", "q_policy_mean"} <= set(saved["curve"][1])
+    assert saved["settings"]["ablation"] == "full" and summary["sampler_config"]["all_filter"] == "complete"
+    assert saved["store"]["sampler_stats"]["batches"] == 2
+    png = (tmp_path / "run" / "curve.png").read_bytes()
+    assert png.startswith(b"\x89PNG") and struct.unpack(">II", png[16:24]) == (2 * 434 + 14, 268)  # IHDR width, height
+    assert (tmp_path / "run" / "checkpoint").is_dir()
+    assert experiment.main(["table", str(tmp_path / "run")]) == 0
+
+
+def test_held_actions_are_zero_in_training_and_on_actors():
+    config = AgentConfig(recurrent=False, held_actions=(3, 4), **TINY_AGENT)
+    assert AgentConfig.from_json_dict(json.loads(json.dumps(config.to_json_dict()))) == config
+    learner = D4PGLearner(config, seed=0)
+    gen = torch.Generator().manual_seed(0)
+    obs = {"proprio": torch.randn(2, 3, 24, generator=gen) * 5, "privileged": torch.randn(2, 3, 60, generator=gen) * 5}
+    actions = learner.policy(obs)
+    assert (actions[..., [3, 4]] == 0).all() and (actions[..., [0, 1, 2, 5, 6]] != 0).all()
+    agent = experiment.eval_policy(learner)  # safetensors bytes -> checks -> Policy, as an agent actor loads it
+    agent.reset(0)
+    a = agent.act({k: v[0, 0].numpy() for k, v in obs.items()})
+    assert a[3] == 0 and a[4] == 0
+    np.testing.assert_allclose(a, actions[0, 0].detach().numpy(), atol=1e-5)
+    assert "keep" not in learner.policy_state_dict()  # the mask follows from the config, not the weights
+    for bad in ((7,), (-1,), (3, 3), (True,)):
+        with pytest.raises(ValueError):
+            AgentConfig(held_actions=bad)
+
+
+def test_input_statistics_by_hand():
+    obs = {"proprio": np.zeros((1, 3, 24), np.float32), "privileged": np.zeros((1, 3, 60), np.float32)}
+    obs["proprio"][0, :, 0] = [1.0, 3.0, 100.0]  # the third step is padding: ignored
+    obs["privileged"][0, :, 5] = [2.0, 2.0, 2.0]  # constant: std 1
+    mean, std = experiment.input_statistics([{"observation": obs, "mask": np.array([[1.0, 1.0, 0.0]])}])
+    assert mean.shape == std.shape == (84,)
+    assert mean[0] == 2.0 and std[0] == 1.0  # values 1, 3: mean 2, std 1
+    assert mean[24 + 5] == 2.0 and std[24 + 5] == 1.0 and std[1] == 1.0
+
+
+def test_input_normalisation_reaches_actors():
+    config = AgentConfig(recurrent=False, normalise_inputs=True, **TINY_AGENT)
+    learner = D4PGLearner(config, seed=0)
+    gen = torch.Generator().manual_seed(1)
+    mean, std = torch.randn(84, generator=gen), torch.rand(84, generator=gen) + 0.5
+    obs = {"proprio": torch.randn(1, 1, 24, generator=gen), "privileged": torch.randn(1, 1, 60, generator=gen)}
+    before = learner.policy(obs)
+    learner.set_input_normalisation(mean, std)
+    after = learner.policy(obs)
+    assert not torch.allclose(before, after)
+    # the same network fed standardised inputs with identity statistics gives the same action
+    learner.set_input_normalisation(torch.zeros(84), torch.ones(84))
+    standard = {"proprio": (obs["proprio"] - mean[:24]) / std[:24], "privileged": (obs["privileged"] - mean[24:]) / std[24:]}
+    torch.testing.assert_close(learner.policy(standard), after)
+    learner.set_input_normalisation(mean, std)
+    agent = experiment.eval_policy(learner)  # the statistics travel in the weights
+    agent.reset(0)
+    np.testing.assert_allclose(agent.act({k: v[0, 0].numpy() for k, v in obs.items()}), after[0, 0].detach().numpy(),
+                               atol=1e-5)
+    with pytest.raises(ValueError):
+        D4PGLearner(AgentConfig(recurrent=False, **TINY_AGENT)).set_input_normalisation(mean, std)

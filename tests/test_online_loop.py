@@ -1,0 +1,76 @@
+"""The in-process online loop on the real cage with a tiny budget: what goes into the buffers and when."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from learner.online import OnlineLoop
+from learner.online_config import method_config
+from learner.online_experiment import cage_task
+from learner.r2 import max_bonus, relabel_mask
+
+TINY = dict(hidden_dims=(16, 16), random_interactions=100, pretrain_updates=5, batch_size=16, replay_capacity=20_000)
+
+
+def _episodes(buffer):
+    ids = buffer.episode[: len(buffer)]
+    for episode in np.unique(ids):
+        yield np.flatnonzero(ids == episode)
+
+
+def test_r2_loop_relabels_demos_and_successes_and_keeps_the_demo_share():
+    loop = OnlineLoop(method_config("sac-r2", num_initial_demos=4, demo_fraction=0.5, **TINY), cage_task("reach"))
+    summary = loop.run(total_updates=60)
+    assert summary.updates == 60 and summary.history and summary.demo_episodes > 4  # more demos joined
+    buf, b = loop.agent_buffer, max_bonus(100.0, 0.99, 10)
+    assert buf.demo_transitions >= len(buf) - buf.demo_transitions  # demo_fraction 0.5: at least as many as the agent's
+    seen_demo = seen_failure = False
+    for idx in _episodes(buf):
+        bonus, final_reward = buf.bonus[idx], buf.env_reward[idx[-1]]
+        succeeded = buf.terminal[idx[-1]] and final_reward == 100.0
+        if buf.is_demo[idx[0]]:
+            seen_demo = True
+            assert succeeded  # failed expert episodes are dropped, not stored as demonstrations
+        if succeeded:
+            mask = relabel_mask(len(idx), 10)
+            assert np.all(bonus[~mask] == 0) and np.all(bonus[mask] > 0) and np.all(bonus[mask] <= b + 1e-4)
+            if buf.is_demo[idx[0]] and idx[0] == 0:
+                assert bonus[mask] == pytest.approx(b)  # the first demo: zeta = 0, the full bonus
+        else:
+            seen_failure = True
+            assert np.all(bonus == 0)
+    assert seen_demo and seen_failure
+    assert [h.updates for h in summary.history] == sorted(h.updates for h in summary.history)
+
+
+def test_no_demonstrations_experiment_never_adds_any():
+    loop = OnlineLoop(method_config("sac-r2", num_initial_demos=0, **TINY), cage_task("reach"))
+    summary = loop.run(total_updates=30)
+    assert summary.demo_episodes == 0 and loop.agent_buffer.demo_transitions == 0
+
+
+def test_separate_demo_buffer_fixed_share_and_resets_to_demo_states():
+    loop = OnlineLoop(method_config("ddpg-bc", num_initial_demos=3, demo_fraction=0.25, reset_to_demo_fraction=0.5,
+                                    **TINY), cage_task("push_button"))
+    loop.run(total_updates=20)
+    assert loop.demo_buffer is not loop.agent_buffer and loop.agent_buffer.demo_transitions == 0
+    assert loop.demo_starts and all(o["config"].task == "push_button" for o in loop.demo_starts)
+    parts = loop.sample_batch()
+    assert [len(s.indices) for _, s in parts] == [12, 4]             # round(16 * 0.25) from the demos
+    assert not parts[0][1].is_demo.any() and parts[1][1].is_demo.all()
+
+
+def test_report_reads_steps_to_90_and_curves():
+    from learner.online_experiment import curve_on_grid, first_reaching, summarise
+
+    hist = [{"episode": i, "updates": 100 * i, "env_steps": 10 * i, "success": i >= 2, "success_rate": r}
+            for i, r in enumerate([0.0, 0.5, 0.9, 0.95])]
+    assert first_reaching(hist, 0.9, min_episodes=1)["updates"] == 200
+    assert first_reaching(hist, 0.9, min_episodes=4)["updates"] == 300   # too few episodes before
+    assert first_reaching(hist, 0.99, min_episodes=1) is None
+    assert curve_on_grid(hist, np.array([-1.0, 0.0, 150.0, 1000.0])).tolist()[1:] == [0.0, 0.5, 0.95]
+    run = {"task": "reach", "method": "sac-r2", "seed": 0, "summary": {"history": hist, "updates": 400, "env_steps": 40,
+           "wall_s": 1.0, "demo_episodes": 2, "updates_per_s": 400.0}}
+    entry = summarise([run, {**run, "seed": 1}], min_episodes=1)["reach"]["sac-r2"]
+    assert entry["seeds_reaching_90"] == 2 and entry["updates_to_90_mean"] == 200 and entry["final_success_rate_mean"] == 0.95

@@ -1,0 +1,138 @@
+"""`flywheel up`'s config (TOML and flags), its process plan, and the supervisor with real OS processes."""
+
+from __future__ import annotations
+
+import signal
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from deploy import up
+from deploy.cli import build_parser
+from deploy.up import ActorGroup, ClusterConfig, ProcessSpec, Supervisor, config_from_toml, parse_actor_list, plan
+
+
+def args_of(*argv: str):
+    return build_parser().parse_args(["up", *argv])
+
+
+def test_defaults_are_the_whole_cycle_and_end_by_themselves(tmp_path):
+    specs = {s.name: s for s in plan(ClusterConfig(), tmp_path)}
+    assert list(specs) == ["storage", "sketcher", "reward", "learner", "actor-0", "actor-1", "actor-2"]
+    assert [s.argv[0] for s in specs.values()] == ["storage", "oracle-sketch", "reward", "learner", "actor", "actor", "actor"]
+    # what ends the run: the scripted actors' episodes and the learner's steps; the agent actor runs until then
+    assert {n for n, s in specs.items() if s.finite} == {"learner", "actor-0", "actor-1"}
+    learner = specs["learner"].argv
+    assert learner[learner.index("--reward-source") + 1] == "annotation:lift_green:latest"
+    assert specs["actor-2"].argv[specs["actor-2"].argv.index("--policy") + 1] == "agent:lift_green"
+    for s in specs.values():  # everything under the data dir, everything on loopback
+        assert all(str(tmp_path) in a for a in s.argv if a.startswith("/"))
+        assert any(a == "tcp/127.0.0.1:7447" for a in s.argv)
+
+
+def test_toml_sets_everything_and_rejects_typos(tmp_path):
+    config = config_from_toml("""
+        task = "reach"
+        cameras = "none"
+        [learner]
+        steps = "forever"
+        publish_every = 10
+        [reward]
+        enabled = false
+        [[actors]]
+        policy = "expert"
+        episodes = "forever"
+        count = 2
+        [[actors]]
+        policy = "agent"
+    """)
+    assert config.task == "reach" and config.learner.steps is None and config.learner.publish_every == 10
+    assert config.actors == (ActorGroup("expert", None, 2), ActorGroup("agent", 2))
+    assert config.reward_source == "env"  # no reward service: env rewards
+    specs = plan(config, tmp_path)
+    assert [s.name for s in specs] == ["storage", "sketcher", "learner", "actor-0", "actor-1", "actor-2"]
+    assert not any(s.finite for s in specs[:-1]) and specs[-1].finite
+    for bad, match in (("tsak = 'x'", "unknown setting 'tsak'"), ("[learner]\nstpes = 3", "stpes"),
+                       ("[[actors]]\npolicy = 'expert'\ncuont = 2", "cuont"),
+                       ("[[actors]]\npolicy = 'expert'\nepisodes = 0", "episodes"),
+                       ("actors = []", "at least one actor"), ("[learner]\nsteps = 'lots'", "forever")):
+        with pytest.raises(ValueError, match=match):
+            config_from_toml(bad)
+
+
+def test_flags_override_the_file(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text("task = 'reach'\n[[actors]]\npolicy = 'expert'\nepisodes = 5\n")
+    config = up.config_from_args(args_of("--config", str(path), "--episodes", "1", "--learner-steps", "forever",
+                                         "--no-reward"))
+    assert config.task == "reach" and config.actors == (ActorGroup("expert", 1),)
+    assert config.learner.steps is None and not config.reward.enabled and not config.sketcher.enabled
+    config = up.config_from_args(args_of("--actors", "expert*2,agent", "--episodes", "3", "--no-learner"))
+    assert config.actors == (ActorGroup("expert", 3, 2),)  # no learner: no agent actors
+    assert parse_actor_list("random_watcher, agent*3", 4) == (ActorGroup("random_watcher", 4), ActorGroup("agent", None, 3))
+
+
+def test_bad_config_is_a_clear_error(tmp_path, capsys):
+    path = tmp_path / "c.toml"
+    path.write_text("task = [")
+    assert up.main(args_of("--config", str(path), "--data-dir", str(tmp_path / "d"))) == 2
+    assert "bad config" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()  # nothing started, nothing written
+
+
+def _python(name: str, code: str, finite: bool) -> ProcessSpec:
+    return ProcessSpec(name, "actor", (code,), finite)
+
+
+def test_supervisor_restarts_with_backoff_and_stops_in_order(tmp_path):
+    marker = tmp_path / "stopped"
+    specs = [
+        _python("crasher", "import sys; sys.exit(3)", finite=True),
+        _python("worker", "print('working')", finite=True),
+        # a service that records how it was stopped
+        _python("storage", f"import signal, time, pathlib\n"
+                           f"signal.signal(signal.SIGTERM, lambda *a: (pathlib.Path({str(marker)!r}).write_text('term'), exit(0)))\n"
+                           f"time.sleep(60)", finite=False),
+    ]
+    sup = Supervisor(specs, tmp_path, env={}, events_path=tmp_path / "events.log", command=(sys.executable, "-c"))
+    sup.start()
+    deadline = time.monotonic() + 20
+    while sup.processes["crasher"].restarts < 3 and time.monotonic() < deadline:
+        sup.poll()
+        time.sleep(0.05)
+    crasher, worker = sup.processes["crasher"], sup.processes["worker"]
+    assert crasher.restarts == 3 and crasher.exits[:3] == [3, 3, 3] and not crasher.done
+    assert worker.done and worker.exits == [0] and worker.restarts == 0
+    assert not sup.finite_work_done()  # the crasher never finishes
+    assert any("restarting in 0.5 s (restart 1" in e for e in sup.events)
+    assert any("restarting in 2.0 s (restart 3" in e for e in sup.events)  # 0.5, 1, 2: doubling
+    assert "exit code 3" in (tmp_path / "events.log").read_text()
+    sup.processes["storage"].proc.send_signal(signal.SIGKILL)
+    sup.processes["storage"].proc.wait()
+    sup.poll()
+    assert "killed by SIGKILL" in sup.events[-1]
+    while not sup.processes["storage"].alive:
+        sup.poll()
+        time.sleep(0.05)
+    time.sleep(0.5)  # let it install its handler
+    began = time.monotonic()
+    sup.stop()
+    assert time.monotonic() - began < 5 and marker.read_text() == "term"
+    assert not any(m.alive for m in sup.processes.values())
+
+
+def test_status_line_shows_progress_of_finite_work(tmp_path):
+    sup = Supervisor(plan(ClusterConfig(), tmp_path), tmp_path, env={}, events_path=tmp_path / "events.log")
+    line = up.status_line(61.0, sup, {
+        "storage": {"stored": 14, "steps_stored": 2814},
+        "reward": {"models_trained": 1, "annotations_stored": 14},
+        "learner": {"steps": 117.0, "critic_loss": 3.8651, "waiting_for": None},
+        "actor-0": {"episodes": 2, "steps_per_s": 40.2, "policy": "expert", "policy_version": 0},
+        "actor-2": {"episodes": 9, "steps_per_s": 39.0, "policy": "agent:lift_green", "policy_version": 50},
+    })
+    assert line.startswith("    61s | storage DOWN: 14 stored, 2814 steps | sketcher DOWN | reward DOWN: 1 models, 14 annotated")
+    assert "learner DOWN: step 117/200 critic 3.865 |" in line
+    assert "actor-0 DOWN: 2/3 ep 40 st/s |" in line and "actor-1 DOWN |" in line
+    assert line.endswith("actor-2 DOWN: 9 ep 39 st/s v50")  # runs until the end: no denominator
