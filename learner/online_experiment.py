@@ -168,7 +168,7 @@ def summarise(runs: list[dict], min_episodes: int) -> dict:
 
 def plot_task(path: Path, runs: list[dict]) -> None:
     """Rolling success (y, 0-1) against updates (x, 0 to the longest run, ticks every 1000, long every
-    5000); the mean over seeds per method in COLOURS; the dashed line is 90%."""
+    5000); the mean over seeds per method in COLOURS (paler: without demonstrations); dashed: 90%."""
     max_updates = max(r["summary"]["updates"] for r in runs)
     grid = np.linspace(0, max_updates, 300)
     canvas = new_canvas(262, 520)
@@ -181,7 +181,10 @@ def plot_task(path: Path, runs: list[dict]) -> None:
         # before a run's first episode (pre-training) it has had no success: 0
         values = np.nan_to_num(np.vstack(curves), nan=0.0).mean(axis=0)
         component = method.split("-", 1)[1].replace("-nodemo", "")
-        series.append((values, COLOURS.get(component, (0, 0, 0))))
+        colour = COLOURS.get(component, (0, 0, 0))
+        if method.endswith("-nodemo"):  # the no-demonstrations runs: the method's colour, paler
+            colour = tuple((c + 2 * 255) // 3 for c in colour)
+        series.append((values, colour))
     top, left, height, width = 10, 10, 240, 500
     draw_panel(canvas, (top, left, height, width), series, hlines=[(THRESHOLD, (180, 180, 180))])
     for tick in range(0, int(max_updates) + 1, 1000):  # a tick every 1000 updates, a long one every 5000
