@@ -149,9 +149,7 @@ def config_from_toml(text: str) -> ClusterConfig:
         if key in sections:
             kwargs[key] = _section(sections[key], value, key)
         elif key == "actors":
-            kwargs["actors"] = tuple(
-                ActorGroup(**{**a, "episodes": _episodes(a.get("episodes", 2))}) if set(a) <= {f.name for f in fields(ActorGroup)}
-                else _bad_actor(a) for a in value)
+            kwargs["actors"] = tuple(_actor_group(a) for a in value)
         elif key in {f.name for f in fields(ClusterConfig)}:
             kwargs[key] = value
         else:
@@ -159,9 +157,11 @@ def config_from_toml(text: str) -> ClusterConfig:
     return ClusterConfig(**kwargs)
 
 
-def _bad_actor(table: dict):
+def _actor_group(table: dict) -> ActorGroup:
     unknown = set(table) - {f.name for f in fields(ActorGroup)}
-    raise ValueError(f"[[actors]]: unknown setting {sorted(unknown)[0]!r}")
+    if unknown:
+        raise ValueError(f"[[actors]]: unknown setting {sorted(unknown)[0]!r}")
+    return ActorGroup(**{**table, "episodes": _episodes(table.get("episodes", 2))})
 
 
 def parse_actor_list(text: str, episodes: int | None) -> tuple[ActorGroup, ...]:
@@ -350,9 +350,11 @@ class StatusBoard:
     """Every process's status queryable (flywheel/<ns>/status/<role>/<id>), read over one client session."""
 
     def __init__(self, endpoint: str, namespace: str) -> None:
+        from wire.nes import NesClient
+
         self.keys = Keys(namespace)
-        self._session_cm = open_session(BusConfig(namespace=namespace, mode="client", connect=(endpoint,)))
-        self.session = self._session_cm.__enter__()
+        self.session = open_session(BusConfig(namespace=namespace, mode="client", connect=(endpoint,)))
+        self.nes = NesClient(self.session, self.keys, timeout_s=5.0)
 
     def read(self, timeout_s: float = 1.0) -> dict[str, dict]:
         """{process name: its status}; storage is `storage`, the reward service `reward`, actors by id."""
@@ -368,13 +370,8 @@ class StatusBoard:
             out[{"storage": "storage", "reward": "reward", "learner": "learner"}.get(role, process_id)] = body
         return out
 
-    def nes(self):
-        from wire.nes import NesClient
-
-        return NesClient(self.session, self.keys, timeout_s=5.0)
-
     def close(self) -> None:
-        self._session_cm.__exit__(None, None, None)
+        self.session.close()
 
 
 def status_line(elapsed_s: float, supervisor: Supervisor, statuses: dict[str, dict]) -> str:
@@ -415,9 +412,9 @@ ANNOTATION_BACKLOG_SQL = (
 def annotation_backlog(board: StatusBoard, task: str) -> int | None:
     """Complete stored episodes without an annotation by the task's newest reward model; None if unknown."""
     try:
-        if not board.nes().query("SELECT 1 FROM reward_models WHERE task = ?", [task]).rows:
+        if not board.nes.query("SELECT 1 FROM reward_models WHERE task = ?", [task]).rows:
             return None
-        return int(board.nes().query(ANNOTATION_BACKLOG_SQL, [task, task]).rows[0][0])
+        return int(board.nes.query(ANNOTATION_BACKLOG_SQL, [task, task]).rows[0][0])
     except Exception as e:  # storage busy or away: unknown this round
         log.info("up: annotation backlog unknown: %s", e)
         return None
@@ -475,14 +472,12 @@ def config_from_args(args: argparse.Namespace) -> ClusterConfig:
                if getattr(args, k) is not None}
     config = replace(config, **changes)
     if args.actors is not None or args.episodes is not None:
-        text = args.actors if args.actors is not None else ",".join(
-            f"{g.policy}*{g.count}" for g in config.actors)
         episodes = {None: 2, "forever": None}.get(args.episodes, args.episodes)
         if args.actors is None:  # only the count changes
             config = replace(config, actors=tuple(g if g.episodes is None else replace(g, episodes=episodes)
                                                   for g in config.actors))
         else:
-            config = replace(config, actors=parse_actor_list(text, episodes))
+            config = replace(config, actors=parse_actor_list(args.actors, episodes))
     if args.no_rerun:
         config = replace(config, rerun=False)
     if args.no_reward:
@@ -546,6 +541,7 @@ def main(args: argparse.Namespace) -> int:
         supervisor.start([s.name for s in specs if s.name != "storage"])
         next_status = time.monotonic()
         settle_deadline = None
+        next_backlog_check = 0.0
         while True:
             supervisor.poll()
             now = time.monotonic()
@@ -556,10 +552,11 @@ def main(args: argparse.Namespace) -> int:
                                                           "processes": supervisor.snapshot(statuses),
                                                           "events": supervisor.events[-50:]})
                 next_status = time.monotonic() + config.status_every_s
-            if supervisor.finite_work_done():
+            if supervisor.finite_work_done() and now >= next_backlog_check:
                 if settle_deadline is None:
                     settle_deadline = now + (config.settle_s if config.reward.enabled else 0.0)
                 backlog = annotation_backlog(board, config.task) if config.reward.enabled else 0
+                next_backlog_check = now + 1.0  # two SQL queries over the bus: once a second is plenty
                 if backlog == 0 or now >= settle_deadline:
                     if backlog:
                         print(f"flywheel up: {backlog} episodes still unannotated after {config.settle_s:.0f} s",
@@ -576,7 +573,7 @@ def main(args: argparse.Namespace) -> int:
             if board is not None:
                 try:
                     statuses.update(board.read(1.0))
-                    rows = board.nes().query("SELECT count(*), max(version) FROM policies WHERE name = ?",
+                    rows = board.nes.query("SELECT count(*), max(version) FROM policies WHERE name = ?",
                                              [config.task]).rows
                     policies = {"versions": rows[0][0], "newest": rows[0][1]}
                 except Exception:  # the final figures are a nicety; stopping matters more

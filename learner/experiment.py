@@ -32,7 +32,6 @@ import logging
 import os
 import platform
 import sys
-import threading
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
@@ -151,14 +150,11 @@ def sampler_config_for(s: RunSettings):
 
 def eval_policy(learner: D4PGLearner, name: str = "experiment"):
     """The learner's policy as an `agent:` actor would run it: safetensors bytes -> checks -> Policy."""
-    from actors.policies.agent import AgentPolicy, policy_from_weights
+    from actors.policies.agent import AgentPolicy
     from wire.messages import PolicyWeights
 
     weights = PolicyWeights.from_bytes(name, max(1, learner.steps), learner.steps, policy_to_safetensors(learner))
-    agent = AgentPolicy.__new__(AgentPolicy)  # AgentPolicy without a bus: the same reset() and act()
-    agent.name, agent.version, agent.rejected = name, weights.version, 0
-    agent._net, agent._state, agent._pending, agent._lock = policy_from_weights(weights), [], None, threading.Lock()
-    return agent
+    return AgentPolicy.from_weights(weights)  # without a bus: the same reset() and act()
 
 
 def evaluate_sets(learner: D4PGLearner, task: str, sets: Sequence[str], repeats: int = 1,

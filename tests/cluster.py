@@ -30,6 +30,19 @@ def wait_for(predicate, timeout_s: float, what: str, interval_s: float = 0.1):
         time.sleep(interval_s)
 
 
+def sqlite_rows(path: Path, sql: str) -> list[tuple]:
+    """Rows of `sql` on a store's SQLite file, read-only; [] while it or its schema does not exist yet."""
+    if not path.exists():
+        return []
+    conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+    try:
+        return conn.execute(sql).fetchall()
+    except sqlite3.OperationalError:
+        return []  # schema not created yet, or busy
+    finally:
+        conn.close()
+
+
 @dataclass
 class Cluster:
     """One namespace, one storage port, a data dir; starts and kills processes."""
@@ -104,16 +117,7 @@ class Cluster:
 
             with psycopg.connect(self.db_url) as conn:
                 return conn.execute(sql).fetchall()
-        path = self.data_dir / "nes.sqlite3"
-        if not path.exists():
-            return []
-        conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
-        try:
-            return conn.execute(sql).fetchall()
-        except sqlite3.OperationalError:
-            return []  # schema not created yet
-        finally:
-            conn.close()
+        return sqlite_rows(self.data_dir / "nes.sqlite3", sql)
 
     def storage_status(self, storage_id: str = "storage-0", timeout_s: float = 5.0) -> dict | None:
         return storage_status(self.endpoint, self.namespace, storage_id=storage_id, timeout_s=timeout_s)

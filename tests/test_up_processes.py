@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import sqlite3
 import subprocess
 import threading
 import time
@@ -20,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.cluster import FLYWHEEL, ROOT, wait_for
+from tests.cluster import FLYWHEEL, ROOT, sqlite_rows, wait_for
 from tests.test_telemetry import rows_by_entity
 from wire import codec
 from wire.bus import BusConfig, open_session
@@ -55,16 +54,7 @@ episodes = "forever"
 
 
 def sql(data_dir: Path, query: str) -> list[tuple]:
-    path = data_dir / "nes.sqlite3"
-    if not path.exists():
-        return []
-    conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
-    try:
-        return conn.execute(query).fetchall()
-    except sqlite3.OperationalError:
-        return []  # not created yet, or busy
-    finally:
-        conn.close()
+    return sqlite_rows(data_dir / "nes.sqlite3", query)
 
 
 def agent_version(data_dir: Path) -> int:

@@ -46,7 +46,9 @@ def policy_from_weights(weights: PolicyWeights, max_bytes: int = MAX_WEIGHTS_BYT
 
 
 class AgentPolicy:
-    def __init__(self, policy_name: str, session: zenoh.Session, keys: Keys, *, fetch_timeout_s: float = 3.0) -> None:
+    def __init__(self, policy_name: str, session: zenoh.Session | None, keys: Keys | None, *,
+                 fetch_timeout_s: float = 3.0) -> None:
+        """Follow `policy_name`'s broadcasts on the bus (session None: no bus, see `from_weights`)."""
         self.name = policy_name
         self.version = 0
         self.rejected = 0
@@ -54,11 +56,20 @@ class AgentPolicy:
         self._state: list = []
         self._pending: PolicyWeights | None = None
         self._lock = threading.Lock()
-        self._sub = session.declare_subscriber(keys.policy(policy_name), self._on_sample)
-        for reply in session.get(keys.policy(policy_name), timeout=fetch_timeout_s):  # late joiner: the latest
-            if reply.ok is not None:
-                self._offer(reply.ok.payload.to_bytes())
-        self._swap()
+        self._sub = None
+        if session is not None:
+            self._sub = session.declare_subscriber(keys.policy(policy_name), self._on_sample)
+            for reply in session.get(keys.policy(policy_name), timeout=fetch_timeout_s):  # late joiner: the latest
+                if reply.ok is not None:
+                    self._offer(reply.ok.payload.to_bytes())
+            self._swap()
+
+    @classmethod
+    def from_weights(cls, weights: PolicyWeights) -> AgentPolicy:
+        """The same policy code without a bus, holding `weights` (validated; raises WeightsError)."""
+        agent = cls(weights.name, None, None)
+        agent._net, agent.version = policy_from_weights(weights), weights.version
+        return agent
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         self._offer(sample.payload.to_bytes())
@@ -104,4 +115,5 @@ class AgentPolicy:
         return action[0].numpy().astype(np.float32)
 
     def close(self) -> None:
-        self._sub.undeclare()
+        if self._sub is not None:
+            self._sub.undeclare()
