@@ -8,7 +8,7 @@ import logging
 from actors.cage import TASKS
 from actors.config import ActorConfig
 from actors.episodes import CONDITIONS, parse_cameras
-from actors.policies import AGENT_PREFIX, POLICY_NAMES
+from actors.policies import BUS_PREFIXES, POLICY_NAMES
 from actors.service import ActorService
 from deploy.common import add_bus_arguments, bus_config, stop_event_on_signals
 from wire.bus import open_session
@@ -18,9 +18,10 @@ log = logging.getLogger(__name__)
 
 
 def policy_name(text: str) -> str:
-    if text in POLICY_NAMES or (text.startswith(AGENT_PREFIX) and IDENTIFIER_RE.match(text[len(AGENT_PREFIX):])):
+    prefix, _, name = text.partition(":")
+    if text in POLICY_NAMES or (prefix + ":" in BUS_PREFIXES and IDENTIFIER_RE.match(name)):
         return text
-    raise argparse.ArgumentTypeError(f"{text!r}: choose {', '.join(POLICY_NAMES)} or agent:<name>")
+    raise argparse.ArgumentTypeError(f"{text!r}: choose {', '.join(POLICY_NAMES)}, agent:<name> or online:<name>")
 
 
 def add_parser(subparsers) -> None:
@@ -28,7 +29,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--actor-id", default="actor-0")
     p.add_argument("--task", choices=sorted(TASKS), default="lift_green")
     p.add_argument("--policy", type=policy_name, default="random_watcher",
-                   help=f"{' | '.join(POLICY_NAMES)} | agent:<name> (the learner's policy <name>)")
+                   help=f"{' | '.join(POLICY_NAMES)} | agent:<name> (the learner's policy <name>) | online:<name> "
+                        "(the online learner's SAC/DDPG actor <name>, exploring)")
     p.add_argument("--episodes", default="forever", help="number of episodes, or 'forever' (default)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--set", dest="condition", choices=CONDITIONS, default="train")

@@ -22,7 +22,7 @@ import zenoh
 
 from actors.cage import CageEnv
 from actors.config import ActorConfig
-from actors.policies import AGENT_PREFIX, make_policy
+from actors.policies import BUS_PREFIXES, bus_policy, make_policy
 from actors.runner import run_episode
 from actors.sinks import McapDirectorySink
 from actors.spool import Spool
@@ -68,10 +68,8 @@ class ActorService:
         return CageEnv(task=self.config.task, cameras=self.config.cameras, condition=self.config.condition)
 
     def make_policy(self):
-        if self.config.policy.startswith(AGENT_PREFIX):
-            from actors.policies.agent import AgentPolicy  # torch: only for agent actors
-
-            return AgentPolicy(self.config.policy[len(AGENT_PREFIX):], self.session, self.keys)
+        if self.config.policy.startswith(BUS_PREFIXES):  # agent:<name>, online:<name>: weights from the bus
+            return bus_policy(self.config.policy, self.session, self.keys)
         return make_policy(self.config.policy, self.config.task, self.config.seed)
 
     def episode_messages(self, seed: int, options: dict | None) -> Iterator[Message]:

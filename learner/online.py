@@ -18,19 +18,18 @@ a demonstration's state are injected, so the learner package keeps importing onl
 
 from __future__ import annotations
 
-import collections
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from learner.online_config import OnlineConfig
-from learner.r2 import R2Schedule, episode_bonuses, max_bonus, rolling_success
-from learner.replay import ReplayBuffer, concat_samples
-from learner.sac import OnlineLearner
+from learner.online_trainer import EpisodeRecord, OnlineTrainer, RunSummary
+
+__all__ = ["DEMO_SEED_OFFSET", "EpisodeRecord", "OnlineLoop", "OnlineTask", "RunSummary"]
 
 log = logging.getLogger(__name__)
 
@@ -49,39 +48,6 @@ class OnlineTask:
     """seed -> a scripted policy with reset(seed) and act(obs)."""
     demo_reset_options: Callable[[object, list], list[dict]] | None = None
     """(env after a demo, the demo's observations) -> reset options starting from each of its states."""
-
-
-@dataclass
-class EpisodeRecord:
-    """One agent episode, for the learning curve."""
-
-    episode: int
-    updates: int
-    """Updates done before this episode was collected (pre-training included)."""
-    env_steps: int
-    """Agent transitions collected so far, this episode included (random interactions included)."""
-    steps: int
-    success: bool
-    success_rate: float
-    """Over the last `success_window` agent episodes, this one included."""
-    bonus: float
-    wall_s: float
-
-
-@dataclass
-class RunSummary:
-    updates: int = 0
-    env_steps: int = 0
-    demo_episodes: int = 0
-    demo_transitions: int = 0
-    demo_failures_dropped: int = 0
-    wall_s: float = 0.0
-    updates_per_s: float = 0.0
-    history: list[EpisodeRecord] = field(default_factory=list)
-
-    def to_json_dict(self) -> dict:
-        return {**{k: v for k, v in asdict(self).items() if k != "history"},
-                "history": [asdict(h) for h in self.history]}
 
 
 def _episode(env, act: Callable[[dict], np.ndarray], features: Callable[[dict], np.ndarray], seed: int,
@@ -104,39 +70,19 @@ def _episode(env, act: Callable[[dict], np.ndarray], features: Callable[[dict], 
             bool(terminated), success, raw)
 
 
-class OnlineLoop:
-    """See the module docstring. `run` may be called once."""
+class OnlineLoop(OnlineTrainer):
+    """See the module docstring: an `OnlineTrainer` fed by its own environment. `run` may be called once."""
 
     def __init__(self, config: OnlineConfig, task: OnlineTask) -> None:
-        self.config = config
         self.task = task
         self.env = task.make_env()
-        self.rng = np.random.default_rng(config.seed)
         probe, _ = self.env.reset(seed=config.seed)
-        self.obs_dim = int(task.features(probe).shape[0])
-        self.action_dim = int(np.prod(self.env.action_space.shape))
-        self.learner = OnlineLearner(config, self.obs_dim, self.action_dim)
-        kwargs = dict(prioritized=config.prioritized, priority_exponent=config.priority_exponent, discount=config.discount)
-        self.agent_buffer = ReplayBuffer(self.obs_dim, self.action_dim, config.replay_capacity, **kwargs)
-        self.demo_buffer = (ReplayBuffer(self.obs_dim, self.action_dim, config.replay_capacity, **kwargs)
-                            if config.demo_buffer == "separate" else self.agent_buffer)
-        bonus = config.r2_bonus if config.r2_bonus is not None else max_bonus(
-            config.success_reward, config.discount, config.r2_relabel_steps)
-        self.schedule = R2Schedule(bonus if config.r2 else 0.0, config.r2_safety_patience,
-                                   config.r2_safety_decay_updates, config.r2_scheduled_decay)
-        self.successes: collections.deque[bool] = collections.deque(maxlen=config.success_window)
+        super().__init__(config, int(task.features(probe).shape[0]), int(np.prod(self.env.action_space.shape)))
         self.demo_starts: list[dict] = []
-        self.summary = RunSummary()
         self._agent_episodes = 0
         self._demo_seed = 0
 
     # --- data -----------------------------------------------------------------------------------
-
-    def _bonuses(self, steps: int, success: bool) -> np.ndarray:
-        return episode_bonuses(steps, success, self.schedule.bonus if self.config.r2 else 0.0, self.config.r2_relabel_steps)
-
-    def _agent_transitions(self) -> int:
-        return len(self.agent_buffer) - (self.agent_buffer.demo_transitions if self.demo_buffer is self.agent_buffer else 0)
 
     def add_demo(self) -> None:
         """One more successful expert episode in the demo buffer (failed ones are dropped, counted)."""
@@ -146,74 +92,22 @@ class OnlineLoop:
             expert = self.task.make_expert(seed)
             expert.reset(seed)
             feats, actions, rewards, terminated, success, raw = _episode(self.env, expert.act, self.task.features, seed)
-            if success or not self.config.demos_successful_only:
-                self.demo_buffer.add_episode(feats, actions, rewards, terminated, self._bonuses(len(actions), success),
-                                             is_demo=True)
-                self.summary.demo_episodes += 1
-                self.summary.demo_transitions += len(actions)
+            if self.add_demo_episode(feats, actions, rewards, terminated, success):
                 if self.config.reset_to_demo_fraction > 0 and self.task.demo_reset_options is not None:
                     self.demo_starts.extend(self.task.demo_reset_options(self.env.unwrapped, raw[:-1]))
                 return
-            self.summary.demo_failures_dropped += 1
         raise RuntimeError("the expert failed 50 episodes in a row")
 
     def _keep_demo_fraction(self) -> None:
-        if self.config.num_initial_demos == 0:
-            return  # the no-demonstrations experiment never adds any
-        f = self.config.demo_fraction
-        while self.demo_buffer.demo_transitions < f / (1.0 - f) * self._agent_transitions():
+        while self.demos_wanted():
             self.add_demo()
-
-    def _add_agent_episode(self, feats, actions, rewards, terminated, success) -> None:
-        relabel = success and self.config.r2_relabel_online
-        self.agent_buffer.add_episode(feats, actions, rewards, terminated, self._bonuses(len(actions), relabel))
-        self.summary.env_steps += len(actions)
 
     def _random_interactions(self) -> None:
         while self.summary.env_steps < self.config.random_interactions:
             seed = self.config.seed * 1_000_000 + 900_000 + self.summary.env_steps
             act = lambda _obs: self.rng.uniform(-1.0, 1.0, self.action_dim).astype(np.float32)  # noqa: E731
             feats, actions, rewards, terminated, success, _ = _episode(self.env, act, self.task.features, seed)
-            self._add_agent_episode(feats, actions, rewards, terminated, success)
-
-    def feature_statistics(self) -> tuple[np.ndarray, np.ndarray]:
-        """Mean and std of every stored observation (both buffers)."""
-        buffers = {id(b): b for b in (self.agent_buffer, self.demo_buffer)}.values()
-        stacked = np.concatenate([b.obs[: len(b)] for b in buffers if len(b)])
-        return stacked.mean(axis=0), stacked.std(axis=0)
-
-    # --- updates --------------------------------------------------------------------------------
-
-    def _beta(self) -> float:
-        c = self.config
-        return min(1.0, c.is_exponent_start + (1.0 - c.is_exponent_start) * self.summary.updates / c.is_anneal_updates)
-
-    def sample_batch(self) -> list[tuple[ReplayBuffer, object]]:
-        """Set R2's bonus for this update, then draw the batch: (buffer, Sample) parts; with a separate
-        demo buffer round(B * demo_fraction) of the B transitions come from it."""
-        c = self.config
-        if c.r2:
-            self.schedule.update(self.summary.updates, rolling_success(self.successes, c.success_window))
-        kwargs = dict(beta=self._beta(), n_step=c.n_step, bonus_active=c.r2 and self.schedule.active)
-        if self.demo_buffer is self.agent_buffer or len(self.demo_buffer) == 0:
-            return [(self.agent_buffer, self.agent_buffer.sample(c.batch_size, self.rng, **kwargs))]
-        n_demo = int(round(c.batch_size * c.demo_fraction))
-        return [(self.agent_buffer, self.agent_buffer.sample(c.batch_size - n_demo, self.rng, **kwargs)),
-                (self.demo_buffer, self.demo_buffer.sample(n_demo, self.rng, **kwargs))]
-
-    def update(self) -> dict:
-        """One update on a fresh batch, then the new priorities of its transitions."""
-        c = self.config
-        parts = self.sample_batch()
-        metrics = self.learner.update(concat_samples([s for _, s in parts]))
-        start = 0
-        for buffer, part in parts:
-            n = len(part.indices)
-            buffer.update_priorities(part.indices, metrics["td_errors"][start:start + n], priority_eps=c.priority_eps,
-                                     demo_bonus=c.demo_priority_bonus)
-            start += n
-        self.summary.updates += 1
-        return metrics
+            self.add_agent_episode(feats, actions, rewards, terminated, success)
 
     # --- the loop -------------------------------------------------------------------------------
 
@@ -226,8 +120,7 @@ class OnlineLoop:
         for _ in range(c.num_initial_demos):
             self.add_demo()
         self._random_interactions()
-        if c.normalise_observations:
-            self.learner.set_normaliser(*self.feature_statistics())
+        self.start_training()
         metrics: dict = {}
         for _ in range(min(c.pretrain_updates, total_updates)):
             metrics = self.update()
@@ -238,16 +131,10 @@ class OnlineLoop:
             options = self.demo_starts[int(self.rng.integers(len(self.demo_starts)))] if from_demo else None
             act = lambda obs: self.learner.act(self.task.features(obs), explore=True, rng=self.rng)  # noqa: E731
             feats, actions, rewards, terminated, success, _ = _episode(self.env, act, self.task.features, seed, options)
-            self._add_agent_episode(feats, actions, rewards, terminated, success)
+            self.add_agent_episode(feats, actions, rewards, terminated, success)
             self._agent_episodes += 1
             if not from_demo:  # episodes started from a demo's state are not the task's success rate
-                self.successes.append(success)
-                record = EpisodeRecord(
-                    episode=len(self.summary.history), updates=self.summary.updates, env_steps=self.summary.env_steps,
-                    steps=len(actions), success=success,
-                    success_rate=rolling_success(self.successes, c.success_window),
-                    bonus=float(self.schedule.bonus), wall_s=time.perf_counter() - start)
-                self.summary.history.append(record)
+                record = self.record_episode(len(actions), success, time.perf_counter() - start)
                 if on_episode is not None:
                     on_episode(record)
                 if record.episode % log_every_episodes == 0:

@@ -33,8 +33,9 @@ import torch
 from actors.cage import PRIVILEGED_LAYOUT, PROPRIO_LAYOUT, CageEnv, unpack_proprio
 from actors.policies.experts import EXPERTS
 from learner.online import OnlineLoop, OnlineTask
-from learner.online_config import METHODS, method_config
+from learner.online_config import METHODS, OnlineConfig, method_config
 from reward_service.experiment import draw_panel, new_canvas, write_png
+from wire.online_actor import StateFeatures
 
 log = logging.getLogger(__name__)
 
@@ -48,16 +49,15 @@ THESIS_TABLE = {  # Table 5.1 (RLBench), final training success / iterations to 
     "push_button": {"demo": ".60 / 170k", "bc": ".70 / 170k", "sail": ".95 / 140k", "fd": ".95 / 140k",
                     "r2": ".95 / 140k", "stir2": ".95 / 110k"},
 }
-_TARGET = PRIVILEGED_LAYOUT["target"]
 _ROBOT = np.r_[tuple(PROPRIO_LAYOUT[k] for k in ("pinch_pos", "pinch_quat", "pinch_euler", "pinch_linvel", "pinch_angvel",
                                                   "finger_width", "gripper_command"))]
 """The robot's pose, velocities and gripper (18): RLBench's proprio has no wrist force/torque, and ours
 is heavy-tailed noise from the finger actuators (std 4-45 N, 20-sigma spikes) that the tasks never need."""
+_TARGET = np.r_[PRIVILEGED_LAYOUT["target"]]
 
-
-def state_features(obs: dict) -> np.ndarray:
-    """Robot state (18) + target / button position (3), float32 (21,): the thesis's 19 + x."""
-    return np.concatenate((obs["proprio"][_ROBOT], obs["privileged"][_TARGET])).astype(np.float32)
+state_features = StateFeatures(proprio_indices=tuple(_ROBOT), privileged_indices=tuple(_TARGET))
+"""Robot state (18) + target / button position (3), float32 (21,): the thesis's 19 + x. A
+`wire.online_actor.StateFeatures`, so the online learner's weights carry it and actors apply the same."""
 
 
 def demo_reset_options(env: CageEnv, observations: list) -> list[dict]:
@@ -81,14 +81,7 @@ def compute_info() -> dict:
 
 def run_one(args: argparse.Namespace) -> Path:
     torch.set_num_threads(1)
-    overrides = {"seed": args.seed}
-    if args.hidden:
-        overrides["hidden_dims"] = tuple(int(h) for h in args.hidden.split(","))
-    if args.no_demos:
-        overrides["num_initial_demos"] = 0
-    if args.pretrain_updates is not None:
-        overrides["pretrain_updates"] = args.pretrain_updates
-    config = method_config(args.method, **overrides)
+    config = _method_config(args, **({"num_initial_demos": 0} if args.no_demos else {}))
     name = args.method + ("-nodemo" if args.no_demos else "")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -262,17 +255,94 @@ def _add_arguments(sub) -> None:
     run.add_argument("--pretrain-updates", type=int, default=None)
     run.add_argument("--no-demos", action="store_true", help="no demonstrations (R2 relabels successes only)")
     run.add_argument("--log-every", type=int, default=20, help="log a line every N episodes")
+    run.add_argument("--set", type=config_override, action="append", metavar="FIELD=VALUE",
+                     help="override an OnlineConfig field, e.g. --set bc_weight=10 (repeatable)")
     run.add_argument("--out", default="runs/online")
     run.set_defaults(func=lambda a: run_one(a) and 0)
+    serve = sub.add_parser("serve", help="the distributed online learner: episodes from NES, weights to "
+                                          "`flywheel actor --policy online:<name>` actors")
+    _add_serve_arguments(serve)
+    serve.set_defaults(func=serve_main)
     rep = sub.add_parser("report", help="table, results.json and learning curves from the runs in --out")
     rep.add_argument("--out", default="runs/online")
     rep.add_argument("--min-episodes", type=int, default=100, help="episodes before 90%% may count (default 100)")
     rep.set_defaults(func=lambda a: report(a) and 0)
 
 
+def config_override(text: str) -> tuple[str, object]:
+    """`name=value` for an `OnlineConfig` field, the value parsed as JSON (bare words as strings)."""
+    name, sep, raw = text.partition("=")
+    if not sep or name not in {f.name for f in dataclasses.fields(OnlineConfig)}:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected <OnlineConfig field>=<value>")
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    return name, tuple(value) if isinstance(value, list) else value
+
+
+def _method_config(args: argparse.Namespace, **extra):
+    overrides = {"seed": args.seed, **extra, **dict(args.set or ())}
+    if args.hidden:
+        overrides["hidden_dims"] = tuple(int(h) for h in args.hidden.split(","))
+    if args.pretrain_updates is not None:
+        overrides["pretrain_updates"] = args.pretrain_updates
+    return method_config(args.method, **overrides)
+
+
+def _add_serve_arguments(p: argparse.ArgumentParser) -> None:
+    from deploy.common import add_bus_arguments
+
+    p.add_argument("--policy-name", default="reach", help="actors run it as --policy online:<name>")
+    p.add_argument("--task", choices=TASKS, default="reach")
+    p.add_argument("--method", choices=METHODS, default="sac-stir2")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--hidden", default="", help="hidden widths, e.g. 128,128 (default: the config's)")
+    p.add_argument("--demos", type=int, default=None, help="demonstrations before training (default: the config's 200)")
+    p.add_argument("--random-steps", type=int, default=None,
+                   help="agent steps of version 0 (random actions) before training (default: the config's 1000)")
+    p.add_argument("--pretrain-updates", type=int, default=None)
+    p.add_argument("--replay-ratio", type=float, default=None, help="sampled per ingested agent transition (default 32)")
+    p.add_argument("--demo-buffer", choices=("shared", "separate"), default=None,
+                   help="separate: a fixed demo share of every batch (default: the method's)")
+    p.add_argument("--set", type=config_override, action="append", metavar="FIELD=VALUE",
+                   help="override an OnlineConfig field, e.g. --set bc_q_filter=false (repeatable)")
+    p.add_argument("--publish-every", type=int, default=100, help="updates between broadcasts")
+    p.add_argument("--updates", default="forever", help="total updates, or 'forever'")
+    p.add_argument("--learner-id", default="online-0")
+    add_bus_arguments(p, listen_by_default=False)
+
+
+def serve_main(args: argparse.Namespace) -> int:
+    """`flywheel online serve`: this script knows the cage, so it hands the service the cage's features."""
+    from deploy.common import bus_config, stop_event_on_signals
+    from learner.online_service import OnlineLearnerService, OnlineServiceConfig
+    from wire.bus import open_session
+
+    extra = {k: v for k, v in (("num_initial_demos", args.demos), ("random_interactions", args.random_steps),
+                                ("replay_ratio", args.replay_ratio), ("demo_buffer", args.demo_buffer)) if v is not None}
+    config = OnlineServiceConfig(
+        bus=bus_config(args), online=_method_config(args, **extra), features=state_features,
+        policy_name=args.policy_name, task=args.task, publish_every=args.publish_every,
+        max_updates=None if args.updates == "forever" else int(args.updates), learner_id=args.learner_id)
+    stop = stop_event_on_signals()
+    with open_session(config.bus, stop=stop) as session:
+        service = OnlineLearnerService(config, session)
+        print(f"online learner: {args.method} for {args.task}, policy {args.policy_name} from v{service.base_version}",
+              flush=True)
+        try:
+            service.run(stop)
+        finally:
+            service.close()
+    print(f"online learner: stopped at {service.trainer.summary.updates} updates, {service.published} versions "
+          f"published, the newest v{service.version}", flush=True)
+    return 0
+
+
 def add_parser(subparsers) -> None:
-    """`flywheel online run|report`."""
-    p = subparsers.add_parser("online", help="online SAC/DDPG from demonstrations (R2, STIR2) in one process")
+    """`flywheel online run|serve|report`."""
+    p = subparsers.add_parser("online", help="online SAC/DDPG from demonstrations (R2, STIR2): in one process "
+                                             "(run, report) or as the cluster's learner (serve)")
     _add_arguments(p.add_subparsers(dest="online_command", required=True))
 
 

@@ -9,7 +9,8 @@ entropy temperature tuned towards -|A|. DDPG (Lillicrap et al. 2016): tanh deter
 critic, target actor and critic, Gaussian exploration noise. On top, switched by `OnlineConfig`:
 n-step critic loss (lambda_n), Q-filtered BC actor loss on the batch's demonstrations (lambda_BC),
 SAIL's modified reward (lambda_SAIL; SAC trains a value network V_psi with a target copy for it),
-L2 on the weight matrices. The losses themselves are `learner.online_losses`.
+L2 on the weight matrices. The losses themselves are `learner.online_losses`; the actor networks are `wire.online_actor`'s, the
+same classes the actors run.
 """
 
 from __future__ import annotations
@@ -24,56 +25,7 @@ from torch import nn
 from learner import online_losses as L
 from learner.online_config import OnlineConfig
 from learner.replay import Sample
-
-LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
-
-
-def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for width in hidden:
-        layers += [nn.Linear(in_dim, width), nn.ReLU()]
-        in_dim = width
-    layers.append(nn.Linear(in_dim, out_dim))
-    return nn.Sequential(*layers)
-
-
-class GaussianActor(nn.Module):
-    """obs (B, D) -> tanh(N(mu, sigma)) actions (B, A) with their log-probabilities (B,)."""
-
-    def __init__(self, obs_dim: int, action_dim: int, hidden: tuple[int, ...]) -> None:
-        super().__init__()
-        self.net = mlp(obs_dim, hidden, 2 * action_dim)
-
-    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mean, log_std = self.net(obs).chunk(2, dim=-1)
-        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
-
-    def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mean, log_std = self(obs)
-        std = log_std.exp()
-        pre = mean + std * torch.randn_like(mean)  # reparameterised
-        action = torch.tanh(pre)
-        # log N(pre) minus the log-Jacobian of tanh, in the stable form 2 (log 2 - x - softplus(-2x))
-        log_prob = (-0.5 * ((pre - mean) / std).pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-        log_prob = log_prob - (2 * (math.log(2.0) - pre - nn.functional.softplus(-2 * pre))).sum(-1)
-        return action, log_prob
-
-    def mode(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self(obs)[0])
-
-
-class DeterministicActor(nn.Module):
-    """obs (B, D) -> tanh actions (B, A)."""
-
-    def __init__(self, obs_dim: int, action_dim: int, hidden: tuple[int, ...]) -> None:
-        super().__init__()
-        self.net = mlp(obs_dim, hidden, action_dim)
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.net(obs))
-
-    def mode(self, obs: torch.Tensor) -> torch.Tensor:
-        return self(obs)
+from wire.online_actor import DeterministicActor, GaussianActor, OnlineActorConfig, StateFeatures, actor_to_safetensors, mlp
 
 
 class QNetwork(nn.Module):
@@ -159,6 +111,17 @@ class OnlineLearner:
             rng = rng or np.random.default_rng()
             action = action + rng.normal(0.0, self.config.exploration_noise, action.shape)
         return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+    def actor_config(self, features: StateFeatures) -> OnlineActorConfig:
+        """What an actor needs to rebuild this actor (wire.online_actor), for `features`."""
+        return OnlineActorConfig(self.config.algorithm, self.action_dim, self.config.hidden_dims, features,
+                                 self.config.exploration_noise)
+
+    def actor_safetensors(self, features: StateFeatures) -> bytes:
+        """The actor and the normaliser as the safetensors payload actors load (`online:<name>`)."""
+        tensors = {f"actor.{k}": v for k, v in self.actor.state_dict().items()}
+        tensors.update(obs_mean=self.obs_mean, obs_std=self.obs_std)
+        return actor_to_safetensors(self.actor_config(features), tensors)
 
     # --- learning -------------------------------------------------------------------------------
 

@@ -12,6 +12,23 @@ from actors.policies.random_watcher import RandomWatcher
 POLICY_NAMES = ("random_watcher", "expert")
 AGENT_PREFIX = "agent:"
 """`agent:<name>` runs the learner's policy <name>, received over the bus (actors.policies.agent)."""
+ONLINE_PREFIX = "online:"
+"""`online:<name>` runs the online learner's SAC / DDPG actor <name>, exploring (actors.policies.online)."""
+BUS_PREFIXES = (AGENT_PREFIX, ONLINE_PREFIX)
+
+
+def bus_policy(spec: str, session, keys) -> Policy:
+    """The policy that `agent:<name>` or `online:<name>` names, following <name>'s weights on the bus."""
+    prefix, _, name = spec.partition(":")
+    if prefix + ":" == ONLINE_PREFIX:
+        from actors.policies.online import OnlinePolicy  # torch: only for learned policies
+
+        return OnlinePolicy(name, session, keys)
+    if prefix + ":" == AGENT_PREFIX:
+        from actors.policies.agent import AgentPolicy
+
+        return AgentPolicy(name, session, keys)
+    raise ValueError(f"not a bus policy: {spec!r}; expected one of {BUS_PREFIXES} + <name>")
 
 
 def make_policy(name: str, task: str, seed: int = 0) -> Policy:
@@ -26,6 +43,6 @@ def make_policy(name: str, task: str, seed: int = 0) -> Policy:
 
 
 __all__ = [
-    "AGENT_PREFIX", "EXPERTS", "POLICY_NAMES", "ClothExpert", "LiftExpert", "Policy", "RandomWatcher", "ReachExpert",
+    "AGENT_PREFIX", "BUS_PREFIXES", "EXPERTS", "ONLINE_PREFIX", "bus_policy", "POLICY_NAMES", "ClothExpert", "LiftExpert", "Policy", "RandomWatcher", "ReachExpert",
     "StackExpert", "make_policy",
 ]

@@ -68,8 +68,12 @@ class AgentPolicy:
     def from_weights(cls, weights: PolicyWeights) -> AgentPolicy:
         """The same policy code without a bus, holding `weights` (validated; raises WeightsError)."""
         agent = cls(weights.name, None, None)
-        agent._net, agent.version = policy_from_weights(weights), weights.version
+        agent._net, agent.version = agent._build(weights), weights.version
         return agent
+
+    def _build(self, weights: PolicyWeights):
+        """The network that validated `weights` describe (raises WeightsError); subclasses run other networks."""
+        return policy_from_weights(weights)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         self._offer(sample.payload.to_bytes())
@@ -94,7 +98,7 @@ class AgentPolicy:
         if weights is None or weights.version <= self.version:
             return
         try:
-            self._net = policy_from_weights(weights)
+            self._net = self._build(weights)
         except WeightsError as e:
             self.rejected += 1
             log.error("agent %s: rejected weights v%d: %s", self.name, weights.version, e)

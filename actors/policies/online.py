@@ -1,0 +1,44 @@
+"""`online:<name>`: the online learner's SAC / DDPG actor, received over the bus, exploring.
+
+The same machinery as `agent:<name>` (actors.policies.agent: subscribe to `flywheel/<ns>/policy/<name>`,
+fetch the latest at start, decode and check every payload, swap only between episodes and only to a
+newer version, log and count rejects), with the network of `wire.online_actor`: the weights'
+metadata says SAC or DDPG, the hidden sizes and which proprio / privileged entries make the features;
+names, shapes, dtypes and size are checked before anything is loaded.
+
+Exploration as the learner's own loop: SAC samples tanh(N(mu, sigma)), DDPG adds N(0, 0.2) noise.
+The noise is drawn from a generator seeded by the episode's seed at each reset, so an episode is
+reproducible from (seed, policy version). Until the first weights arrive the actor acts uniformly at
+random in [-1, 1] (version 0): those episodes are the papers' random interactions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from actors.policies.agent import MAX_WEIGHTS_BYTES, AgentPolicy
+from wire.messages import PolicyWeights
+from wire.online_actor import OnlineActorNet, actor_from_safetensors
+
+ACTION_DIM = 7
+
+
+class OnlinePolicy(AgentPolicy):
+    explore = True
+    """Sample exploring actions (False: SAC's mean action tanh(mu), DDPG without noise)."""
+
+    def __init__(self, policy_name: str, session, keys, *, fetch_timeout_s: float = 3.0) -> None:
+        self._rng = np.random.default_rng(0)
+        super().__init__(policy_name, session, keys, fetch_timeout_s=fetch_timeout_s)
+
+    def _build(self, weights: PolicyWeights) -> OnlineActorNet:
+        return actor_from_safetensors(weights.safetensors, MAX_WEIGHTS_BYTES)
+
+    def reset(self, seed: int) -> None:
+        super().reset(seed)
+        self._rng = np.random.default_rng(seed)
+
+    def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        if self._net is None:
+            return self._rng.uniform(-1.0, 1.0, ACTION_DIM).astype(np.float32)
+        return self._net.act(self._net.config.features(observation), explore=self.explore, rng=self._rng)

@@ -1,0 +1,193 @@
+"""The online learners' actor network on the wire: one definition for the learner and the actors.
+
+`learner/sac.py` trains `GaussianActor` (SAC) or `DeterministicActor` (DDPG) on state features;
+actors run it as `--policy online:<name>` from the weights the online learner broadcasts. What both
+sides must agree on lives here: the networks, the feature vector (`StateFeatures`: which entries of
+the "proprio" and "privileged" streams, in order) and the observation normaliser (mean and std, sent
+as tensors next to the actor's). The payload is safetensors; its metadata holds the
+`OnlineActorConfig`, and it is checked name by name, shape by shape, dtype by dtype, size-capped, by
+`wire.policy_weights.load_policy_safetensors` before anything is loaded. Never pickle.
+
+    data = actor_to_safetensors(config, tensors)            # learner: actor.* + obs_mean + obs_std
+    net = actor_from_safetensors(data, max_bytes=64 << 20)  # actor: validated, or WeightsError
+    action = net.act(features, explore=True, rng=rng)       # float32 (A,) in [-1, 1]
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import safetensors.torch
+import torch
+from torch import nn
+
+from wire.policy_weights import Spec, WeightsError, load_policy_safetensors, read_header
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+FORMAT = "flywheel-online-actor/1"
+ALGORITHMS = ("sac", "ddpg")
+
+
+def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for width in hidden:
+        layers += [nn.Linear(in_dim, width), nn.ReLU()]
+        in_dim = width
+    layers.append(nn.Linear(in_dim, out_dim))
+    return nn.Sequential(*layers)
+
+
+class GaussianActor(nn.Module):
+    """obs (B, D) -> tanh(N(mu, sigma)) actions (B, A) with their log-probabilities (B,)."""
+
+    def __init__(self, obs_dim: int, action_dim: int, hidden: tuple[int, ...]) -> None:
+        super().__init__()
+        self.net = mlp(obs_dim, hidden, 2 * action_dim)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self.net(obs).chunk(2, dim=-1)
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self(obs)
+        std = log_std.exp()
+        pre = mean + std * torch.randn_like(mean)  # reparameterised
+        action = torch.tanh(pre)
+        # log N(pre) minus the log-Jacobian of tanh, in the stable form 2 (log 2 - x - softplus(-2x))
+        log_prob = (-0.5 * ((pre - mean) / std).pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        log_prob = log_prob - (2 * (math.log(2.0) - pre - nn.functional.softplus(-2 * pre))).sum(-1)
+        return action, log_prob
+
+    def mode(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self(obs)[0])
+
+
+class DeterministicActor(nn.Module):
+    """obs (B, D) -> tanh actions (B, A)."""
+
+    def __init__(self, obs_dim: int, action_dim: int, hidden: tuple[int, ...]) -> None:
+        super().__init__()
+        self.net = mlp(obs_dim, hidden, action_dim)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net(obs))
+
+    def mode(self, obs: torch.Tensor) -> torch.Tensor:
+        return self(obs)
+
+
+@dataclass(frozen=True)
+class StateFeatures:
+    """The state feature vector: proprio[proprio_indices] then privileged[privileged_indices], float32."""
+
+    proprio_indices: tuple[int, ...]
+    privileged_indices: tuple[int, ...] = ()
+
+    def __post_init__(self) -> None:
+        for name in ("proprio_indices", "privileged_indices"):
+            values = tuple(int(i) for i in getattr(self, name))
+            if any(i < 0 for i in values):
+                raise ValueError(f"{name} must be non-negative, got {values}")
+            object.__setattr__(self, name, values)
+        if not self.dim:
+            raise ValueError("StateFeatures selects nothing")
+
+    @property
+    def dim(self) -> int:
+        return len(self.proprio_indices) + len(self.privileged_indices)
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        """{"proprio": (..., P), "privileged": (..., Q)} -> float32 (..., dim); works on one step or a whole episode."""
+        parts = [np.asarray(obs["proprio"])[..., list(self.proprio_indices)]]
+        if self.privileged_indices:
+            parts.append(np.asarray(obs["privileged"])[..., list(self.privileged_indices)])
+        return np.concatenate(parts, axis=-1).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class OnlineActorConfig:
+    """What an actor needs to rebuild the learner's actor: carried in the weights' metadata."""
+
+    algorithm: str
+    """"sac" (tanh-Gaussian, explores by sampling) or "ddpg" (deterministic, explores with N(0, noise))."""
+    action_dim: int
+    hidden_dims: tuple[int, ...]
+    features: StateFeatures
+    exploration_noise: float = 0.2
+    """DDPG: std of the Gaussian noise on actions while exploring."""
+
+    def __post_init__(self) -> None:
+        if self.algorithm not in ALGORITHMS:
+            raise ValueError(f"algorithm must be one of {ALGORITHMS}, got {self.algorithm!r}")
+        object.__setattr__(self, "hidden_dims", tuple(int(h) for h in self.hidden_dims))
+        if not 1 <= self.action_dim <= 64 or not self.hidden_dims or not all(1 <= h <= 4096 for h in self.hidden_dims):
+            raise ValueError(f"bad sizes: action_dim {self.action_dim}, hidden_dims {self.hidden_dims}")
+        if not (math.isfinite(self.exploration_noise) and self.exploration_noise >= 0):
+            raise ValueError(f"exploration_noise must be >= 0, got {self.exploration_noise}")
+
+    def to_json_dict(self) -> dict:
+        d = asdict(self)
+        d["hidden_dims"] = list(self.hidden_dims)
+        d["features"] = {k: list(v) for k, v in d["features"].items()}
+        return d
+
+    @classmethod
+    def from_json_dict(cls, d: dict) -> OnlineActorConfig:
+        return cls(algorithm=d["algorithm"], action_dim=int(d["action_dim"]), hidden_dims=tuple(d["hidden_dims"]),
+                   features=StateFeatures(**d["features"]), exploration_noise=float(d["exploration_noise"]))
+
+
+class OnlineActorNet(nn.Module):
+    """The normaliser ((x - obs_mean) / obs_std) and the actor, as the actors run it."""
+
+    def __init__(self, config: OnlineActorConfig) -> None:
+        super().__init__()
+        self.config = config
+        cls = GaussianActor if config.algorithm == "sac" else DeterministicActor
+        self.actor = cls(config.features.dim, config.action_dim, config.hidden_dims)
+        self.register_buffer("obs_mean", torch.zeros(config.features.dim))
+        self.register_buffer("obs_std", torch.ones(config.features.dim))
+
+    @torch.no_grad()
+    def act(self, features: np.ndarray, explore: bool, rng: np.random.Generator) -> np.ndarray:
+        """float32 (A,) in [-1, 1]: SAC samples tanh(N(mu, sigma)), DDPG adds N(0, noise); noise drawn from `rng`."""
+        obs = ((torch.as_tensor(features, dtype=torch.float32) - self.obs_mean) / self.obs_std).reshape(1, -1)
+        if self.config.algorithm == "sac":
+            mean, log_std = self.actor(obs)
+            pre = mean[0].numpy()
+            if explore:
+                pre = pre + np.exp(log_std[0].numpy()) * rng.standard_normal(pre.shape)
+            return np.tanh(pre).astype(np.float32)
+        action = self.actor(obs)[0].numpy()
+        if explore:
+            action = action + rng.normal(0.0, self.config.exploration_noise, action.shape)
+        return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+
+def actor_spec(config: OnlineActorConfig) -> Spec:
+    """Names, shapes and dtypes of the tensors of the `OnlineActorNet` that `config` builds."""
+    return {k: (tuple(v.shape), v.dtype) for k, v in OnlineActorNet(config).state_dict().items()}
+
+
+def actor_to_safetensors(config: OnlineActorConfig, tensors: dict[str, torch.Tensor]) -> bytes:
+    """`tensors` ("actor.<...>", "obs_mean", "obs_std") as safetensors bytes with `config` in the metadata."""
+    tensors = {k: v.detach().contiguous().clone() for k, v in tensors.items()}
+    metadata = {"format": FORMAT, "config": json.dumps(config.to_json_dict())}
+    return safetensors.torch.save(tensors, metadata=metadata)
+
+
+def actor_from_safetensors(data: bytes, max_bytes: int) -> OnlineActorNet:
+    """Validate received bytes (format, config, every tensor) and build the actor; raises WeightsError."""
+    metadata = read_header(data).get("__metadata__") or {}
+    if metadata.get("format") != FORMAT:
+        raise WeightsError(f"not online-actor weights: format {metadata.get('format')!r}, expected {FORMAT!r}")
+    try:
+        config = OnlineActorConfig.from_json_dict(json.loads(metadata["config"]))
+    except (KeyError, TypeError, ValueError) as e:
+        raise WeightsError(f"weights carry no valid online-actor config: {e}") from None
+    net = OnlineActorNet(config)
+    net.load_state_dict(load_policy_safetensors(data, actor_spec(config), max_bytes), strict=True)
+    return net.eval()
