@@ -45,6 +45,7 @@ from learner.data import to_learner_batch
 from learner.learning import D4PGLearner
 from learner.weights import policy_to_safetensors
 from wire.agent_config import AgentConfig
+from wire.agent_networks import state_vector
 
 log = logging.getLogger("learner.experiment")
 
@@ -90,6 +91,12 @@ class RunSettings:
     """Standardise the state inputs by statistics of the store's batches (AgentConfig.normalise_inputs)."""
     bc_alpha: float = 0.0
     """0: the paper's DPG actor; > 0: TD3+BC's actor regulariser (AgentConfig.bc_alpha), outside the paper."""
+    bc_q_filter: bool = False
+    """With bc_alpha > 0: clone only the data's actions the critic rates above the policy's (AgentConfig.bc_q_filter)."""
+    cql_alpha: float = 0.0
+    """0: the paper's critic; > 0: CQL(H)'s conservative penalty with this weight (AgentConfig.cql_alpha), outside the paper."""
+    state_inputs: str = "raw"
+    """"raw" or "relative" (AgentConfig.state_inputs): object positions relative to the pinch, no wrist wrench."""
     held_actions: str = ""
     """Comma-separated action indices the policy holds at 0 (AgentConfig.held_actions), e.g. "3,4"."""
     task_share: float = 0.25
@@ -130,8 +137,8 @@ def agent_config_for(s: RunSettings) -> AgentConfig:
                        batch_size=s.batch_size, sequence_length=s.sequence_length, n_step=s.n_step,
                        discount=s.discount, actor_lr=s.actor_lr, critic_lr=s.critic_lr,
                        target_update_period=s.target_update_period, v_min=s.v_min, v_max=s.v_max,
-                       torso_dim=s.torso_dim, core_dim=s.core_dim, bc_alpha=s.bc_alpha, normalise_inputs=s.normalise_inputs,
-                       held_actions=tuple(int(i) for i in s.held_actions.split(",") if i.strip()))
+                       torso_dim=s.torso_dim, core_dim=s.core_dim, bc_alpha=s.bc_alpha, bc_q_filter=s.bc_q_filter, cql_alpha=s.cql_alpha, normalise_inputs=s.normalise_inputs,
+                       state_inputs=s.state_inputs, held_actions=tuple(int(i) for i in s.held_actions.split(",") if i.strip()))
 
 
 def sampler_config_for(s: RunSettings):
@@ -191,13 +198,14 @@ def evaluate_sets(learner: D4PGLearner, task: str, sets: Sequence[str], repeats:
 # metrics, curves, tables (pure)
 
 
-def input_statistics(batches: Sequence[Mapping], min_std: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and std (vector_dim,) of [proprio, privileged] over the real steps (mask 1) of learner batches.
+def input_statistics(batches: Sequence[Mapping], state_inputs: str = "raw",
+                     min_std: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std (state_dim,) of the state input vector over the real steps (mask 1) of learner batches.
 
     A feature that never varies (an absent object's slot) gets std 1, so it passes through unscaled.
     """
-    rows = [np.concatenate((b["observation"]["proprio"], b["observation"]["privileged"]), axis=-1)[b["mask"] > 0]
-            for b in batches]
+    rows = [state_vector(torch.as_tensor(b["observation"]["proprio"]), torch.as_tensor(b["observation"]["privileged"]),
+                         state_inputs).numpy()[b["mask"] > 0] for b in batches]
     values = np.concatenate(rows).astype(np.float64)
     std = values.std(axis=0)
     return values.mean(axis=0).astype(np.float32), np.where(std < min_std, 1.0, std).astype(np.float32)
@@ -325,7 +333,7 @@ def train(s: RunSettings, data_dir: Path, out: Path, eval_every: int, eval_repea
     learner = D4PGLearner(config, seed=s.seed, run_id=f"{s.task}-{s.ablation}-s{s.seed}")
     if config.normalise_inputs:  # statistics of 20 batches of this run's own sampler (its data, its seed)
         learner.set_input_normalisation(*map(torch.from_numpy, input_statistics(
-            [to_learner_batch(sampler.sample()) for _ in range(20)])))
+            [to_learner_batch(sampler.sample()) for _ in range(20)], config.state_inputs)))
     curve, window, timings = [], [], {"train": 0.0, "eval": 0.0}
     cpu_began, began = time.process_time(), time.perf_counter()
 

@@ -117,6 +117,10 @@ class D4PGLearner:
             critic_loss = losses.scalar_critic_loss(
                 online_out.squeeze(-1).reshape(-1), target_q.reshape(-1), valid.reshape(-1), kind=cfg.critic_loss
             )
+        cql = None
+        if cfg.cql_alpha > 0:  # CQL(H) regulariser (off by default: the paper's critic has none)
+            cql = self._conservative_penalty(obs, action, online_out, valid)
+            critic_loss = critic_loss + cfg.cql_alpha * cql / (cfg.v_max - cfg.v_min)
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
         critic_grad_norm = torch.nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.max_grad_norm)
@@ -127,8 +131,14 @@ class D4PGLearner:
         q_policy = self._q(self.critic(obs, action, eval_actions=policy_action))  # (B, T)
         if cfg.bc_alpha > 0:  # TD3+BC's regulariser (off by default: the paper's actor is plain DPG)
             a_dim = action.shape[-1]
+            weights = None
+            if cfg.bc_q_filter:  # Q(x_t, a_t) of the updated critic on every step, against Q(x_t, pi(x_t))
+                with torch.no_grad():
+                    q_taken = self._q(self.critic(obs, action))
+                weights = losses.q_filter_weights(q_taken, q_policy).reshape(-1)
             actor_loss = losses.bc_regularised_actor_loss(q_policy.reshape(-1), policy_action.reshape(-1, a_dim),
-                                                          action.reshape(-1, a_dim), cfg.bc_alpha, mask.reshape(-1))
+                                                          action.reshape(-1, a_dim), cfg.bc_alpha, mask.reshape(-1),
+                                                          weights)
         else:
             actor_loss = losses.dpg_actor_loss(q_policy.reshape(-1), mask.reshape(-1))
         self.policy_optimizer.zero_grad(set_to_none=True)
@@ -142,7 +152,9 @@ class D4PGLearner:
             self.update_targets()
 
         q_data = self._q(online_out.detach())
+        extra = {} if cql is None else {"cql_penalty": cql.item()}
         return {
+            **extra,
             "critic_loss": critic_loss.item(),
             "actor_loss": actor_loss.item(),
             "q_mean": float(losses.masked_mean(q_data, valid)),
@@ -153,6 +165,18 @@ class D4PGLearner:
             "valid_fraction": float(valid.mean()),
             "steps": float(self.steps),
         }
+
+    def _conservative_penalty(self, obs, action: torch.Tensor, online_out: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """CQL(H) on the critic's targets' steps: Q of cql_actions uniform actions and of the policy's (no grad)."""
+        cfg = self.config
+        width = online_out.shape[1]
+        with torch.no_grad():
+            policy_action = self.policy(obs)
+        others = [torch.rand_like(action) * 2 - 1 for _ in range(cfg.cql_actions)] + [policy_action]
+        q_other = torch.stack([self._q(self.critic(obs, action, eval_actions=a)[:, :width]) for a in others], dim=-1)
+        q_data = self._q(online_out)
+        m = q_other.shape[-1]
+        return losses.conservative_penalty(q_other.reshape(-1, m), q_data.reshape(-1), cfg.cql_temperature, valid.reshape(-1))
 
     def run(self, batches: Iterable[Batch], num_steps: int | None = None) -> dict[str, float]:
         """Step over `batches` (at most num_steps times); returns the last metrics."""

@@ -119,16 +119,40 @@ def dpg_actor_loss(q_values: torch.Tensor, mask: torch.Tensor | None = None) -> 
 
 
 def bc_regularised_actor_loss(q_values: torch.Tensor, policy_actions: torch.Tensor, data_actions: torch.Tensor,
-                              alpha: float, mask: torch.Tensor | None = None) -> torch.Tensor:
-    """TD3+BC's actor loss (Fujimoto & Gu 2021): -lambda * mean Q(x, pi(x)) + mean_x mean_i (pi(x)_i - a_i)^2.
+                              alpha: float, mask: torch.Tensor | None = None,
+                              bc_weights: torch.Tensor | None = None) -> torch.Tensor:
+    """TD3+BC's actor loss (Fujimoto & Gu 2021): -lambda * mean Q(x, pi(x)) + mean_x w_x mean_i (pi(x)_i - a_i)^2.
 
     lambda = alpha / mean |Q| with the mean detached, so the DPG term keeps its scale whatever the
-    return scale. q_values (B,), policy_actions and data_actions (B, A) -> (). An offline regulariser
-    that is not part of the sketching paper's D4PG (AgentConfig.bc_alpha = 0 turns it off).
+    return scale. q_values (B,), policy_actions and data_actions (B, A) -> (). bc_weights (B,), default
+    1: e.g. the Q filter 1[Q(x, a) > Q(x, pi(x))] (`q_filter_weights`), which clones only the data's
+    actions the critic rates above the policy's (the binary filter of CRR, Wang et al. 2020), and keeps
+    the mean over all of the mask's rows. An offline regulariser that is not part of the sketching
+    paper's D4PG (AgentConfig.bc_alpha = 0 turns it off).
     """
     scale = alpha / masked_mean(q_values.abs(), mask).detach().clamp(min=1e-6)
-    bc = masked_mean(((policy_actions - data_actions) ** 2).mean(dim=-1), mask)
-    return -scale * masked_mean(q_values, mask) + bc
+    per_row = ((policy_actions - data_actions) ** 2).mean(dim=-1)
+    if bc_weights is not None:
+        per_row = per_row * bc_weights.detach()
+    return -scale * masked_mean(q_values, mask) + masked_mean(per_row, mask)
+
+
+def q_filter_weights(q_data: torch.Tensor, q_policy: torch.Tensor) -> torch.Tensor:
+    """1 where the data's action has the higher Q, else 0 (no gradient): q_data, q_policy (B,) -> (B,)."""
+    return (q_data.detach() > q_policy.detach()).to(torch.float32)
+
+
+def conservative_penalty(q_other: torch.Tensor, q_data: torch.Tensor, temperature: float = 1.0,
+                         mask: torch.Tensor | None = None) -> torch.Tensor:
+    """CQL(H)'s critic regulariser (Kumar et al. 2020): mean_x [tau logsumexp_j(Q(x, a_j) / tau) - Q(x, a_data)].
+
+    q_other (B, M): Q of M actions not in the data (uniform random and the policy's); q_data (B,): Q of the
+    data's action, which joins the logsumexp, so each row's term is >= 0 and is 0 only where the data's
+    action dominates. Pushes Q down off the data and up on it. Not part of the sketching paper's D4PG
+    (AgentConfig.cql_alpha = 0 turns it off).
+    """
+    pool = torch.cat((q_other, q_data.unsqueeze(-1)), dim=-1) / temperature
+    return masked_mean(temperature * torch.logsumexp(pool, dim=-1) - q_data, mask)
 
 
 def expected_q(logits: torch.Tensor, atoms: torch.Tensor) -> torch.Tensor:

@@ -66,6 +66,39 @@ def test_network_shapes_and_learner_step(variant, recurrent):
         assert metrics["steps"] == 1.0 and learner.steps == 1
 
 
+def test_relative_state_inputs_match_the_cage_layout_and_hand_values():
+    from actors.cage.env import PRIVILEGED_LAYOUT, PROPRIO_LAYOUT, PROPRIO_SIZE, PRIVILEGED_SIZE
+    from wire.agent_config import OBJECT_POSITIONS, PINCH_POS, WRIST_WRENCH
+    from wire.agent_networks import state_vector
+
+    assert PINCH_POS == PROPRIO_LAYOUT["pinch_pos"]
+    assert (WRIST_WRENCH.start, WRIST_WRENCH.stop) == (PROPRIO_LAYOUT["wrist_force"].start, PROPRIO_LAYOUT["wrist_torque"].stop)
+    assert WRIST_WRENCH.stop == PROPRIO_SIZE
+    assert OBJECT_POSITIONS == tuple(PRIVILEGED_LAYOUT[f"{o}_pos"] for o in ("red", "green", "blue"))
+    proprio, privileged = torch.zeros(PROPRIO_SIZE), torch.zeros(PRIVILEGED_SIZE)
+    proprio[0:3] = torch.tensor([0.1, 0.2, 0.3])  # pinch
+    proprio[18:24] = 99.0  # wrench: dropped
+    privileged[13:16] = torch.tensor([0.5, 0.2, 0.0])  # green
+    vec = state_vector(proprio, privileged, "relative")
+    config = AgentConfig(state_inputs="relative")
+    assert vec.shape == (config.state_dim,) == (87,)
+    assert 99.0 not in vec.tolist()
+    assert torch.equal(vec[18:78], privileged)
+    assert torch.allclose(vec[78:81], torch.tensor([-0.1, -0.2, -0.3]))  # red absent at 0: minus the pinch
+    assert torch.allclose(vec[81:84], torch.tensor([0.4, 0.0, -0.3]))  # green - pinch
+    assert torch.equal(state_vector(proprio, privileged, "raw"), torch.cat((proprio, privileged)))
+    with pytest.raises(ValueError, match="state_inputs"):
+        AgentConfig(state_inputs="pixels")
+    for recurrent in (False, True):  # with every offline regulariser on
+        learner = D4PGLearner(tiny_config(state_inputs="relative", normalise_inputs=True, recurrent=recurrent,
+                                          bc_alpha=2.5, bc_q_filter=True, cql_alpha=1.0))
+        batch = random_batch(learner.config)
+        assert learner.policy.encoder.vector_mean.shape == (87,)
+        metrics = learner.step(batch)
+        assert all(torch.isfinite(torch.tensor(metrics[k])) for k in ("critic_loss", "actor_loss", "cql_penalty"))
+        assert metrics["cql_penalty"] >= 0
+
+
 @pytest.mark.parametrize("recurrent", [False, True])
 def test_recurrence_reaches_back_and_step_matches_unroll(recurrent):
     config = tiny_config(recurrent=recurrent)

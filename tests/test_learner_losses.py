@@ -202,3 +202,48 @@ def test_bc_regularised_actor_loss_by_hand():
     assert q.grad.tolist() == pytest.approx([-0.25, -0.25])  # the scale is detached: -0.5 / 2 each
     # masked to row 0: scale 1.5 / 2 = 0.75, -0.75 * 2 = -1.5, bc 0.5
     assert bc_regularised_actor_loss(q.detach(), pi, a, 1.5, torch.tensor([1.0, 0.0])).item() == pytest.approx(-1.0)
+    # Q filter: the data's action beats the policy's only in row 1 (5 > -4): bc = mean(0 * 0.5, 1 * 2.0) = 1.0
+    weights = losses.q_filter_weights(torch.tensor([1.0, 5.0]), q.detach())
+    assert weights.tolist() == [0.0, 1.0]
+    assert bc_regularised_actor_loss(q.detach(), pi, a, 1.5, bc_weights=weights).item() == pytest.approx(0.5 + 1.0)
+
+
+def test_conservative_penalty_by_hand_and_its_gradient():
+    # row 0: logsumexp(1, 2, 3) = 3 + log(1 + e^-1 + e^-2) = 3 + log(1.50321) = 3.40761 -> 0.40761
+    # row 1: the data's action far above the others: logsumexp ~ q_data -> ~0 (masked out below anyway)
+    q_other = torch.tensor([[1.0, 2.0], [-50.0, -60.0]], requires_grad=True)
+    q_data = torch.tensor([3.0, 10.0], requires_grad=True)
+    both = losses.conservative_penalty(q_other, q_data)
+    assert both.item() == pytest.approx((0.40761 + 0.0) / 2, abs=1e-4)
+    only_first = losses.conservative_penalty(q_other, q_data, mask=torch.tensor([1.0, 0.0]))
+    assert only_first.item() == pytest.approx(0.40761, abs=1e-4)
+    only_first.backward()
+    # d/dq_j = softmax_j - [j is data]: the other actions are pushed down, the data's action up
+    assert (q_other.grad[0] > 0).all() and q_data.grad[0] < 0 and q_data.grad[1] == 0
+    assert q_other.grad[0].sum() + q_data.grad[0] == pytest.approx(0.0, abs=1e-6)
+    # temperature 2: 2 * logsumexp(0.5, 1, 1.5) - 3 = 2 * (1.5 + log(1 + e^-0.5 + e^-1)) - 3 = 2 log(1.97441) = 1.36054
+    assert losses.conservative_penalty(q_other.detach()[:1], q_data.detach()[:1], 2.0).item() == pytest.approx(1.36054, abs=1e-4)
+
+
+def test_cql_alpha_lowers_q_of_actions_the_data_never_took():
+    from learner.learning import D4PGLearner
+
+    torch.manual_seed(0)
+    base = dict(recurrent=False, embed_dim=8, torso_dim=32, core_dim=32, num_atoms=21, v_max=20.0, n_step=1,
+                sequence_length=2, critic_lr=1e-3, actor_lr=1e-4)
+    b = 64
+    batch = {"observation": {"proprio": torch.zeros(b, 2, 24), "privileged": torch.zeros(b, 2, 60)},
+             "action": torch.full((b, 2, 7), 0.5), "reward": torch.full((b, 2), 0.5),
+             "discount": torch.zeros(b, 2), "mask": torch.ones(b, 2)}  # one state, one action, reward 0.5, terminal
+    gaps = {}
+    for alpha in (0.0, 5.0):
+        learner = D4PGLearner(AgentConfig(cql_alpha=alpha, **base), seed=1)
+        for _ in range(300):
+            metrics = learner.step(batch)
+        with torch.no_grad():
+            obs = batch["observation"]
+            q_data = learner._q(learner.critic(obs, batch["action"]))[:, 0].mean()
+            q_off = learner._q(learner.critic(obs, batch["action"], eval_actions=-batch["action"]))[:, 0].mean()
+        gaps[alpha] = float(q_data - q_off)
+        assert ("cql_penalty" in metrics) == (alpha > 0)
+    assert gaps[5.0] > gaps[0.0] + 1.0, gaps

@@ -21,6 +21,16 @@ CAMERA_NAMES = ("front_left", "back_left", "wrist")
 
 CRITIC_LOSSES = ("huber", "mse")
 
+STATE_INPUTS = ("raw", "relative")
+"""How the state variant builds its input vector from proprio and privileged (`wire.agent_networks.state_vector`)."""
+
+PINCH_POS = slice(0, 3)
+"""The pinch point's world position within proprio (actors.cage.env.PROPRIO_LAYOUT["pinch_pos"])."""
+WRIST_WRENCH = slice(18, 24)
+"""Wrist force and torque within proprio (PROPRIO_LAYOUT "wrist_force", "wrist_torque")."""
+OBJECT_POSITIONS = (slice(0, 3), slice(13, 16), slice(26, 29))
+"""Red, green and blue object positions within privileged (PRIVILEGED_LAYOUT "<object>_pos")."""
+
 
 def check_camera_encoder(cameras: tuple[str, ...], resnet_channels: tuple[int, ...]) -> None:
     """The settings of `wire.encoders.CameraEncoder` every pixel network shares; ValueError if wrong."""
@@ -94,6 +104,20 @@ class AgentConfig:
     bc_alpha: float = 0.0
     """0: the paper's DPG actor. > 0: TD3+BC's actor loss with this alpha (2.5 in TD3+BC), an offline
     regulariser outside the paper's method (learner.losses.bc_regularised_actor_loss)."""
+    state_inputs: str = "raw"
+    """State variant: "raw" = [proprio, privileged] (84 values); "relative" = proprio without the wrist
+    force/torque (heavy-tailed actuator noise, 4-45 N std), privileged, and each object's position minus
+    the pinch point's (18 + 60 + 9 = 87 values): what the policy must reach is then one vector away."""
+    bc_q_filter: bool = False
+    """With bc_alpha > 0: clone only the data's actions whose Q beats the policy's (learner.losses.q_filter_weights)."""
+    cql_alpha: float = 0.0
+    """0: the paper's critic. > 0: adds cql_alpha * CQL(H)'s penalty (learner.losses.conservative_penalty),
+    in units of the value support's width v_max - v_min, to the critic loss: an offline regulariser
+    against over-estimating actions the data never took, outside the paper's method."""
+    cql_actions: int = 4
+    """Uniform random actions per state in the CQL penalty (plus the policy's action)."""
+    cql_temperature: float = 1.0
+    """Temperature tau of the CQL penalty's logsumexp, in return units."""
     held_actions: tuple[int, ...] = ()
     """Action indices the policy always outputs as 0, e.g. (3, 4) (roll and pitch rates) when the training
     data never varies them beyond noise, so that the critic cannot rank them (docs/LEARNER.md, Results)."""
@@ -107,6 +131,8 @@ class AgentConfig:
             raise ValueError(f"held_actions must be distinct indices in [0, {self.action_dim}), got {self.held_actions}")
         if self.variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
+        if self.state_inputs not in STATE_INPUTS:
+            raise ValueError(f"state_inputs must be one of {STATE_INPUTS}, got {self.state_inputs!r}")
         if self.critic_loss not in CRITIC_LOSSES:
             raise ValueError(f"critic_loss must be one of {CRITIC_LOSSES}, got {self.critic_loss!r}")
         if self.variant == "pixel":
@@ -129,10 +155,22 @@ class AgentConfig:
                      "embed_dim", "torso_dim", "core_dim", "keypoints"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not (math.isfinite(self.cql_alpha) and self.cql_alpha >= 0):
+            raise ValueError(f"cql_alpha must be finite and >= 0, got {self.cql_alpha}")
+        if self.cql_actions < 1 or not (math.isfinite(self.cql_temperature) and self.cql_temperature > 0):
+            raise ValueError(f"need cql_actions >= 1 and cql_temperature > 0, got {self.cql_actions}, {self.cql_temperature}")
         if not (math.isfinite(self.bc_alpha) and self.bc_alpha >= 0):
             raise ValueError(f"bc_alpha must be finite and >= 0, got {self.bc_alpha}")
         if not 0.0 <= self.logit_noise < 10.0:
             raise ValueError(f"logit_noise must be in [0, 10), got {self.logit_noise}")
+
+    @property
+    def state_dim(self) -> int:
+        """Length of the state variant's input vector."""
+        if self.state_inputs == "relative":
+            wrench = WRIST_WRENCH.stop - WRIST_WRENCH.start
+            return self.proprio_dim - wrench + self.privileged_dim + 3 * len(OBJECT_POSITIONS)
+        return self.proprio_dim + self.privileged_dim
 
     @property
     def input_keys(self) -> tuple[str, ...]:

@@ -29,11 +29,22 @@ from collections.abc import Mapping
 import torch
 from torch import nn
 
-from wire.agent_config import AgentConfig
+from wire.agent_config import OBJECT_POSITIONS, PINCH_POS, WRIST_WRENCH, AgentConfig
 from wire.encoders import CameraEncoder, vector_embedding
 
 LSTMState = list[tuple[torch.Tensor, torch.Tensor]]
 """Per layer (h, c), each (B, core_dim); an empty list is the zero state."""
+
+
+def state_vector(proprio: torch.Tensor, privileged: torch.Tensor, state_inputs: str) -> torch.Tensor:
+    """(..., proprio_dim), (..., privileged_dim) -> (..., state_dim) float32 input of the state variant."""
+    proprio, privileged = proprio.to(torch.float32), privileged.to(torch.float32)
+    if state_inputs == "raw":
+        return torch.cat((proprio, privileged), dim=-1)
+    pinch = proprio[..., PINCH_POS]
+    relative = [privileged[..., s] - pinch for s in OBJECT_POSITIONS]
+    kept = torch.cat((proprio[..., :WRIST_WRENCH.start], proprio[..., WRIST_WRENCH.stop:]), dim=-1)
+    return torch.cat((kept, privileged, *relative), dim=-1)
 
 
 class ObservationEncoder(nn.Module):
@@ -44,7 +55,7 @@ class ObservationEncoder(nn.Module):
         self.config = config
         if config.variant == "state":
             self.cameras = nn.ModuleDict()
-            vector_dim = config.proprio_dim + config.privileged_dim
+            vector_dim = config.state_dim
         else:
             self.cameras = nn.ModuleDict(
                 {cam: CameraEncoder(config.resnet_channels, config.keypoints, config.logit_noise) for cam in config.cameras}
@@ -59,7 +70,7 @@ class ObservationEncoder(nn.Module):
     def forward(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
         b, t = obs["proprio"].shape[:2]
         if self.config.variant == "state":
-            vector = torch.cat((obs["proprio"].to(torch.float32), obs["privileged"].to(torch.float32)), dim=-1)
+            vector = state_vector(obs["proprio"], obs["privileged"], self.config.state_inputs)
             if self.config.normalise_inputs:
                 vector = (vector - self.vector_mean) / self.vector_std
         else:
