@@ -3,6 +3,7 @@
     python -m learner.experiment train --data-dir /tmp/fw/store --task lift_green --ablation full --out runs/full-s0
     python -m learner.experiment plot --out docs/images/learner_lift_green.png runs/full-s0 runs/task_only-s0 ...
     python -m learner.experiment table runs/*                       # a Markdown table like Table II
+    python -m learner.experiment action-gap --data-dir /tmp/fw/store runs/full-s0   # Q(data) - Q(other actions)
 
 `train` reads the store only: batches come from the real `FixedRatioSampler` run in this process on
 the store's SQLite metadata and MCAP files (the same sampling code the batch server runs; in-process
@@ -407,6 +408,51 @@ def print_rollout(run: Path, condition: str, index: int, every: int) -> None:
     env.close()
 
 
+def action_gaps(learner: D4PGLearner, batches: Sequence[Mapping], uniform: int = 8, seed: int = 0) -> dict[str, float]:
+    """How much a trained critic cares about the action, on the real steps of learner batches.
+
+    gap_uniform: Q(x, a_data) - the mean Q(x, a) of `uniform` uniform actions; gap_policy: Q(x, a_data) -
+    Q(x, pi(x)). A critic whose gaps are tiny next to its Q gives DPG no direction (docs/LEARNER.md).
+    """
+    gen = torch.Generator().manual_seed(seed)
+    learner.critic.eval()
+    learner.policy.eval()
+    q_data, gap_uniform, gap_policy = [], [], []
+    with torch.no_grad():
+        for b in batches:
+            obs = {k: torch.as_tensor(v) for k, v in b["observation"].items()}
+            action = torch.as_tensor(b["action"], dtype=torch.float32)
+            real = torch.as_tensor(b["mask"]) > 0
+            q = learner._q(learner.critic(obs, action))
+            q_uniform = torch.stack([learner._q(learner.critic(
+                obs, action, eval_actions=torch.rand(action.shape, generator=gen) * 2 - 1)) for _ in range(uniform)]).mean(0)
+            q_policy = learner._q(learner.critic(obs, action, eval_actions=learner.policy(obs)))
+            q_data.append(q[real])
+            gap_uniform.append((q - q_uniform)[real])
+            gap_policy.append((q - q_policy)[real])
+    q, gu, gp = torch.cat(q_data), torch.cat(gap_uniform), torch.cat(gap_policy)
+    return {"q_data": float(q.mean()), "gap_uniform": float(gu.mean()), "gap_uniform_positive": float((gu > 0).float().mean()),
+            "gap_policy": float(gp.mean()), "gap_policy_positive": float((gp > 0).float().mean()), "steps": int(q.numel())}
+
+
+def print_action_gaps(runs: Sequence[Path], data_dir: Path, batches: int, seed: int) -> None:
+    """action_gaps of each run's final checkpoint on `batches` batches of its task's demonstrations."""
+    from learner.checkpoint import load_latest_checkpoint
+    from storage_service.metadata import open_metadata
+    from storage_service.sampler import FixedRatioSampler
+
+    torch.set_num_threads(1)
+    for run in runs:
+        learner = load_latest_checkpoint(run / "checkpoint")
+        if learner is None:
+            raise SystemExit(f"no checkpoint in {run / 'checkpoint'}")
+        task = json.loads((run / "metrics.json").read_text())["settings"]["task"]
+        sampler = FixedRatioSampler(open_metadata(None, data_dir), data_dir,
+                                    sampler_config_for(RunSettings(task=task, ablation="task_only", seed=seed)))
+        gaps = action_gaps(learner, [to_learner_batch(sampler.sample()) for _ in range(batches)], seed=seed)
+        print(json.dumps({"run": str(run), **{k: round(v, 4) for k, v in gaps.items()}}))
+
+
 # ---------------------------------------------------------------------------------------------
 # command line
 
@@ -440,6 +486,11 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ro.add_argument("--set", default="normal", choices=EVAL_SETS)
     ro.add_argument("--index", type=int, default=0, help="condition 0..9")
     ro.add_argument("--every", type=int, default=10, help="print every N steps")
+    ag = sub.add_parser("action-gap", help="how much each run's critic cares about the action, on its task's demonstrations")
+    ag.add_argument("runs", nargs="+", type=Path)
+    ag.add_argument("--data-dir", type=Path, required=True)
+    ag.add_argument("--batches", type=int, default=10)
+    ag.add_argument("--seed", type=int, default=7)
     return p.parse_args(argv)
 
 
@@ -467,6 +518,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                   f"{r['settings']['seed']})")
     elif args.command == "table":
         print(table_markdown(summarise_runs(_load_runs(args.runs))))
+    elif args.command == "action-gap":
+        print_action_gaps(args.runs, args.data_dir, args.batches, args.seed)
     else:
         print_rollout(args.run, args.set, args.index, args.every)
     return 0

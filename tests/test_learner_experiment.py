@@ -205,6 +205,20 @@ def test_input_statistics_by_hand():
     assert mean[24 + 5] == 2.0 and std[24 + 5] == 1.0 and std[1] == 1.0
 
 
+def test_relative_input_statistics_and_action_gaps():
+    obs = {"proprio": np.zeros((1, 3, 24), np.float32), "privileged": np.zeros((1, 3, 60), np.float32)}
+    obs["proprio"][0, :, 0] = [1.0, 3.0, 100.0]  # pinch x; the third step is padding
+    obs["privileged"][0, :, 13] = [2.0, 2.0, 2.0]  # green x
+    batch = {"observation": obs, "mask": np.array([[1.0, 1.0, 0.0]]), "action": np.zeros((1, 3, 7), np.float32)}
+    mean, std = experiment.input_statistics([batch], "relative")
+    assert mean.shape == (87,)
+    assert mean[18 + 60 + 3] == 0.0 and std[18 + 60 + 3] == 1.0  # green - pinch: 1, -1 -> mean 0, std 1
+    learner = D4PGLearner(AgentConfig(recurrent=False, state_inputs="relative", **TINY_AGENT), seed=0)
+    gaps = experiment.action_gaps(learner, [batch], uniform=3)
+    assert gaps["steps"] == 2 and set(gaps) >= {"q_data", "gap_uniform", "gap_policy", "gap_policy_positive"}
+    assert 0.0 <= gaps["gap_uniform_positive"] <= 1.0
+
+
 def test_input_normalisation_reaches_actors():
     config = AgentConfig(recurrent=False, normalise_inputs=True, **TINY_AGENT)
     learner = D4PGLearner(config, seed=0)
