@@ -4,8 +4,11 @@ Processes (each also runnable alone, with the same flags, on another machine):
   storage      the NES hub: Zenoh router on loopback, SQLite + MCAP files under <data-dir>
   sketcher     `flywheel oracle-sketch --follow`: stands in for people at `flywheel sketch`
   reward       trains the task's reward model from the sketches, annotates every stored episode
-  learner      fixed-ratio batches from NES with the learned rewards, D4PG updates, weights broadcast
-  actor-<i>    one per actor: scripted experts, random_watcher, agent:<task> (the learner's policy)
+  learner      fixed-ratio batches from NES with the learned rewards, D4PG updates, weights broadcast;
+               or, with `[learner] kind = "online"`, `flywheel online serve` (SAC/DDPG + R2/STIR2 on the
+               env's sparse reward, demonstrations = the scripted actors' episodes; deploy/online.toml)
+  actor-<i>    one per actor: scripted experts, random_watcher, agent:<task> (the learner's policy),
+               online:<task> (the online learner's exploring policy)
 
 The embedded defaults are a short run that ends by itself: it ends when every process with a finite
 amount of work (actors with an episode count, a learner with a step count) has exited 0, after the
@@ -75,14 +78,26 @@ class SketcherSettings:
     annotators: int = 1
 
 
+LEARNER_KINDS = ("d4pg", "online")
+ONLINE_TASKS = ("reach", "push_button")  # learner.online_experiment.TASKS (importing it here would import torch)
+
+
 @dataclass(frozen=True)
 class LearnerSettings:
     enabled: bool = True
+    kind: str = "d4pg"  # "d4pg": batch RL from the store (`flywheel learner`); "online": `flywheel online serve`
+    method: str = "sac-stir2"  # online only: learner.online_config.METHODS
+    args: tuple[str, ...] = ()  # more flags for the learner's command line, verbatim (e.g. --hidden 64,64)
     steps: int | None = 200  # None: forever
     publish_every: int = 50
     batch_size: int = 16
     sequence_length: int = 10
     reward_source: str | None = None  # None: the reward model's annotations when a reward service runs, else env
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "args", tuple(str(a) for a in self.args))
+        if self.kind not in LEARNER_KINDS:
+            raise ValueError(f"[learner]: kind must be one of {', '.join(LEARNER_KINDS)}, got {self.kind!r}")
 
 
 DEFAULT_ACTORS = (ActorGroup("expert", 3), ActorGroup("random_watcher", 2), ActorGroup("agent", None))
@@ -110,10 +125,17 @@ class ClusterConfig:
                 raise ValueError(f"actors: count must be at least 1, got {group.count}")
             if group.episodes is not None and group.episodes < 1:
                 raise ValueError(f"actors: episodes must be at least 1 or 'forever', got {group.episodes}")
+        if self.learner.enabled and self.learner.kind == "online":
+            if self.task not in ONLINE_TASKS:
+                raise ValueError(f"the online learner runs {', '.join(ONLINE_TASKS)}, not {self.task!r}")
+            if any(g.policy == "agent" for g in self.actors):
+                raise ValueError("with [learner] kind = 'online' the learned actors are 'online', not 'agent'")
+        if any(g.policy == "online" for g in self.actors) and not (self.learner.enabled and self.learner.kind == "online"):
+            raise ValueError("'online' actors need [learner] kind = 'online'")
 
     def policy_of(self, group: ActorGroup) -> str:
-        """`agent` alone means the learner's policy for the cluster's task."""
-        return f"agent:{self.task}" if group.policy == "agent" else group.policy
+        """`agent` / `online` alone mean the (online) learner's policy for the cluster's task."""
+        return f"{group.policy}:{self.task}" if group.policy in ("agent", "online") else group.policy
 
     @property
     def reward_source(self) -> str:
@@ -165,13 +187,13 @@ def _actor_group(table: dict) -> ActorGroup:
 
 
 def parse_actor_list(text: str, episodes: int | None) -> tuple[ActorGroup, ...]:
-    """`expert,random_watcher,agent*2` -> actor groups with `episodes` each (agent ones run until the end)."""
+    """`expert,random_watcher,agent*2` -> actor groups with `episodes` each (agent / online ones run until the end)."""
     groups = []
     for item in (x.strip() for x in text.split(",")):
         if not item:
             continue
         policy, _, count = item.partition("*")
-        groups.append(ActorGroup(policy, None if policy.startswith("agent") else episodes, int(count or 1)))
+        groups.append(ActorGroup(policy, None if policy.startswith(("agent", "online")) else episodes, int(count or 1)))
     return tuple(groups)
 
 
@@ -203,13 +225,19 @@ def plan(config: ClusterConfig, data_dir: Path) -> list[ProcessSpec]:
             "reward", "--tasks", config.task, "--model-dir", str(data_dir / "reward_models"), "--variant", r.variant,
             "--min-sketches", str(r.min_sketches), "--retrain-every", str(r.retrain_every),
             "--train-steps", str(r.train_steps), *client), False))
-    if config.learner.enabled:
+    if config.learner.enabled and config.learner.kind == "online":
+        lc = config.learner
+        specs.append(ProcessSpec("learner", "learner", (
+            "online", "serve", "--policy-name", config.task, "--task", config.task, "--method", lc.method,
+            "--publish-every", str(lc.publish_every), "--updates", "forever" if lc.steps is None else str(lc.steps),
+            *lc.args, *client), lc.steps is not None))
+    elif config.learner.enabled:
         lc = config.learner
         specs.append(ProcessSpec("learner", "learner", (
             "learner", "--policy-name", config.task, "--task", config.task, "--reward-source", config.reward_source,
             "--checkpoint-dir", str(data_dir / "learner"), "--publish-every", str(lc.publish_every),
             "--steps", "forever" if lc.steps is None else str(lc.steps), "--batch-size", str(lc.batch_size),
-            "--sequence-length", str(lc.sequence_length), *client), lc.steps is not None))
+            "--sequence-length", str(lc.sequence_length), *lc.args, *client), lc.steps is not None))
     i = 0
     for group in config.actors:
         for _ in range(group.count):
@@ -367,7 +395,8 @@ class StatusBoard:
                 body = json.loads(reply.ok.payload.to_bytes())
             except ValueError:
                 continue
-            out[{"storage": "storage", "reward": "reward", "learner": "learner"}.get(role, process_id)] = body
+            names = {"storage": "storage", "reward": "reward", "learner": "learner", "online_learner": "learner"}
+            out[names.get(role, process_id)] = body
         return out
 
     def close(self) -> None:
@@ -384,11 +413,14 @@ def status_line(elapsed_s: float, supervisor: Supervisor, statuses: dict[str, di
             detail = f"{s.get('stored', 0)} stored, {s.get('steps_stored', 0)} steps"
         elif m.spec.role == "reward" and s:
             detail = f"{s.get('models_trained', 0)} models, {s.get('annotations_stored', 0)} annotated"
+        elif m.spec.role == "learner" and s and "updates" in s:  # the online learner
+            detail = (f"update {s['updates']}{_of(m.spec, '--updates')} v{s.get('version', 0)}, "
+                      f"success {s.get('success_rate', 0):.2f}, {s.get('demo_transitions', 0)} demo steps")
         elif m.spec.role == "learner" and s:
             loss = f" critic {s['critic_loss']:.3f}" if "critic_loss" in s else ""
             detail = f"step {int(s.get('steps', 0))}{_of(m.spec, '--steps')}{loss}" + (" (waiting for data)" if s.get("waiting_for") else "")
         elif m.spec.role == "actor" and s:
-            version = f" v{s['policy_version']}" if s.get("policy", "").startswith("agent:") else ""
+            version = f" v{s['policy_version']}" if s.get("policy", "").startswith(("agent:", "online:")) else ""
             detail = f"{s.get('episodes', 0)}{_of(m.spec, '--episodes')} ep {s.get('steps_per_s', 0):.0f} st/s{version}"
         else:
             detail = ""
@@ -485,7 +517,8 @@ def config_from_args(args: argparse.Namespace) -> ClusterConfig:
                          sketcher=replace(config.sketcher, enabled=False))
     if args.no_learner:
         config = replace(config, learner=replace(config.learner, enabled=False),
-                         actors=tuple(g for g in config.actors if not g.policy.startswith("agent")) or config.actors)
+                         actors=tuple(g for g in config.actors if not g.policy.startswith(("agent", "online")))
+                         or config.actors)
     if args.learner_steps is not None:
         steps = None if args.learner_steps == "forever" else args.learner_steps
         config = replace(config, learner=replace(config.learner, steps=steps))
@@ -505,7 +538,7 @@ def main(args: argparse.Namespace) -> int:
     except (ValueError, OSError, tomllib.TOMLDecodeError, argparse.ArgumentTypeError) as e:
         print(f"flywheel up: bad config: {e}", file=sys.stderr)
         return 2
-    if not config.learner.enabled and any(g.policy.startswith("agent") for g in config.actors):
+    if not config.learner.enabled and any(g.policy.startswith(("agent", "online")) for g in config.actors):
         print("flywheel up: agent actors need the learner", file=sys.stderr)
         return 2
     data_dir = Path(args.data_dir)

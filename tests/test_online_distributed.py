@@ -10,7 +10,8 @@ import time
 
 import pytest
 
-from tests.cluster import Cluster, wait_for
+from deploy.up import config_from_toml
+from tests.cluster import ROOT, Cluster, wait_for
 from tests.test_nes_processes import wait_exit, wait_ready
 from wire import codec
 from wire.bus import BusConfig, open_session, put_data
@@ -19,15 +20,16 @@ from wire.messages import PolicyWeights
 
 pytestmark = pytest.mark.slow
 
-UPDATES = 1000
 K = 30
 """Agent episodes compared: the first K of a learned version against the last K."""
-# What improved fastest in this budget (docs/ONLINE.md, "Which method, measured"): DDPG + R2 + n-step + SAIL
-# with a strong unfiltered BC term on a fixed 25% demo share; replay ratio 4 and no pre-training, so the
-# learner waits for data and the first versions are still weak when the first agent episodes run.
-LEARNER = ("--method", "ddpg-stir2", "--set", "bc_weight=100", "--set", "bc_q_filter=false", "--demo-buffer", "separate",
-           "--set", "demo_fraction=0.25", "--hidden", "64,64", "--seed", "0", "--demos", "20", "--random-steps", "500",
-           "--pretrain-updates", "0", "--replay-ratio", "4", "--publish-every", "50", "--updates", str(UPDATES))
+# The learner's settings are deploy/online.toml's (what `flywheel up --config deploy/online.toml` runs): what
+# improved fastest in this budget (docs/ONLINE.md, "Which method, measured"): DDPG + R2 + n-step + SAIL with a
+# strong unfiltered BC term on a fixed 25% demo share; replay ratio 4 and no pre-training, so the learner waits
+# for data and the first versions are still weak when the first agent episodes run.
+_SETTINGS = config_from_toml((ROOT / "deploy" / "online.toml").read_text()).learner
+UPDATES = _SETTINGS.steps
+LEARNER = ("--method", _SETTINGS.method, *_SETTINGS.args, "--publish-every", str(_SETTINGS.publish_every),
+           "--updates", str(UPDATES))
 AGENT_EPISODES = ("SELECT actor_id, policy_version, env_success, num_steps FROM episodes "
                   "WHERE episode_type = 'agent' AND complete ORDER BY start_time_ns, episode_id")
 

@@ -136,3 +136,26 @@ def test_status_line_shows_progress_of_finite_work(tmp_path):
     assert "learner DOWN: step 117/200 critic 3.865 |" in line
     assert "actor-0 DOWN: 2/3 ep 40 st/s |" in line and "actor-1 DOWN |" in line
     assert line.endswith("actor-2 DOWN: 9 ep 39 st/s v50")  # runs until the end: no denominator
+
+
+def test_the_online_config_plans_the_online_learner_and_online_actors(tmp_path):
+    config = config_from_toml((Path(__file__).resolve().parents[1] / "deploy" / "online.toml").read_text())
+    specs = {s.name: s for s in plan(config, tmp_path)}
+    assert list(specs) == ["storage", "learner", "actor-0", "actor-1", "actor-2"]  # no reward service, no sketcher
+    learner = specs["learner"].argv
+    assert learner[:2] == ("online", "serve") and learner[learner.index("--method") + 1] == "ddpg-stir2"
+    assert learner[learner.index("--updates") + 1] == "1000" and "--hidden" in learner and "--replay-ratio" in learner
+    assert [specs[f"actor-{i}"].argv[specs[f"actor-{i}"].argv.index("--policy") + 1] for i in range(3)] == [
+        "expert", "online:reach", "online:reach"]
+    assert {n for n, s in specs.items() if s.finite} == {"learner", "actor-0"}  # the online actors run until the end
+
+
+@pytest.mark.parametrize("text,message", [
+    ("task = 'lift_green'\n[learner]\nkind = 'online'\n[[actors]]\npolicy = 'online'", "runs reach, push_button"),
+    ("task = 'reach'\n[learner]\nkind = 'online'\n[[actors]]\npolicy = 'agent'", "not 'agent'"),
+    ("task = 'reach'\n[[actors]]\npolicy = 'online'", "need \\[learner\\] kind = 'online'"),
+    ("[learner]\nkind = 'sarsa'", "kind must be one of d4pg, online"),
+])
+def test_online_config_mistakes_are_clear_errors(text, message):
+    with pytest.raises(ValueError, match=message):
+        config_from_toml(text)

@@ -158,3 +158,33 @@ def test_the_whole_cycle_survives_a_sigkill_of_each_kind_of_process(tmp_path, po
     for prefix in ("/actors/actor-0/", "/actors/actor-1/", "/learner/", "/reward/lift_green/", "/storage/"):
         assert any(path.startswith(prefix) and n > 0 for path, n in counts.items()), (prefix, sorted(counts)[:40])
     assert counts.get("/actors/actor-1/policy_version", 0) >= 2  # the agent actor's versions over time
+
+
+def test_up_runs_the_online_loop_from_its_config_and_the_policy_improves(tmp_path, port):
+    """`flywheel up --config deploy/online.toml`: storage, an expert, the online learner, two online actors."""
+    data_dir = tmp_path / "online"
+    out = open(tmp_path / "up.out", "w")
+    began = time.monotonic()
+    proc = subprocess.Popen([*FLYWHEEL, "up", "--config", str(ROOT / "deploy" / "online.toml"), "--data-dir",
+                             str(data_dir), "--port", str(port), "--no-rerun"], stdout=out, stderr=subprocess.STDOUT,
+                            cwd=ROOT)
+    try:
+        assert proc.wait(timeout=400) == 0, (tmp_path / "up.out").read_text()[-3000:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    text = (tmp_path / "up.out").read_text()
+    assert "learner finished its work" in text and "the newest v1000" in text, text[-2000:]
+    rows = sql(data_dir, "SELECT actor_id, policy_version, env_success FROM episodes WHERE episode_type = 'agent' "
+                         "AND complete ORDER BY start_time_ns, episode_id")
+    for actor in ("actor-1", "actor-2"):
+        versions = [v for a, v, _ in rows if a == actor]
+        assert versions == sorted(versions) and len(set(versions)) >= 3, f"{actor}: {versions}"
+    learned = [bool(s) for _, v, s in rows if v > 0]
+    k = 30
+    assert len(learned) >= 2 * k, f"only {len(learned)} learned episodes"
+    first, last = sum(learned[:k]) / k, sum(learned[-k:]) / k
+    print(json.dumps({"wall_s": round(time.monotonic() - began, 1), "first": first, "last": last,
+                      "learned_episodes": len(learned)}))
+    assert last > first, (first, last)
+    assert sql(data_dir, "SELECT count(*) FROM episodes WHERE episode_type = 'scripted' AND complete") == [(40,)]
