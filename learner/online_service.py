@@ -41,7 +41,7 @@ from learner.online_config import OnlineConfig
 from learner.online_trainer import OnlineTrainer
 from learner.rate_limiter import RateLimit, samples_allowed
 from wire import codec
-from wire.bus import BusConfig, declare_data_publisher
+from wire.bus import BusConfig, declare_data_publisher, reply_latest
 from wire.episode_file import EpisodeData
 from wire.errors import WireError
 from wire.keys import Keys
@@ -150,11 +150,7 @@ class OnlineLearnerService:
 
     # --- bus callbacks ----------------------------------------------------------------------------
     def _on_latest(self, query: zenoh.Query) -> None:
-        latest = self._latest
-        if latest is None:
-            query.reply_err(b"no policy published yet")
-        else:
-            query.reply(query.key_expr, latest)
+        reply_latest(query, self._latest)
 
     def status(self) -> dict:
         t = self.trainer

@@ -30,7 +30,7 @@ from learner.weights import policy_to_safetensors
 from wire import codec
 from wire.agent_config import AgentConfig
 from wire.batches import BatchStream, BatchTimeout
-from wire.bus import BusConfig, declare_data_publisher
+from wire.bus import BusConfig, declare_data_publisher, reply_latest
 from wire.keys import Keys
 from wire.messages import PolicyWeights, check_identifier
 from wire.nes import NesClient, NesError
@@ -114,11 +114,7 @@ class LearnerService:
             self.publish()  # late joiners get the resumed weights at once
 
     def _on_latest(self, query: zenoh.Query) -> None:
-        latest = self._latest
-        if latest is None:
-            query.reply_err(b"no policy published yet")
-        else:
-            query.reply(query.key_expr, latest)
+        reply_latest(query, self._latest)
 
     def _on_status(self, query: zenoh.Query) -> None:
         body = {"steps": self.learner.steps, "published": self.published, "run_id": self.learner.run_id,

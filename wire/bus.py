@@ -160,3 +160,11 @@ def wait_until_matched(entity: zenoh.Publisher | zenoh.Querier, timeout_s: float
         return matched.wait(timeout_s)
     finally:
         listener.undeclare()
+
+
+def reply_latest(query: zenoh.Query, latest: bytes | None, missing: bytes = b"no policy published yet") -> None:
+    """Answer a late joiner's query with the newest payload a service published, or an error if none yet."""
+    if latest is None:
+        query.reply_err(missing)
+    else:
+        query.reply(query.key_expr, latest)
