@@ -79,7 +79,7 @@ class SketcherSettings:
 
 
 LEARNER_KINDS = ("d4pg", "online")
-ONLINE_TASKS = ("reach", "push_button")  # learner.online_experiment.TASKS (importing it here would import torch)
+ONLINE_TASKS = ("reach", "push_button")  # learner.online_experiment.SERVE_TASKS (importing it here would import torch)
 
 
 @dataclass(frozen=True)

@@ -2,12 +2,14 @@
 
     python -m learner.online_experiment run --task reach --method sac-stir2 --seed 0 --updates 20000 --out runs/online
     python -m learner.online_experiment report --out runs/online        # results.json, curves_<task>.png, table
+    python -m learner.online_experiment report --out runs/online --include docs/online_results.json  # + earlier seeds
 
 `run` writes `<out>/<task>__<method>__s<seed>.json`: the config, every agent episode (updates,
 env steps, success, rolling success rate, R2 bonus, wall time), and the compute used. `report`
-reads every run in `<out>` and writes `results.json` (per task and method: final training success
-over the last 100 episodes, updates and env steps to reach 90%, wall time, seeds) and one learning
-curve PNG per task (rolling success rate against updates, the mean over seeds, one colour per method),
+reads every run in `<out>` (and, with `--include`, the seeds of earlier `results.json` files) and
+writes `results.json` (per task and method: final training success over the last 100 episodes,
+updates and env steps to reach 90%, wall time, seeds, each seed's curve) and one learning curve PNG
+per task (rolling success rate against updates, the mean over seeds, one colour per method),
 and prints the table in the layout of the thesis's Table 5.1.
 
 This is a script, not library code: it imports actors/ to run the cage and reward_service's PNG writer.
@@ -39,7 +41,11 @@ from wire.online_actor import StateFeatures
 
 log = logging.getLogger(__name__)
 
-TASKS = ("reach", "push_button")
+TASKS = ("reach", "push_button", "lift_green")
+SERVE_TASKS = ("reach", "push_button")
+"""Tasks of the distributed learner: their stored env rewards are already sparse (lift_green's are dense)."""
+SPARSE_LIFT_REWARD = 100.0
+"""lift_green made sparse (issue 6, item 4): +100 on the first step the object is lifted, a true terminal."""
 THRESHOLD = 0.9
 COLOURS = {"demo": (90, 90, 90), "bc": (230, 150, 0), "sail": (150, 80, 200), "fd": (0, 150, 220),
            "r2": (220, 40, 40), "stir2": (20, 160, 60)}
@@ -59,6 +65,30 @@ state_features = StateFeatures(proprio_indices=tuple(_ROBOT), privileged_indices
 """Robot state (18) + target / button position (3), float32 (21,): the thesis's 19 + x. A
 `wire.online_actor.StateFeatures`, so the online learner's weights carry it and actors apply the same."""
 
+lift_features = StateFeatures(proprio_indices=tuple(_ROBOT), privileged_indices=tuple(
+    np.r_[tuple(PRIVILEGED_LAYOUT[f"green_{k}"] for k in ("pos", "quat", "linvel"))]))
+"""Robot state (18) + the green object's position, orientation and velocity (10), float32 (28,)."""
+
+
+class SparseSuccess:
+    """A cage env whose reward is `reward` on the first step of success, which ends the episode as a true
+    terminal, and 0 otherwise: lift_green (1.0 on every lifted step, 200 steps) as a sparse task."""
+
+    def __init__(self, env: CageEnv, reward: float = SPARSE_LIFT_REWARD) -> None:
+        self.env, self.reward = env, reward
+
+    def reset(self, **kwargs):
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        obs, _, terminated, truncated, info = self.env.step(action)
+        if info["success"]:
+            return obs, self.reward, True, False, {**info, "episode_success": True}
+        return obs, 0.0, terminated, truncated, info
+
+    def __getattr__(self, name):  # config, close, ... of the cage env
+        return getattr(self.env, name)
+
 
 def demo_reset_options(env: CageEnv, observations: list) -> list[dict]:
     """Reset options that start an episode at each state of a demo: the same goal, the gripper where
@@ -69,6 +99,9 @@ def demo_reset_options(env: CageEnv, observations: list) -> list[dict]:
 
 
 def cage_task(task: str) -> OnlineTask:
+    if task == "lift_green":
+        return OnlineTask(make_env=lambda: SparseSuccess(CageEnv(task, cameras=())), features=lift_features,
+                          make_expert=lambda seed: EXPERTS[task](seed=seed), demo_reset_options=demo_reset_options)
     return OnlineTask(make_env=lambda: CageEnv(task, cameras=()), features=state_features,
                       make_expert=lambda seed: EXPERTS[task](seed=seed), demo_reset_options=demo_reset_options)
 
@@ -130,25 +163,26 @@ def curve_on_grid(history: list[dict], grid: np.ndarray) -> np.ndarray:
     return np.where(idx >= 0, rates[np.clip(idx, 0, None)], np.nan)
 
 
-def summarise(runs: list[dict], min_episodes: int) -> dict:
-    out: dict = {}
-    for run in runs:
-        hist = run["summary"]["history"]
-        if not hist:
-            continue
-        hit = first_reaching(hist, THRESHOLD, min_episodes)
-        entry = out.setdefault(run["task"], {}).setdefault(run["method"], {"seeds": []})
-        entry["seeds"].append({
-            "seed": run["seed"], "partial": run.get("partial", False), "updates": run["summary"]["updates"],
-            "env_steps": run["summary"]["env_steps"], "episodes": len(hist),
-            "final_success_rate": hist[-1]["success_rate"],
-            "best_success_rate": max(h["success_rate"] for h in hist if h["episode"] + 1 >= min(min_episodes, len(hist))),
-            "successes": int(sum(h["success"] for h in hist)),
-            "updates_to_90": hit["updates"] if hit else None, "env_steps_to_90": hit["env_steps"] if hit else None,
-            "wall_s": run["summary"]["wall_s"], "cpu_s": run.get("cpu_s"),
-            "demo_episodes": run["summary"]["demo_episodes"], "updates_per_s": run["summary"]["updates_per_s"],
-        })
-    for methods in out.values():
+def seed_entry(run: dict, min_episodes: int) -> dict:
+    """One run's row of results.json; `curve` is its learning curve, [updates, rolling success] per episode."""
+    hist = run["summary"]["history"]
+    hit = first_reaching(hist, THRESHOLD, min_episodes)
+    return {
+        "seed": run["seed"], "partial": run.get("partial", False), "updates": run["summary"]["updates"],
+        "env_steps": run["summary"]["env_steps"], "episodes": len(hist),
+        "final_success_rate": hist[-1]["success_rate"],
+        "best_success_rate": max(h["success_rate"] for h in hist if h["episode"] + 1 >= min(min_episodes, len(hist))),
+        "successes": int(sum(h["success"] for h in hist)),
+        "updates_to_90": hit["updates"] if hit else None, "env_steps_to_90": hit["env_steps"] if hit else None,
+        "wall_s": run["summary"]["wall_s"], "cpu_s": run.get("cpu_s"),
+        "demo_episodes": run["summary"]["demo_episodes"], "updates_per_s": run["summary"]["updates_per_s"],
+        "curve": [[h["updates"], h["success_rate"]] for h in hist],
+    }
+
+
+def aggregate(results: dict) -> dict:
+    """(Re)compute each method's means over its `seeds`, in place."""
+    for methods in results.values():
         for entry in methods.values():
             seeds = entry["seeds"]
             entry["final_success_rate_mean"] = float(np.mean([s["final_success_rate"] for s in seeds]))
@@ -156,21 +190,68 @@ def summarise(runs: list[dict], min_episodes: int) -> dict:
             reached = [s["updates_to_90"] for s in seeds if s["updates_to_90"] is not None]
             entry["seeds_reaching_90"] = len(reached)
             entry["updates_to_90_mean"] = float(np.mean(reached)) if reached else None
-    return out
+    return results
 
 
-def plot_task(path: Path, runs: list[dict]) -> None:
+def summarise(runs: list[dict], min_episodes: int) -> dict:
+    out: dict = {}
+    for run in runs:
+        if run["summary"]["history"]:
+            out.setdefault(run["task"], {}).setdefault(run["method"], {"seeds": []})["seeds"].append(
+                seed_entry(run, min_episodes))
+    return aggregate(out)
+
+
+def merge_results(results: dict, earlier: dict) -> list[tuple]:
+    """Add the seeds of an earlier `results.json` (`earlier`) that `results` lacks, then re-aggregate.
+    A (task, method, seed) already in `results` keeps its entry; returns the skipped earlier ones."""
+    skipped = []
+    for task, methods in earlier.items():
+        for method, entry in methods.items():
+            have = results.setdefault(task, {}).setdefault(method, {"seeds": []})["seeds"]
+            for s in entry["seeds"]:
+                if any(h["seed"] == s["seed"] for h in have):
+                    skipped.append((task, method, s["seed"]))
+                else:
+                    have.append(dict(s))
+    aggregate(results)
+    return skipped
+
+
+def results_json(results: dict) -> str:
+    """results.json text, indented, with each curve on one line."""
+    curves: dict[str, str] = {}
+    doc = json.loads(json.dumps(results))
+    for methods in doc.values():
+        for entry in methods.values():
+            for s in entry["seeds"]:
+                if "curve" in s:
+                    token = f"@curve{len(curves)}@"
+                    curves[token] = json.dumps(s["curve"], separators=(",", ":"))
+                    s["curve"] = token
+    text = json.dumps(doc, indent=1)
+    for token, curve in curves.items():
+        text = text.replace(f'"{token}"', curve)
+    return text
+
+
+def plot_task(path: Path, methods: dict) -> list[tuple]:
     """Rolling success (y, 0-1) against updates (x, 0 to the longest run, ticks every 1000, long every
-    5000); the mean over seeds per method in COLOURS (paler: without demonstrations); dashed: 90%."""
-    max_updates = max(r["summary"]["updates"] for r in runs)
+    5000); the mean over seeds per method in COLOURS (paler: without demonstrations); dashed: 90%.
+    `methods`: one task's results (method -> entry); seeds without a `curve` (earlier results.json
+    files that did not store one) are left out and returned as (method, seed). Nothing is written
+    if no seed has a curve."""
+    missing = [(m, s["seed"]) for m, e in sorted(methods.items()) for s in e["seeds"] if not s.get("curve")]
+    with_curve = {m: [s for s in e["seeds"] if s.get("curve")] for m, e in methods.items()}
+    with_curve = {m: seeds for m, seeds in with_curve.items() if seeds}
+    if not with_curve:
+        return missing
+    max_updates = max(s["updates"] for seeds in with_curve.values() for s in seeds)
     grid = np.linspace(0, max_updates, 300)
     canvas = new_canvas(262, 520)
     series = []
-    by_method: dict[str, list[np.ndarray]] = {}
-    for run in runs:
-        if run["summary"]["history"]:
-            by_method.setdefault(run["method"], []).append(curve_on_grid(run["summary"]["history"], grid))
-    for method, curves in sorted(by_method.items()):
+    for method, seeds in sorted(with_curve.items()):
+        curves = [curve_on_grid([{"updates": u, "success_rate": r} for u, r in s["curve"]], grid) for s in seeds]
         # before a run's first episode (pre-training) it has had no success: 0
         values = np.nan_to_num(np.vstack(curves), nan=0.0).mean(axis=0)
         component = method.split("-", 1)[1].replace("-nodemo", "")
@@ -184,6 +265,7 @@ def plot_task(path: Path, runs: list[dict]) -> None:
         x = left + int(round((width - 1) * tick / max(1, max_updates)))
         canvas[top + height: top + height + (8 if tick % 5000 == 0 else 4), x] = 0
     write_png(path, canvas)
+    return missing
 
 
 def _cell(entry: dict | None) -> str:
@@ -228,9 +310,15 @@ def report(args: argparse.Namespace) -> dict:
     out = Path(args.out)
     runs = [json.loads(p.read_text()) for p in sorted(out.glob("*__*__s*.json"))]
     results = summarise(runs, args.min_episodes)
-    for task in {r["task"] for r in runs}:
-        plot_task(out / f"curves_{task}.png", [r for r in runs if r["task"] == task])
-    (out / "results.json").write_text(json.dumps(results, indent=1))
+    for earlier in getattr(args, "include", None) or ():  # earlier results.json files: their seeds join the table
+        for task, method, seed in merge_results(results, json.loads(Path(earlier).read_text())):
+            print(f"{earlier}: {task} {method} seed {seed} is also in {out}, kept the run in {out}", file=sys.stderr)
+    for task, methods in sorted(results.items()):
+        missing = plot_task(out / f"curves_{task}.png", methods)
+        if missing:
+            print(f"curves_{task}.png: no stored curve for " + ", ".join(f"{m} s{s}" for m, s in missing)
+                  + " (left out)", file=sys.stderr)
+    (out / "results.json").write_text(results_json(results))
     print(markdown_table(results))
     print()
     print(per_run_table(results))
@@ -266,6 +354,9 @@ def _add_arguments(sub) -> None:
     rep = sub.add_parser("report", help="table, results.json and learning curves from the runs in --out")
     rep.add_argument("--out", default="runs/online")
     rep.add_argument("--min-episodes", type=int, default=100, help="episodes before 90%% may count (default 100)")
+    rep.add_argument("--include", action="append", metavar="RESULTS_JSON",
+                     help="also take the seeds of an earlier report's results.json (repeatable; a task, method "
+                          "and seed run in --out wins; seeds without a stored curve are left out of the PNGs)")
     rep.set_defaults(func=lambda a: report(a) and 0)
 
 
@@ -294,7 +385,7 @@ def _add_serve_arguments(p: argparse.ArgumentParser) -> None:
     from deploy.common import add_bus_arguments
 
     p.add_argument("--policy-name", default="reach", help="actors run it as --policy online:<name>")
-    p.add_argument("--task", choices=TASKS, default="reach")
+    p.add_argument("--task", choices=SERVE_TASKS, default="reach")
     p.add_argument("--method", choices=METHODS, default="sac-stir2")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--hidden", default="", help="hidden widths, e.g. 128,128 (default: the config's)")
