@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -74,3 +76,31 @@ def test_report_reads_steps_to_90_and_curves():
            "wall_s": 1.0, "demo_episodes": 2, "updates_per_s": 400.0}}
     entry = summarise([run, {**run, "seed": 1}], min_episodes=1)["reach"]["sac-r2"]
     assert entry["seeds_reaching_90"] == 2 and entry["updates_to_90_mean"] == 200 and entry["final_success_rate_mean"] == 0.95
+
+
+def test_report_merges_an_earlier_results_json(tmp_path):
+    from learner.online_experiment import merge_results, plot_task, results_json, summarise
+
+    def run(method, seed, rates):
+        hist = [{"episode": i, "updates": 100 * i, "env_steps": 10 * i, "success": r > 0.5, "success_rate": r}
+                for i, r in enumerate(rates)]
+        return {"task": "reach", "method": method, "seed": seed, "summary": {"history": hist, "updates": 100 * len(rates),
+                "env_steps": 10 * len(rates), "wall_s": 1.0, "demo_episodes": 2, "updates_per_s": 100.0}}
+
+    new = summarise([run("sac-fd", 0, [0.0, 0.9]), run("sac-r2", 1, [0.0, 0.2])], min_episodes=1)
+    assert new["reach"]["sac-fd"]["seeds"][0]["curve"] == [[0, 0.0], [100, 0.9]]
+    earlier = summarise([run("sac-r2", 0, [0.0, 0.4]), run("sac-r2", 1, [0.0, 1.0])], min_episodes=1)
+    for entry in earlier["reach"].values():   # an earlier results.json without curves (as docs/online_results.json)
+        for s in entry["seeds"]:
+            del s["curve"]
+    skipped = merge_results(new, earlier)
+    assert skipped == [("reach", "sac-r2", 1)]                       # the run in --out wins
+    r2 = new["reach"]["sac-r2"]
+    assert sorted(s["seed"] for s in r2["seeds"]) == [0, 1]
+    assert r2["final_success_rate_mean"] == pytest.approx(0.3)        # (0.2 + 0.4) / 2, re-aggregated
+    assert new["reach"]["sac-fd"]["seeds_reaching_90"] == 1
+    text = results_json(new)
+    assert json.loads(text) == new and '"curve": [[0,0.0],[100,0.9]]' in text
+    missing = plot_task(tmp_path / "c.png", new["reach"])
+    assert missing == [("sac-r2", 0)] and (tmp_path / "c.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert plot_task(tmp_path / "none.png", {"sac-r2": earlier["reach"]["sac-r2"]}) and not (tmp_path / "none.png").exists()
