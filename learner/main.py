@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from deploy.common import add_bus_arguments, bus_config, stop_event_on_signals
 from wire.bus import open_session
@@ -22,6 +23,11 @@ def add_parser(subparsers) -> None:
     p.add_argument("--sequence-length", type=int, default=20)
     p.add_argument("--recurrent", action="store_true", help="the LSTM agent (default feed-forward)")
     p.add_argument("--no-distributional", action="store_true", help="scalar critic (the Table II ablation)")
+    p.add_argument("--state-inputs", choices=("raw", "relative"), default="raw",
+                   help="relative: object positions minus the pinch point's, no wrist force/torque")
+    p.add_argument("--bc-alpha", type=float, default=0.0, help="> 0: TD3+BC's actor regulariser (not the paper's)")
+    p.add_argument("--bc-q-filter", action="store_true", help="with --bc-alpha: clone only actions the critic rates higher")
+    p.add_argument("--cql-alpha", type=float, default=0.0, help="> 0: CQL(H)'s conservative critic penalty (not the paper's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--samples-per-insert", type=float, default=None, metavar="R",
                    help="online runs: at most R trained sequences per time step stored in NES (default: no limit)")
@@ -32,13 +38,25 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=main)
 
 
+def agent_config(args: argparse.Namespace):
+    """The learner's AgentConfig from its flags (ValueError on a bad value)."""
+    from wire.agent_config import AgentConfig
+
+    return AgentConfig(recurrent=args.recurrent, distributional=not args.no_distributional,
+                       batch_size=args.batch_size, sequence_length=args.sequence_length,
+                       state_inputs=args.state_inputs, bc_alpha=args.bc_alpha, bc_q_filter=args.bc_q_filter,
+                       cql_alpha=args.cql_alpha)
+
+
 def main(args: argparse.Namespace) -> int:
     from learner.rate_limiter import RateLimit
     from learner.service import LearnerConfig, LearnerService  # torch: only when the learner runs
-    from wire.agent_config import AgentConfig
 
-    agent = AgentConfig(recurrent=args.recurrent, distributional=not args.no_distributional,
-                        batch_size=args.batch_size, sequence_length=args.sequence_length)
+    try:
+        agent = agent_config(args)
+    except ValueError as e:
+        print(f"flywheel learner: bad settings: {e}", file=sys.stderr)
+        return 2
     config = LearnerConfig(bus=bus_config(args), policy_name=args.policy_name, task=args.task,
                            reward_source=args.reward_source, task_share=args.task_share, agent=agent,
                            checkpoint_dir=args.checkpoint_dir, publish_every=args.publish_every,

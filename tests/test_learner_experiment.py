@@ -240,3 +240,17 @@ def test_input_normalisation_reaches_actors():
                                atol=1e-5)
     with pytest.raises(ValueError):
         D4PGLearner(AgentConfig(recurrent=False, **TINY_AGENT)).set_input_normalisation(mean, std)
+
+
+def test_learner_command_line_reaches_the_offline_switches():
+    from deploy.cli import build_parser
+    from learner.main import agent_config
+
+    args = build_parser().parse_args(["learner", "--state-inputs", "relative", "--bc-alpha", "2.5", "--bc-q-filter",
+                                      "--cql-alpha", "5"])
+    config = agent_config(args)
+    assert (config.state_inputs, config.bc_alpha, config.bc_q_filter, config.cql_alpha) == ("relative", 2.5, True, 5.0)
+    defaults = agent_config(build_parser().parse_args(["learner"]))
+    assert (defaults.state_inputs, defaults.bc_alpha, defaults.bc_q_filter, defaults.cql_alpha) == ("raw", 0.0, False, 0.0)
+    with pytest.raises(ValueError, match="cql_alpha"):
+        agent_config(build_parser().parse_args(["learner", "--cql-alpha", "-1"]))
