@@ -79,6 +79,13 @@ class SketcherSettings:
 
 
 LEARNER_KINDS = ("d4pg", "online")
+LEARNED_POLICIES = ("agent", "online")
+"""Actor policies that follow a learner's weights: `agent[:<name>]` (batch RL), `online[:<name>]`."""
+
+
+def learned(policy: str) -> bool:
+    """Whether an actor policy (`agent`, `online:reach`, ...) runs a learner's weights."""
+    return policy.partition(":")[0] in LEARNED_POLICIES
 ONLINE_TASKS = ("reach", "push_button")  # learner.online_experiment.SERVE_TASKS (importing it here would import torch)
 
 
@@ -125,17 +132,17 @@ class ClusterConfig:
                 raise ValueError(f"actors: count must be at least 1, got {group.count}")
             if group.episodes is not None and group.episodes < 1:
                 raise ValueError(f"actors: episodes must be at least 1 or 'forever', got {group.episodes}")
-        if self.learner.enabled and self.learner.kind == "online":
-            if self.task not in ONLINE_TASKS:
-                raise ValueError(f"the online learner runs {', '.join(ONLINE_TASKS)}, not {self.task!r}")
-            if any(g.policy == "agent" for g in self.actors):
-                raise ValueError("with [learner] kind = 'online' the learned actors are 'online', not 'agent'")
-        if any(g.policy == "online" for g in self.actors) and not (self.learner.enabled and self.learner.kind == "online"):
+        online = self.learner.enabled and self.learner.kind == "online"
+        if online and self.task not in ONLINE_TASKS:
+            raise ValueError(f"the online learner runs {', '.join(ONLINE_TASKS)}, not {self.task!r}")
+        if online and any(g.policy == "agent" for g in self.actors):
+            raise ValueError("with [learner] kind = 'online' the learned actors are 'online', not 'agent'")
+        if not online and any(g.policy == "online" for g in self.actors):
             raise ValueError("'online' actors need [learner] kind = 'online'")
 
     def policy_of(self, group: ActorGroup) -> str:
         """`agent` / `online` alone mean the (online) learner's policy for the cluster's task."""
-        return f"{group.policy}:{self.task}" if group.policy in ("agent", "online") else group.policy
+        return f"{group.policy}:{self.task}" if group.policy in LEARNED_POLICIES else group.policy
 
     @property
     def reward_source(self) -> str:
@@ -193,7 +200,7 @@ def parse_actor_list(text: str, episodes: int | None) -> tuple[ActorGroup, ...]:
         if not item:
             continue
         policy, _, count = item.partition("*")
-        groups.append(ActorGroup(policy, None if policy.startswith(("agent", "online")) else episodes, int(count or 1)))
+        groups.append(ActorGroup(policy, None if learned(policy) else episodes, int(count or 1)))
     return tuple(groups)
 
 
@@ -420,7 +427,7 @@ def status_line(elapsed_s: float, supervisor: Supervisor, statuses: dict[str, di
             loss = f" critic {s['critic_loss']:.3f}" if "critic_loss" in s else ""
             detail = f"step {int(s.get('steps', 0))}{_of(m.spec, '--steps')}{loss}" + (" (waiting for data)" if s.get("waiting_for") else "")
         elif m.spec.role == "actor" and s:
-            version = f" v{s['policy_version']}" if s.get("policy", "").startswith(("agent:", "online:")) else ""
+            version = f" v{s['policy_version']}" if learned(s.get("policy", "")) else ""
             detail = f"{s.get('episodes', 0)}{_of(m.spec, '--episodes')} ep {s.get('steps_per_s', 0):.0f} st/s{version}"
         else:
             detail = ""
@@ -517,8 +524,7 @@ def config_from_args(args: argparse.Namespace) -> ClusterConfig:
                          sketcher=replace(config.sketcher, enabled=False))
     if args.no_learner:
         config = replace(config, learner=replace(config.learner, enabled=False),
-                         actors=tuple(g for g in config.actors if not g.policy.startswith(("agent", "online")))
-                         or config.actors)
+                         actors=tuple(g for g in config.actors if not learned(g.policy)) or config.actors)
     if args.learner_steps is not None:
         steps = None if args.learner_steps == "forever" else args.learner_steps
         config = replace(config, learner=replace(config.learner, steps=steps))
@@ -538,7 +544,7 @@ def main(args: argparse.Namespace) -> int:
     except (ValueError, OSError, tomllib.TOMLDecodeError, argparse.ArgumentTypeError) as e:
         print(f"flywheel up: bad config: {e}", file=sys.stderr)
         return 2
-    if not config.learner.enabled and any(g.policy.startswith(("agent", "online")) for g in config.actors):
+    if not config.learner.enabled and any(learned(g.policy) for g in config.actors):
         print("flywheel up: agent actors need the learner", file=sys.stderr)
         return 2
     data_dir = Path(args.data_dir)

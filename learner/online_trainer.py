@@ -90,7 +90,7 @@ class OnlineTrainer:
     def add_demo_episode(self, feats, actions, rewards, terminated: bool, success: bool) -> bool:
         """A demonstration into the demo buffer (R2: the bonus if it succeeded); a failed one is dropped
         and counted when `demos_successful_only`. Returns whether it was kept."""
-        if not (success or not self.config.demos_successful_only):
+        if not success and self.config.demos_successful_only:
             self.summary.demo_failures_dropped += 1
             return False
         self.demo_buffer.add_episode(feats, actions, rewards, terminated, self._bonuses(len(actions), success), is_demo=True)
