@@ -236,7 +236,7 @@ def plan(config: ClusterConfig, data_dir: Path) -> list[ProcessSpec]:
         lc = config.learner
         specs.append(ProcessSpec("learner", "learner", (
             "online", "serve", "--policy-name", config.task, "--task", config.task, "--method", lc.method,
-            "--publish-every", str(lc.publish_every), "--updates", "forever" if lc.steps is None else str(lc.steps),
+            "--checkpoint-dir", str(data_dir / "online_learner"), "--publish-every", str(lc.publish_every), "--updates", "forever" if lc.steps is None else str(lc.steps),
             *lc.args, *client), lc.steps is not None))
     elif config.learner.enabled:
         lc = config.learner

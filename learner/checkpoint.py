@@ -8,7 +8,8 @@ Layout under the checkpoint directory:
 
 A save writes both files into a fresh `.tmp-` directory, fsyncs them, renames the directory to its final
 name in one `os.rename` and fsyncs the parent, so a reader sees a whole checkpoint or none; the oldest
-complete checkpoints beyond `keep` are then deleted.
+complete checkpoints beyond `keep` are then deleted. `write_checkpoint_dir` and `remove_stale_saves` are that
+discipline alone, shared with the online learner's checkpoints (learner.online_checkpoint).
 
     save_checkpoint("ckpt", learner)
     learner = load_latest_checkpoint("ckpt")     # None when there is none
@@ -22,6 +23,7 @@ import os
 import re
 import shutil
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 import safetensors.torch
@@ -39,7 +41,7 @@ _TMP_PREFIX = ".tmp-ckpt-"
 _NAME = re.compile(r"^ckpt-(\d{10})$")
 
 
-def _flatten_optimizer(prefix: str, optimizer: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict]:
+def flatten_optimizer(prefix: str, optimizer: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict]:
     """Optimizer state_dict -> tensors "<prefix>/<param index>/<key>" + the JSON-able rest."""
     state = optimizer.state_dict()
     tensors: dict[str, torch.Tensor] = {}
@@ -54,7 +56,7 @@ def _flatten_optimizer(prefix: str, optimizer: torch.optim.Optimizer) -> tuple[d
     return tensors, {"param_groups": state["param_groups"], "scalars": scalars}
 
 
-def _unflatten_optimizer(prefix: str, tensors: dict[str, torch.Tensor], layout: dict) -> dict:
+def unflatten_optimizer(prefix: str, tensors: dict[str, torch.Tensor], layout: dict) -> dict:
     state: dict[int, dict] = {}
     items = [(k, v) for k, v in tensors.items() if k.startswith(prefix + "/")]
     items += [(k, v) for k, v in layout["scalars"].items()]
@@ -92,7 +94,6 @@ def save_checkpoint(directory: str | os.PathLike, learner: D4PGLearner, keep: in
     if keep < 1:
         raise ValueError(f"keep must be >= 1, got {keep}")
     root = Path(directory)
-    root.mkdir(parents=True, exist_ok=True)
     if not learner.lineage or learner.lineage[-1] != learner.policy_version:
         learner.lineage.append(learner.policy_version)
 
@@ -102,7 +103,7 @@ def save_checkpoint(directory: str | os.PathLike, learner: D4PGLearner, keep: in
             tensors[f"{prefix}/{name}"] = value.detach().cpu().contiguous()
     optimizer_layout = {}
     for prefix, optimizer in learner.optimizers().items():
-        flat, layout = _flatten_optimizer(prefix, optimizer)
+        flat, layout = flatten_optimizer(prefix, optimizer)
         tensors.update(flat)
         optimizer_layout[prefix] = layout
     meta = {
@@ -114,13 +115,31 @@ def save_checkpoint(directory: str | os.PathLike, learner: D4PGLearner, keep: in
         "optimizers": optimizer_layout,
     }
 
-    final = root / f"ckpt-{learner.steps:010d}"
-    tmp = Path(tempfile.mkdtemp(prefix=_TMP_PREFIX, dir=root))
-    try:
+    def write(tmp: Path) -> None:
         safetensors.torch.save_file(tensors, str(tmp / TENSORS_FILE))
         (tmp / META_FILE).write_text(json.dumps(meta, indent=1))
-        for name in (TENSORS_FILE, META_FILE):
-            _fsync_file(tmp / name)
+
+    return write_checkpoint_dir(root, learner.steps, write, keep)
+
+
+def checkpoint_path(directory: str | os.PathLike, step: int) -> Path:
+    return Path(directory) / f"ckpt-{step:010d}"
+
+
+def write_checkpoint_dir(directory: str | os.PathLike, step: int, write: Callable[[Path], None], keep: int) -> Path:
+    """The atomic save shared by the learners' checkpoints: `write(tmp)` fills a fresh `.tmp-ckpt-` directory,
+    every file in it is fsynced, the directory is renamed to `ckpt-<step>` (replacing one of the same step) and
+    the parent fsynced; then all but the newest `keep` complete checkpoints are deleted. Returns the final path."""
+    if keep < 1:
+        raise ValueError(f"keep must be >= 1, got {keep}")
+    root = Path(directory)
+    root.mkdir(parents=True, exist_ok=True)
+    final = checkpoint_path(root, step)
+    tmp = Path(tempfile.mkdtemp(prefix=_TMP_PREFIX, dir=root))
+    try:
+        write(tmp)
+        for path in sorted(tmp.iterdir()):
+            _fsync_file(path)
         if final.exists():  # re-saving the same step: the new one wins
             shutil.rmtree(final)
         _publish(tmp, final)
@@ -130,6 +149,13 @@ def save_checkpoint(directory: str | os.PathLike, learner: D4PGLearner, keep: in
     for old in checkpoints(root)[:-keep]:
         shutil.rmtree(old, ignore_errors=True)
     return final
+
+
+def remove_stale_saves(directory: str | os.PathLike) -> None:
+    """Delete half-written `.tmp-` saves (a save killed mid-way). Only while no save into `directory` runs."""
+    for stale in Path(directory).glob(_TMP_PREFIX + "*"):
+        log.info("removing half-written checkpoint %s", stale)
+        shutil.rmtree(stale, ignore_errors=True)
 
 
 def load_checkpoint(path: str | os.PathLike) -> D4PGLearner:
@@ -142,7 +168,7 @@ def load_checkpoint(path: str | os.PathLike) -> D4PGLearner:
         own = {k[len(prefix) + 1 :]: v for k, v in tensors.items() if k.startswith(prefix + "/")}
         module.load_state_dict(own, strict=True)
     for prefix, optimizer in learner.optimizers().items():
-        optimizer.load_state_dict(_unflatten_optimizer(prefix, tensors, meta["optimizers"][prefix]))
+        optimizer.load_state_dict(unflatten_optimizer(prefix, tensors, meta["optimizers"][prefix]))
     learner.steps = int(meta["step"])
     learner.lineage = list(meta["lineage"])
     return learner
@@ -156,9 +182,7 @@ def load_latest_checkpoint(directory: str | os.PathLike) -> D4PGLearner | None:
     root = Path(directory)
     if not root.is_dir():
         return None
-    for stale in root.glob(_TMP_PREFIX + "*"):
-        log.info("removing half-written checkpoint %s", stale)
-        shutil.rmtree(stale, ignore_errors=True)
+    remove_stale_saves(root)
     for path in reversed(checkpoints(root)):
         try:
             return load_checkpoint(path)

@@ -401,12 +401,16 @@ def _add_serve_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--publish-every", type=int, default=100, help="updates between broadcasts")
     p.add_argument("--updates", default="forever", help="total updates, or 'forever'")
     p.add_argument("--learner-id", default="online-0")
+    p.add_argument("--checkpoint-dir", type=Path, default=None,
+                   help="save a checkpoint before every broadcast and resume from the newest at start "
+                        "(default: none, a restart trains from scratch)")
     add_bus_arguments(p, listen_by_default=False)
 
 
 def serve_main(args: argparse.Namespace) -> int:
     """`flywheel online serve`: this script knows the cage, so it hands the service the cage's features."""
     from deploy.common import bus_config, stop_event_on_signals
+    from learner.online_checkpoint import CheckpointMismatch
     from learner.online_service import OnlineLearnerService, OnlineServiceConfig
     from wire.bus import open_session
 
@@ -415,12 +419,18 @@ def serve_main(args: argparse.Namespace) -> int:
     config = OnlineServiceConfig(
         bus=bus_config(args), online=_method_config(args, **extra), features=state_features,
         policy_name=args.policy_name, task=args.task, publish_every=args.publish_every,
-        max_updates=None if args.updates == "forever" else int(args.updates), learner_id=args.learner_id)
+        max_updates=None if args.updates == "forever" else int(args.updates), learner_id=args.learner_id,
+        checkpoint_dir=args.checkpoint_dir)
     stop = stop_event_on_signals()
     with open_session(config.bus, stop=stop) as session:
-        service = OnlineLearnerService(config, session)
-        print(f"online learner: {args.method} for {args.task}, policy {args.policy_name} from v{service.base_version}",
-              flush=True)
+        try:
+            service = OnlineLearnerService(config, session)
+        except CheckpointMismatch as e:
+            print(f"online learner: {e}", file=sys.stderr, flush=True)
+            return 2
+        resumed = f", resumed at update {service.resumed_from.updates}" if service.resumed_from is not None else ""
+        print(f"online learner: {args.method} for {args.task}, policy {args.policy_name} from v{service.base_version}"
+              f"{resumed}", flush=True)
         try:
             service.run(stop)
         finally:
@@ -447,8 +457,7 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s", force=True)
     args = parse_args(argv)
-    args.func(args)
-    return 0
+    return args.func(args) or 0
 
 
 if __name__ == "__main__":

@@ -19,9 +19,20 @@ The same `OnlineTrainer` as the one-process `OnlineLoop`, fed by storage instead
   held back; if they run ahead the learner simply never waits.
 - **Weights**: every `publish_every` updates the actor and normaliser go out as `PolicyWeights`
   (safetensors, `wire.online_actor`) on `flywheel/<ns>/policy/<name>`; the latest answers queries on
-  that key (late joiners) and is recorded in NES's policies table. Version = the highest version NES
-  has recorded for the name when the service started + its updates, so versions only rise, across
-  restarts too (a restart does not resume training: there is no checkpoint of the buffers).
+  that key (late joiners) and is recorded in NES's policies table. Version = base + updates, base =
+  the highest version NES has recorded for the name when the service started, so versions only rise,
+  across restarts too.
+- **Checkpoints** (`checkpoint_dir`, `learner.online_checkpoint`): before every broadcast, an atomic
+  checkpoint of everything but the buffers (networks, targets, optimisers, log alpha, the frozen
+  normaliser, R2's state and zeta's successes, the update count, the replay-ratio accounting, the NES
+  watermark, the version). At start the newest readable one is resumed: training goes on from its
+  update count S, pre-training not redone (only what remained of it), and base = max(recorded, the
+  checkpoint's version) - S, so the first new version is above every earlier one. The buffers are
+  refilled from NES: a fresh service's first query starts at time 0, so it takes every stored complete
+  episode of the task again; those the
+  checkpointed learner had taken (below its watermark's window, or among the ids it had seen) are not
+  counted again in the replay ratio or zeta. Training resumes once a poll has caught up with NES. A
+  checkpoint written under another config (`checkpoint_identity`) raises `CheckpointMismatch`.
 - **Status**: JSON on `flywheel/<ns>/status/online_learner/<id>`.
 """
 
@@ -31,14 +42,19 @@ import json
 import logging
 import threading
 import time
+import uuid
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 import zenoh
 
+from learner.online_checkpoint import (OnlineCheckpoint, load_latest_online_checkpoint, restore_trainer,
+                                       save_online_checkpoint)
 from learner.online_config import OnlineConfig
 from learner.online_trainer import OnlineTrainer
+from learner.r2 import rolling_success
 from learner.rate_limiter import RateLimit, samples_allowed
 from wire import codec
 from wire.bus import BusConfig, declare_data_publisher, reply_latest
@@ -84,14 +100,28 @@ class OnlineServiceConfig:
     updates_per_step: int = 20
     """Updates per `step()` at most, so polls and stop requests are never far apart."""
     learner_id: str = "online-0"
+    checkpoint_dir: Path | None = None
+    """Where a checkpoint is saved before every broadcast and resumed from at start (None: no checkpoints)."""
 
     def __post_init__(self) -> None:
+        if self.checkpoint_dir is not None:
+            object.__setattr__(self, "checkpoint_dir", Path(self.checkpoint_dir))
         for name in ("policy_name", "task", "learner_id"):
             check_identifier(name, getattr(self, name))
         if min(self.publish_every, self.fetch_per_poll, self.updates_per_step, self.action_dim) < 1:
             raise ValueError("publish_every, fetch_per_poll, updates_per_step and action_dim must be >= 1")
         if not self.poll_interval_s > 0:
             raise ValueError("poll_interval_s must be positive")
+
+
+def checkpoint_identity(config: OnlineServiceConfig) -> dict:
+    """What a checkpoint must have been written under to be resumed: the method config and what sets the
+    networks' shapes and the data (task, policy name, features, action size). Publishing and polling
+    settings may change across a restart."""
+    f = config.features
+    return {"online": config.online.to_json_dict(), "policy_name": config.policy_name, "task": config.task,
+            "action_dim": config.action_dim,
+            "features": {"proprio_indices": list(f.proprio_indices), "privileged_indices": list(f.privileged_indices)}}
 
 
 def episode_transitions(data: EpisodeData, features: StateFeatures) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
@@ -128,13 +158,56 @@ class OnlineLearnerService:
         """True once the initial buffer is in and the normaliser is frozen."""
         self.online_steps = 0
         """Agent steps ingested since training began: the rate limiter's inserts."""
+        self.agent_steps_at_start = 0
+        """Agent steps in the buffer when training began (the random interactions)."""
+        self.caught_up = False
+        """Whether the last poll took every episode NES had for this learner."""
         self.published, self.version, self._latest = 0, 0, None
+        self.run_id = uuid.uuid4().hex[:12]
+        self.resumed_from: OnlineCheckpoint | None = None
+        self._refilling = False
+        """Resumed after training had begun: waiting for NES's episodes to refill the buffers."""
+        self._counted_since_ns: int | None = None
+        self._counted_ids: frozenset[str] = frozenset()
+        checkpoint = None
+        if config.checkpoint_dir is not None:  # before anything is declared: a mismatch is raised right away
+            checkpoint = load_latest_online_checkpoint(config.checkpoint_dir, checkpoint_identity(config))
         self.base_version = self._recorded_version()
+        if checkpoint is not None:
+            self._resume(checkpoint)
         self._began = time.monotonic()
         self._publisher = declare_data_publisher(session, self.keys.policy(config.policy_name))
         self._queryable = session.declare_queryable(self.keys.policy(config.policy_name), self._on_latest)
         self._status = session.declare_queryable(self.keys.status("online_learner", config.learner_id), self._on_status)
         self._token = session.liveliness().declare_token(self.keys.alive("online_learner", config.learner_id))
+
+    def _resume(self, checkpoint: OnlineCheckpoint) -> None:
+        """Networks, optimisers, R2 and counters from `checkpoint`; versions go on above every earlier one."""
+        restore_trainer(self.trainer, checkpoint)
+        state, updates = checkpoint.service, checkpoint.updates
+        self.resumed_from, self.run_id = checkpoint, checkpoint.meta["run_id"]
+        self.online_steps, self.agent_steps_at_start = int(state["online_steps"]), int(state["agent_steps_at_start"])
+        # Episodes the checkpointed learner had taken: below its query window, or in the window's seen ids.
+        # Refilled into the buffers again, but already counted in online_steps and the success rate.
+        self._counted_since_ns = int(state["watermark_ns"]) - WATERMARK_SLACK_NS
+        self._counted_ids = frozenset(state["seen"])
+        self._refilling = bool(state["started"])
+        # The next version is base + (more than `updates`): above the checkpoint's and every recorded one.
+        self.base_version = max(self.base_version, int(state["version"])) - updates
+        self.version = int(state["version"])
+        weights = PolicyWeights.from_bytes(self.config.policy_name, self.version, updates,
+                                           self.trainer.learner.actor_safetensors(self.config.features),
+                                           created_time_ns=int(state["created_time_ns"]))
+        self._latest = codec.encode(weights)  # late joiners get the checkpoint's (already published) version
+        log.info("online learner: resumed at update %d from checkpoint %s (run %s, v%d, pre-training %s); "
+                 "refilling the buffers from NES", updates, checkpoint.path, self.run_id, self.version,
+                 "done" if state["pretraining_done"] else "not done")
+
+    def _counted_before(self, episode_id: str, stored_ns: int) -> bool:
+        """Whether the checkpointed learner this one resumed had already taken the episode."""
+        if self._counted_since_ns is None:
+            return False
+        return stored_ns < self._counted_since_ns or episode_id in self._counted_ids
 
     def _recorded_version(self, attempts: int = 10) -> int:
         """The newest version NES has for the policy name (0 if none): new versions go above it."""
@@ -154,10 +227,13 @@ class OnlineLearnerService:
 
     def status(self) -> dict:
         t = self.trainer
-        rate = t.summary.history[-1].success_rate if t.summary.history else 0.0
+        rate = rolling_success(t.successes, self.config.online.success_window) if t.successes else 0.0
+        resumed = self.resumed_from.updates if self.resumed_from is not None else None
         return {"learner_id": self.config.learner_id, "policy": self.config.policy_name, "task": self.config.task,
                 "algorithm": self.config.online.algorithm, "updates": t.summary.updates, "version": self.version,
-                "published": self.published, "started": self.started, "demo_transitions": t.summary.demo_transitions,
+                "published": self.published, "started": self.started, "run_id": self.run_id,
+                "resumed_from_update": resumed, "refilling": self._refilling,
+                "demo_transitions": t.summary.demo_transitions,
                 "agent_steps": t.summary.env_steps, "success_rate": rate, "r2_bonus": float(t.schedule.bonus),
                 "updates_per_s": t.summary.updates / max(1e-9, time.monotonic() - self._began), **self.counts}
 
@@ -170,12 +246,14 @@ class OnlineLearnerService:
         c = self.config
         since = max(0, self._watermark_ns - WATERMARK_SLACK_NS)
         self.seen = {k: t for k, t in self.seen.items() if t >= since}  # older ones the query no longer returns
+        self.caught_up = False
         rows = self.nes.query(NEW_EPISODES_SQL, [c.task, since, c.policy_name], max_rows=100_000).rows
-        added = 0
+        added, caught_up = 0, True
         for episode_id, episode_type, version, stored_ns in rows:
             if episode_id in self.seen:
                 continue
             if added >= c.fetch_per_poll:
+                caught_up = False
                 break
             data = self.nes.fetch_episode(episode_id)  # NesError: tried again at the next poll
             self.seen[episode_id] = int(stored_ns)
@@ -187,22 +265,28 @@ class OnlineLearnerService:
                 log.error("online learner: skipped episode %s: %s", episode_id, e)
                 continue
             success = bool(data.end.env_success) if data.end is not None else False
-            self._add(episode_type, int(version), feats, actions, rewards, terminated, success)
+            counted = not self._counted_before(episode_id, int(stored_ns))
+            self._add(episode_type, int(version), feats, actions, rewards, terminated, success, counted)
             added += 1
+        self.caught_up = caught_up
         return added
 
-    def _add(self, episode_type: str, version: int, feats, actions, rewards, terminated: bool, success: bool) -> None:
+    def _add(self, episode_type: str, version: int, feats, actions, rewards, terminated: bool, success: bool,
+             counted: bool = True) -> None:
+        """Into the buffers; `counted` False for an episode the checkpoint resumed from had already counted."""
         t = self.trainer
         if episode_type == "scripted":
             self.counts["demos"] += t.add_demo_episode(feats, actions, rewards, terminated, success)
             return
         t.add_agent_episode(feats, actions, rewards, terminated, success)
-        if self.started:
+        if counted and (self.started or self._refilling):
             self.online_steps += len(actions)
         if version == 0:  # before any weights: uniform random actions, the papers' random interactions
             self.counts["random_episodes"] += 1
             return
         self.counts["agent_episodes"] += 1
+        if not counted:
+            return
         record = t.record_episode(len(actions), success, time.monotonic() - self._began)
         if record.episode % 20 == 0:
             log.info("online learner: agent episode %d (v%d) updates %d success rate %.2f bonus %.2f",
@@ -220,12 +304,27 @@ class OnlineLearnerService:
             return c.pretrain_updates - updates
         return samples_allowed(self.limit, self.online_steps + 1, (updates - c.pretrain_updates) * c.batch_size) // c.batch_size
 
+    def save_checkpoint(self, version: int, created_time_ns: int) -> Path:
+        """Everything but the buffers, as the checkpoint that `version` (about to be published) resumes from."""
+        c, updates = self.config, self.trainer.summary.updates
+        state = {"version": version, "base_version": self.base_version, "created_time_ns": created_time_ns,
+                 "started": self.started, "pretraining_done": updates >= c.online.pretrain_updates,
+                 "online_steps": self.online_steps, "agent_steps_at_start": self.agent_steps_at_start,
+                 "watermark_ns": self._watermark_ns, "seen": sorted(self.seen), "counts": dict(self.counts),
+                 "learner_id": c.learner_id, "publish_every": c.publish_every}
+        path = save_online_checkpoint(c.checkpoint_dir, self.trainer, checkpoint_identity(c), state, self.run_id)
+        log.debug("online learner: checkpoint %s", path)
+        return path
+
     def publish(self) -> PolicyWeights:
-        """The actor and normaliser as version base + updates, broadcast, kept for queries, recorded in NES."""
+        """Checkpoint (if configured), then the actor and normaliser as version base + updates: broadcast, kept
+        for queries, recorded in NES. A failed save raises before anything is published."""
         updates = self.trainer.summary.updates
+        version, created_ns = self.base_version + updates, time.time_ns()
+        if self.config.checkpoint_dir is not None:
+            self.save_checkpoint(version, created_ns)
         data = self.trainer.learner.actor_safetensors(self.config.features)
-        weights = PolicyWeights.from_bytes(self.config.policy_name, self.base_version + updates, updates, data,
-                                           created_time_ns=time.time_ns())
+        weights = PolicyWeights.from_bytes(self.config.policy_name, version, updates, data, created_time_ns=created_ns)
         payload = codec.encode(weights)
         self._latest = payload
         self._publisher.put(payload)
@@ -247,13 +346,8 @@ class OnlineLearnerService:
             except NesError as e:
                 self.counts["nes_errors"] += 1
                 log.warning("online learner: NES: %s", e)
-        if not self.started:
-            if not self.ready():
-                return False
-            self.trainer.start_training()
-            self.started = True
-            log.info("online learner: %d demos, %d agent steps in; training", self.trainer.summary.demo_episodes,
-                     self.trainer.summary.env_steps)
+        if not self.started and not self._begin():
+            return False
         n = min(self.updates_allowed(), self.config.updates_per_step)
         if self.config.max_updates is not None:
             n = min(n, self.config.max_updates - self.trainer.summary.updates)
@@ -264,6 +358,26 @@ class OnlineLearnerService:
             self.trainer.update()
             if self.trainer.summary.updates % self.config.publish_every == 0:
                 self.publish()
+        return True
+
+    def _begin(self) -> bool:
+        """Whether training can go on: fresh, once the initial buffer is in (the normaliser is then frozen);
+        resumed, once the buffers are refilled (every stored episode taken; the normaliser is the checkpoint's)."""
+        s = self.trainer.summary
+        if self._refilling:
+            if not (self.caught_up and s.env_steps > 0):
+                return False
+            self._refilling, self.started = False, True
+            log.info("online learner: buffers refilled from NES (%d demos, %d agent steps); training on from "
+                     "update %d", s.demo_episodes, s.env_steps, s.updates)
+            return True
+        if not self.ready():
+            return False
+        self.agent_steps_at_start = s.env_steps
+        self.trainer.start_training()
+        self.started = True
+        log.info("online learner: %d demos, %d agent steps in; training (%d pre-training updates)", s.demo_episodes,
+                 s.env_steps, max(0, self.config.online.pretrain_updates - s.updates))
         return True
 
     def done(self) -> bool:

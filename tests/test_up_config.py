@@ -145,6 +145,7 @@ def test_the_online_config_plans_the_online_learner_and_online_actors(tmp_path):
     learner = specs["learner"].argv
     assert learner[:2] == ("online", "serve") and learner[learner.index("--method") + 1] == "ddpg-stir2"
     assert learner[learner.index("--updates") + 1] == "1000" and "--hidden" in learner and "--replay-ratio" in learner
+    assert learner[learner.index("--checkpoint-dir") + 1] == str(tmp_path / "online_learner")  # resumable
     assert [specs[f"actor-{i}"].argv[specs[f"actor-{i}"].argv.index("--policy") + 1] for i in range(3)] == [
         "expert", "online:reach", "online:reach"]
     assert {n for n, s in specs.items() if s.finite} == {"learner", "actor-0"}  # the online actors run until the end
