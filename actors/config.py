@@ -21,6 +21,8 @@ class ActorConfig:
     """Cage task the actor runs."""
     policy: str = "random_watcher"
     """Policy name (see actors.policies.POLICY_NAMES)."""
+    exploration_noise: float = 0.0
+    """agent:<name> only: sigma of the Gaussian noise added to the agent's actions (0: none)."""
     episodes: int | None = None
     """Episodes to produce; None runs until stopped."""
     seed: int = 0
@@ -48,6 +50,10 @@ class ActorConfig:
         check_identifier("actor_id", self.actor_id)
         if self.episodes is not None and self.episodes < 0:
             raise ValueError("episodes must be >= 0 or None (forever)")
+        if not 0.0 <= self.exploration_noise <= 1.0:
+            raise ValueError("exploration_noise must be in [0, 1]")
+        if self.exploration_noise and not self.policy.startswith("agent:"):
+            raise ValueError(f"exploration_noise is for agent:<name> policies, not {self.policy!r}")
         if not 1 <= self.batch_steps <= 1000:
             raise ValueError("batch_steps must be in [1, 1000]")
         unknown = set(self.cameras) - set(ALL_CAMERAS)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 
 from actors.cage import TASKS
 from actors.config import ActorConfig
@@ -31,6 +32,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--policy", type=policy_name, default="random_watcher",
                    help=f"{' | '.join(POLICY_NAMES)} | agent:<name> (the learner's policy <name>) | online:<name> "
                         "(the online learner's SAC/DDPG actor <name>, exploring)")
+    p.add_argument("--exploration-noise", type=float, default=0.0, metavar="SIGMA",
+                   help="agent:<name> only: add N(0, SIGMA^2) to its actions, clipped (D4PG's exploration; default 0)")
     p.add_argument("--episodes", default="forever", help="number of episodes, or 'forever' (default)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--set", dest="condition", choices=CONDITIONS, default="train")
@@ -45,11 +48,16 @@ def add_parser(subparsers) -> None:
 
 def main(args: argparse.Namespace) -> int:
     episodes = None if args.episodes == "forever" else int(args.episodes)
-    config = ActorConfig(
-        bus=bus_config(args), actor_id=args.actor_id, task=args.task, policy=args.policy, episodes=episodes,
-        seed=args.seed, cameras=args.cameras, condition=args.condition, spool_dir=args.spool_dir,
-        record_dir=args.record, resend_after_s=args.resend_after_s, drain_timeout_s=args.drain_timeout_s,
-    )
+    try:
+        config = ActorConfig(
+            bus=bus_config(args), actor_id=args.actor_id, task=args.task, policy=args.policy, episodes=episodes,
+            exploration_noise=args.exploration_noise,
+            seed=args.seed, cameras=args.cameras, condition=args.condition, spool_dir=args.spool_dir,
+            record_dir=args.record, resend_after_s=args.resend_after_s, drain_timeout_s=args.drain_timeout_s,
+        )
+    except ValueError as e:
+        print(f"flywheel actor: bad settings: {e}", file=sys.stderr)
+        return 2
     stop = stop_event_on_signals()
     with open_session(config.bus, stop=stop) as session:
         service = ActorService(config, session)

@@ -94,6 +94,8 @@ class RunSettings:
     """0: the paper's DPG actor; > 0: TD3+BC's actor regulariser (AgentConfig.bc_alpha), outside the paper."""
     bc_q_filter: bool = False
     """With bc_alpha > 0: clone only the data's actions the critic rates above the policy's (AgentConfig.bc_q_filter)."""
+    bc_return_filter: bool = False
+    """With bc_alpha > 0: clone only the data's actions whose n-step return beats V'(x) (AgentConfig.bc_return_filter)."""
     cql_alpha: float = 0.0
     """0: the paper's critic; > 0: CQL(H)'s conservative penalty with this weight (AgentConfig.cql_alpha), outside the paper."""
     state_inputs: str = "raw"
@@ -138,7 +140,8 @@ def agent_config_for(s: RunSettings) -> AgentConfig:
                        batch_size=s.batch_size, sequence_length=s.sequence_length, n_step=s.n_step,
                        discount=s.discount, actor_lr=s.actor_lr, critic_lr=s.critic_lr,
                        target_update_period=s.target_update_period, v_min=s.v_min, v_max=s.v_max,
-                       torso_dim=s.torso_dim, core_dim=s.core_dim, bc_alpha=s.bc_alpha, bc_q_filter=s.bc_q_filter, cql_alpha=s.cql_alpha, normalise_inputs=s.normalise_inputs,
+                       torso_dim=s.torso_dim, core_dim=s.core_dim, bc_alpha=s.bc_alpha, bc_q_filter=s.bc_q_filter,
+                       bc_return_filter=s.bc_return_filter, cql_alpha=s.cql_alpha, normalise_inputs=s.normalise_inputs,
                        state_inputs=s.state_inputs, held_actions=tuple(int(i) for i in s.held_actions.split(",") if i.strip()))
 
 
@@ -156,13 +159,14 @@ def sampler_config_for(s: RunSettings):
 # evaluation in the cage, through the agent actor's own policy code
 
 
-def eval_policy(learner: D4PGLearner, name: str = "experiment"):
-    """The learner's policy as an `agent:` actor would run it: safetensors bytes -> checks -> Policy."""
+def eval_policy(learner: D4PGLearner, name: str = "experiment", exploration_noise: float = 0.0):
+    """The learner's policy as an `agent:` actor would run it: safetensors bytes -> checks -> Policy
+    (with `--exploration-noise` sigma, as the loop's collecting actors run it)."""
     from actors.policies.agent import AgentPolicy
     from wire.messages import PolicyWeights
 
     weights = PolicyWeights.from_bytes(name, max(1, learner.steps), learner.steps, policy_to_safetensors(learner))
-    return AgentPolicy.from_weights(weights)  # without a bus: the same reset() and act()
+    return AgentPolicy.from_weights(weights, exploration_noise)  # without a bus: the same reset() and act()
 
 
 def evaluate_sets(learner: D4PGLearner, task: str, sets: Sequence[str], repeats: int = 1,

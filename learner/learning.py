@@ -102,7 +102,8 @@ class D4PGLearner:
         self.target_critic.eval()
         with torch.no_grad():
             next_action = self.target_policy(obs)  # (B, T, A)
-            target_out = self.target_critic(obs, action, eval_actions=next_action)[:, n:]  # (B, T - n, K | 1)
+            target_all = self.target_critic(obs, action, eval_actions=next_action)  # (B, T, K | 1): Q'(x_t, pi'(x_t))
+            target_out = target_all[:, n:]  # (B, T - n, K | 1)
 
         # critic
         online_out = self.critic(obs, action)[:, :width]  # (B, T - n, K | 1)
@@ -136,6 +137,10 @@ class D4PGLearner:
                 with torch.no_grad():
                     q_taken = self._q(self.critic(obs, action))
                 weights = losses.q_filter_weights(q_taken, q_policy).reshape(-1)
+            elif cfg.bc_return_filter:  # the data's n-step return against V'(x_t); 0 where no exact target
+                values = self._q(target_all)  # (B, T)
+                kept = losses.return_filter_weights(returns, bootstrap, values[:, n:], values[:, :width]) * valid
+                weights = torch.cat((kept, torch.zeros_like(mask[:, width:])), dim=1).reshape(-1)
             actor_loss = losses.bc_regularised_actor_loss(q_policy.reshape(-1), policy_action.reshape(-1, a_dim),
                                                           action.reshape(-1, a_dim), cfg.bc_alpha, mask.reshape(-1),
                                                           weights)
@@ -153,6 +158,8 @@ class D4PGLearner:
 
         q_data = self._q(online_out.detach())
         extra = {} if cql is None else {"cql_penalty": cql.item()}
+        if cfg.bc_alpha > 0 and weights is not None:
+            extra["bc_kept"] = float(losses.masked_mean(weights.reshape(mask.shape), mask))
         return {
             **extra,
             "critic_loss": critic_loss.item(),

@@ -142,6 +142,19 @@ def q_filter_weights(q_data: torch.Tensor, q_policy: torch.Tensor) -> torch.Tens
     return (q_data.detach() > q_policy.detach()).to(torch.float32)
 
 
+def return_filter_weights(returns: torch.Tensor, bootstrap: torch.Tensor, value_next: torch.Tensor,
+                          value_now: torch.Tensor) -> torch.Tensor:
+    """1 where the data's n-step return beats the value of the state it started from, else 0 (no gradient).
+
+    returns, bootstrap (B, W): the n-step sums and the bootstrap factors of `n_step_returns`; value_next
+    (B, W): V(x_{t+n}); value_now (B, W): V(x_t). The one-sample advantage
+    returns + bootstrap * value_next - value_now > 0 keeps an action because of what followed it in the
+    data (CRR's binary filter, Wang et al. 2020, with this advantage instead of the critic's Q(x, a)).
+    """
+    advantage = returns + bootstrap * value_next - value_now
+    return (advantage.detach() > 0).to(torch.float32)
+
+
 def conservative_penalty(q_other: torch.Tensor, q_data: torch.Tensor, temperature: float = 1.0,
                          mask: torch.Tensor | None = None) -> torch.Tensor:
     """CQL(H)'s critic regulariser (Kumar et al. 2020): mean_x [tau logsumexp_j(Q(x, a_j) / tau) - Q(x, a_data)].

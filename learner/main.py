@@ -27,7 +27,11 @@ def add_parser(subparsers) -> None:
                    help="relative: object positions minus the pinch point's, no wrist force/torque")
     p.add_argument("--bc-alpha", type=float, default=0.0, help="> 0: TD3+BC's actor regulariser (not the paper's)")
     p.add_argument("--bc-q-filter", action="store_true", help="with --bc-alpha: clone only actions the critic rates higher")
+    p.add_argument("--bc-return-filter", action="store_true",
+                   help="with --bc-alpha: clone only actions whose observed n-step return beats the state's value")
     p.add_argument("--cql-alpha", type=float, default=0.0, help="> 0: CQL(H)'s conservative critic penalty (not the paper's)")
+    p.add_argument("--linger", action="store_true",
+                   help="after --steps, keep serving the last weights to actors until stopped (collecting agent data)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--samples-per-insert", type=float, default=None, metavar="R",
                    help="online runs: at most R trained sequences per time step stored in NES (default: no limit)")
@@ -45,6 +49,7 @@ def agent_config(args: argparse.Namespace):
     return AgentConfig(recurrent=args.recurrent, distributional=not args.no_distributional,
                        batch_size=args.batch_size, sequence_length=args.sequence_length,
                        state_inputs=args.state_inputs, bc_alpha=args.bc_alpha, bc_q_filter=args.bc_q_filter,
+                       bc_return_filter=args.bc_return_filter,
                        cql_alpha=args.cql_alpha)
 
 
@@ -61,6 +66,7 @@ def main(args: argparse.Namespace) -> int:
                            reward_source=args.reward_source, task_share=args.task_share, agent=agent,
                            checkpoint_dir=args.checkpoint_dir, publish_every=args.publish_every,
                            max_steps=None if args.steps == "forever" else int(args.steps), seed=args.seed,
+                           linger=args.linger,
                            rate_limit=None if args.samples_per_insert is None else RateLimit(
                                args.samples_per_insert, args.min_steps_to_sample,
                                2 * args.batch_size if args.rate_tolerance is None else args.rate_tolerance))

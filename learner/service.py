@@ -63,6 +63,8 @@ class LearnerConfig:
     """Batches kept in flight from storage."""
     seed: int = 0
     learner_id: str = "learner-0"
+    linger: bool = False
+    """After max_steps, keep answering actors with the last weights until stopped (no more updates)."""
     rate_limit: RateLimit | None = None
     """Online runs: at most `samples_per_insert` trained rows per step durable in NES (learner/rate_limiter.py)."""
 
@@ -180,8 +182,12 @@ class LearnerService:
     def run(self, stop: threading.Event) -> None:
         while not stop.is_set() and not self.done():
             self.step()
-        if self.learner.steps % self.config.publish_every:
+        if self.learner.steps % self.config.publish_every or not self.published:
             self.publish()  # what was learned since the last broadcast is kept, and sent
+        if self.config.linger and not stop.is_set():
+            self.stream.close()  # no more batches: only late joiners' queries from here on
+            log.info("learner: done at step %d; serving v%d until stopped", self.learner.steps, self.learner.steps)
+            stop.wait()
 
     def close(self) -> None:
         self.stream.close()

@@ -195,6 +195,31 @@ def test_held_actions_are_zero_in_training_and_on_actors():
             AgentConfig(held_actions=bad)
 
 
+def test_exploration_noise_is_gaussian_seeded_per_episode_and_spares_held_actions():
+    learner = D4PGLearner(AgentConfig(recurrent=False, held_actions=(3, 4), **TINY_AGENT), seed=0)
+    plain, noisy = experiment.eval_policy(learner), experiment.eval_policy(learner, exploration_noise=0.3)
+    rng = np.random.default_rng(1)
+    obs = [{"proprio": rng.normal(size=24).astype(np.float32), "privileged": rng.normal(size=60).astype(np.float32)}
+           for _ in range(400)]
+
+    def episode(agent, seed):
+        agent.reset(seed)
+        return np.stack([agent.act(o) for o in obs])
+
+    base, a, b = episode(plain, 5), episode(noisy, 5), episode(noisy, 6)
+    np.testing.assert_array_equal(a, episode(noisy, 5))  # the episode's seed fixes its noise
+    assert not np.array_equal(a, b)
+    assert (a[:, [3, 4]] == 0).all()  # held actions stay held
+    assert a.min() >= -1 and a.max() <= 1
+    inside = np.abs(base[:, [0, 1, 2, 5, 6]]) < 0.5  # far from the clip: the noise is untouched there
+    noise = (a - base)[:, [0, 1, 2, 5, 6]][inside]
+    assert noise.size > 500 and abs(noise.mean()) < 0.05 and abs(noise.std() - 0.3) < 0.03
+    np.testing.assert_array_equal(episode(experiment.eval_policy(learner, exploration_noise=0.0), 5), base)
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError):
+            experiment.eval_policy(learner, exploration_noise=bad)
+
+
 def test_input_statistics_by_hand():
     obs = {"proprio": np.zeros((1, 3, 24), np.float32), "privileged": np.zeros((1, 3, 60), np.float32)}
     obs["proprio"][0, :, 0] = [1.0, 3.0, 100.0]  # the third step is padding: ignored

@@ -89,14 +89,14 @@ def test_relative_state_inputs_match_the_cage_layout_and_hand_values():
     assert torch.equal(state_vector(proprio, privileged, "raw"), torch.cat((proprio, privileged)))
     with pytest.raises(ValueError, match="state_inputs"):
         AgentConfig(state_inputs="pixels")
-    for recurrent in (False, True):  # with every offline regulariser on
+    for recurrent, bc_filter in ((False, "bc_q_filter"), (True, "bc_q_filter"), (True, "bc_return_filter")):
         learner = D4PGLearner(tiny_config(state_inputs="relative", normalise_inputs=True, recurrent=recurrent,
-                                          bc_alpha=2.5, bc_q_filter=True, cql_alpha=1.0))
+                                          bc_alpha=2.5, cql_alpha=1.0, **{bc_filter: True}))  # every regulariser on
         batch = random_batch(learner.config)
         assert learner.policy.encoder.vector_mean.shape == (87,)
         metrics = learner.step(batch)
         assert all(torch.isfinite(torch.tensor(metrics[k])) for k in ("critic_loss", "actor_loss", "cql_penalty"))
-        assert metrics["cql_penalty"] >= 0
+        assert metrics["cql_penalty"] >= 0 and 0 <= metrics["bc_kept"] <= 1
 
 
 @pytest.mark.parametrize("recurrent", [False, True])
@@ -210,6 +210,47 @@ def test_bandit_critic_learns_analytic_q_and_actor_moves_to_best_action(distribu
         end_error = ((learner.policy(probe["observation"])[:, 0] - BEST_ACTION) ** 2).mean()
     assert q_error < 0.15, q_error  # rewards span about [-0.5, 1]
     assert end_error < 0.5 * start_error, (start_error, end_error)
+
+
+GOOD_ACTION = torch.tensor([0.6, -0.4, 0.3, 0.5, -0.2, 0.4, 0.6])
+
+
+def two_behaviour_batch(gen: torch.Generator, b: int = 64) -> dict:
+    """One-step episodes from one state: half the rows take GOOD_ACTION (reward 1), half its negation
+    (reward 0), each with N(0, 0.05) noise; discount 0 (terminal); step 1 is padding."""
+    good = torch.rand(b, generator=gen) < 0.5
+    sign = torch.where(good, 1.0, -1.0)[:, None, None]
+    action = (sign * GOOD_ACTION + 0.05 * torch.randn(b, 2, 7, generator=gen)).clamp(-1, 1)
+    return {
+        "observation": {"proprio": torch.zeros(b, 2, 24), "privileged": torch.zeros(b, 2, 60)},
+        "action": action,
+        "reward": torch.stack((good.float(), torch.zeros(b)), dim=1),
+        "discount": torch.zeros(b, 2),
+        "mask": torch.tensor([[1.0, 0.0]]).expand(b, 2),
+    }
+
+
+@pytest.mark.parametrize("return_filter", [False, True])
+def test_return_filter_clones_the_behaviour_that_paid_off(return_filter):
+    """Near-pure BC on a 50/50 mixture clones its mean (about 0); with the return filter it clones the
+    half whose return beat V'(x) (the rewarded action). bc_kept is the share of rows cloned."""
+    config = AgentConfig(recurrent=False, n_step=1, sequence_length=2, v_min=-1.5, v_max=1.5, embed_dim=16,
+                         torso_dim=32, core_dim=32, actor_lr=1e-3, critic_lr=1e-3, target_update_period=10,
+                         bc_alpha=0.01, bc_return_filter=return_filter)
+    learner = D4PGLearner(config, seed=0)
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(300):
+        metrics = learner.step(two_behaviour_batch(gen))
+    with torch.no_grad():
+        action = learner.policy(two_behaviour_batch(gen, b=4)["observation"])[0, 0]
+    if return_filter:
+        assert (action - GOOD_ACTION).abs().max() < 0.15, action
+        assert 0.3 < metrics["bc_kept"] < 0.7  # the rewarded half, about
+    else:
+        assert action.abs().max() < 0.15, action  # the mixture's mean
+        assert "bc_kept" not in metrics
+    with pytest.raises(ValueError, match="one of"):
+        AgentConfig(bc_alpha=1.0, bc_q_filter=True, bc_return_filter=True)
 
 
 def chain_batch(gen: torch.Generator, b: int = 64) -> dict:

@@ -208,6 +208,19 @@ def test_bc_regularised_actor_loss_by_hand():
     assert bc_regularised_actor_loss(q.detach(), pi, a, 1.5, bc_weights=weights).item() == pytest.approx(0.5 + 1.0)
 
 
+def test_return_filter_weights_by_hand():
+    # advantage = return + bootstrap * V(x_{t+n}) - V(x_t):
+    # row 0: 1.0 + 0.9 * 2.0 - 2.7 = 0.1 -> kept; row 1: 1.0 + 0.9 * 2.0 - 2.9 = -0.1 -> dropped;
+    # row 2: a terminal inside the window (bootstrap 0): 0.5 - 0.4 = 0.1 -> kept, whatever V(x_{t+n});
+    # row 3: exactly V(x_t) -> dropped (strictly better only)
+    returns = torch.tensor([[1.0, 1.0, 0.5, 1.0]], requires_grad=True)
+    bootstrap = torch.tensor([[0.9, 0.9, 0.0, 0.5]])
+    value_next = torch.tensor([[2.0, 2.0, 100.0, 2.0]])
+    value_now = torch.tensor([[2.7, 2.9, 0.4, 2.0]])
+    weights = losses.return_filter_weights(returns, bootstrap, value_next, value_now)
+    assert weights.tolist() == [[1.0, 0.0, 1.0, 0.0]] and not weights.requires_grad
+
+
 def test_conservative_penalty_by_hand_and_its_gradient():
     # row 0: logsumexp(1, 2, 3) = 3 + log(1 + e^-1 + e^-2) = 3 + log(1.50321) = 3.40761 -> 0.40761
     # row 1: the data's action far above the others: logsumexp ~ q_data -> ~0 (masked out below anyway)

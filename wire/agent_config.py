@@ -110,6 +110,12 @@ class AgentConfig:
     the pinch point's (18 + 60 + 9 = 87 values): what the policy must reach is then one vector away."""
     bc_q_filter: bool = False
     """With bc_alpha > 0: clone only the data's actions whose Q beats the policy's (learner.losses.q_filter_weights)."""
+    bc_return_filter: bool = False
+    """With bc_alpha > 0: clone only the data's actions whose observed n-step return beats the target
+    networks' value of the state, 1[sum_k gamma^k r_{t+k} + gamma^n V'(x_{t+n}) > V'(x_t)] with
+    V'(x) = Q'(x, pi'(x)) (learner.losses.return_filter_weights). Unlike bc_q_filter it judges the
+    action by what followed it in the data, not by the critic's Q of it (CRR's binary filter with a
+    one-sample advantage)."""
     cql_alpha: float = 0.0
     """0: the paper's critic. > 0: adds cql_alpha * CQL(H)'s penalty (learner.losses.conservative_penalty),
     in units of the value support's width v_max - v_min, to the critic loss: an offline regulariser
@@ -161,6 +167,8 @@ class AgentConfig:
             raise ValueError(f"need cql_actions >= 1 and cql_temperature > 0, got {self.cql_actions}, {self.cql_temperature}")
         if not (math.isfinite(self.bc_alpha) and self.bc_alpha >= 0):
             raise ValueError(f"bc_alpha must be finite and >= 0, got {self.bc_alpha}")
+        if self.bc_q_filter and self.bc_return_filter:
+            raise ValueError("choose one of bc_q_filter and bc_return_filter")
         if not 0.0 <= self.logit_noise < 10.0:
             raise ValueError(f"logit_noise must be in [0, 10), got {self.logit_noise}")
 

@@ -17,17 +17,22 @@ ONLINE_PREFIX = "online:"
 BUS_PREFIXES = (AGENT_PREFIX, ONLINE_PREFIX)
 
 
-def bus_policy(spec: str, session, keys) -> Policy:
-    """The policy that `agent:<name>` or `online:<name>` names, following <name>'s weights on the bus."""
+def bus_policy(spec: str, session, keys, exploration_noise: float = 0.0) -> Policy:
+    """The policy that `agent:<name>` or `online:<name>` names, following <name>'s weights on the bus.
+
+    exploration_noise > 0 (agent: only): Gaussian noise of that sigma on the agent's actions."""
     prefix, _, name = spec.partition(":")
     if prefix + ":" == ONLINE_PREFIX:
         from actors.policies.online import OnlinePolicy  # torch: only for learned policies
 
+        if exploration_noise:
+            raise ValueError("online:<name> actors explore as their learner's method does; "
+                             "exploration noise is for agent:<name>")
         return OnlinePolicy(name, session, keys)
     if prefix + ":" == AGENT_PREFIX:
         from actors.policies.agent import AgentPolicy
 
-        return AgentPolicy(name, session, keys)
+        return AgentPolicy(name, session, keys, exploration_noise=exploration_noise)
     raise ValueError(f"not a bus policy: {spec!r}; expected one of {BUS_PREFIXES} + <name>")
 
 

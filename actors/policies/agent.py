@@ -7,6 +7,12 @@ tensor names, shapes and dtypes that config's Policy has, a size cap — and onl
 rejected payload is logged and counted, and the actor keeps its current policy. New weights take
 effect at the next `reset`, never inside an episode, and only if their version is newer.
 Until the first weights arrive the agent holds still (zero action), as version 0.
+
+`exploration_noise` sigma > 0 adds N(0, sigma^2) to every action the network takes (not to the
+actions it holds at 0), clipped to [-1, 1]: D4PG's Gaussian exploration, for collecting agent data
+to put back into the store. The noise is drawn from a generator seeded by the episode's seed at each
+reset, so an episode is reproducible from (seed, policy version, sigma). Sigma 0 (the default) acts
+exactly as the learner's policy, as `flywheel eval` needs.
 """
 
 from __future__ import annotations
@@ -45,11 +51,19 @@ def policy_from_weights(weights: PolicyWeights, max_bytes: int = MAX_WEIGHTS_BYT
     return policy.eval()
 
 
+def checked_noise(sigma: float) -> float:
+    if not 0.0 <= sigma <= 1.0:
+        raise ValueError(f"exploration_noise must be in [0, 1], got {sigma}")
+    return float(sigma)
+
+
 class AgentPolicy:
     def __init__(self, policy_name: str, session: zenoh.Session | None, keys: Keys | None, *,
-                 fetch_timeout_s: float = 3.0) -> None:
+                 fetch_timeout_s: float = 3.0, exploration_noise: float = 0.0) -> None:
         """Follow `policy_name`'s broadcasts on the bus (session None: no bus, see `from_weights`)."""
         self.name = policy_name
+        self.exploration_noise = checked_noise(exploration_noise)
+        self._noise = np.random.default_rng(0)
         self.version = 0
         self.rejected = 0
         self._net: Policy | None = None
@@ -65,9 +79,10 @@ class AgentPolicy:
             self._swap()
 
     @classmethod
-    def from_weights(cls, weights: PolicyWeights) -> AgentPolicy:
+    def from_weights(cls, weights: PolicyWeights, exploration_noise: float = 0.0) -> AgentPolicy:
         """The same policy code without a bus, holding `weights` (validated; raises WeightsError)."""
         agent = cls(weights.name, None, None)
+        agent.exploration_noise = checked_noise(exploration_noise)
         agent._net, agent.version = agent._build(weights), weights.version
         return agent
 
@@ -109,6 +124,7 @@ class AgentPolicy:
     def reset(self, seed: int) -> None:
         self._swap()  # between episodes only
         self._state = []
+        self._noise = np.random.default_rng(seed)
 
     def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         if self._net is None:
@@ -116,7 +132,11 @@ class AgentPolicy:
         with torch.no_grad():
             obs = {k: torch.from_numpy(np.array(observation[k])).unsqueeze(0) for k in self._net.config.input_keys}
             action, self._state = self._net.step(obs, self._state)
-        return action[0].numpy().astype(np.float32)
+        action = action[0].numpy().astype(np.float32)
+        if self.exploration_noise:
+            noise = self._noise.normal(0.0, self.exploration_noise, action.shape) * self._net.keep.numpy()
+            action = np.clip(action + noise, -1.0, 1.0).astype(np.float32)
+        return action
 
     def close(self) -> None:
         if self._sub is not None:

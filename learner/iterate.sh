@@ -1,0 +1,90 @@
+#!/usr/bin/env bash
+# The paper's loop on the batch-RL store (docs/LEARNER.md, "The loop"): train offline, deploy, store, sketch, retrain.
+#
+#   learner/iterate.sh /tmp/fw/store runs/loop 3        # STORE (learner/build_store.sh), OUT, ITERATIONS
+#
+# Iteration k (1..ITERATIONS) runs, one phase after the other:
+# 1. train: `python -m learner.experiment train` on the store as it is now, from scratch, into OUT/iter-k.
+#    Training reads the store only (no cage interaction); its evaluation runs the normal / hard / unseen sets.
+# 2. deploy: one `flywheel storage` on the store; `flywheel learner --linger` resumed from a copy of that
+#    run's checkpoint serves its weights as policy `loop-k` without training further; ACTORS `flywheel actor
+#    --policy agent:loop-k --exploration-noise NOISE` processes each store EPISODES / ACTORS episodes of
+#    TASK on the train conditions (seeds 100000 * k + 1000 * i + episode), state only.
+# 3. sketch and annotate: `flywheel oracle-sketch` sketches SKETCH of the new agent episodes (2 simulated
+#    annotators each), `flywheel reward` retrains TASK's reward model once RETRAIN new sketches are in and
+#    annotates every stored episode with the newest model; the phase ends when no episode lacks it.
+# The store then holds the agent's episodes (episode_type 'agent', policy version = the run's updates),
+# and iteration k + 1 trains on all of it. TRAIN_FLAGS are passed to every training run.
+set -euo pipefail
+STORE=${1:?usage: learner/iterate.sh STORE OUT [ITERATIONS]}
+OUT=${2:?usage: learner/iterate.sh STORE OUT [ITERATIONS]}
+ITERATIONS=${3:-3}
+FIRST=${FIRST:-1}
+TASK=${TASK:-lift_green}
+EPISODES=${EPISODES:-100}
+ACTORS=${ACTORS:-4}
+NOISE=${NOISE:-0.3}
+SKETCH=${SKETCH:-30}
+RETRAIN=${RETRAIN:-50}
+STEPS=${STEPS:-6000}
+TRAIN_FLAGS=${TRAIN_FLAGS:---torso-dim 128 --core-dim 128 --actor-lr 3e-4 --critic-lr 3e-4 --normalise-inputs}
+PORT=${PORT:-7462}
+NS=${NS:-loop}
+FW=${FW:-.venv/bin/flywheel}
+PY=${PY:-.venv/bin/python}
+export MUJOCO_GL=${MUJOCO_GL:-egl}
+BUS=(--namespace "$NS" --connect "tcp/127.0.0.1:$PORT")
+mkdir -p "$OUT" "$STORE/logs"
+PIDS=()
+cleanup() { for pid in "${PIDS[@]}"; do kill "$pid" 2>/dev/null || true; done; }
+trap cleanup EXIT
+query() { "$FW" query --data-dir "$STORE" --format csv "$1" | tail -n 1; }
+unannotated() {  # complete episodes without an annotation by TASK's newest reward model
+  query "SELECT count(*) FROM episodes e WHERE e.complete AND e.file_path <> '' AND NOT EXISTS (
+    SELECT 1 FROM reward_annotations a WHERE a.episode_id = e.episode_id AND a.task = '$TASK'
+    AND a.version = (SELECT max(version) FROM reward_models WHERE task = '$TASK'))"
+}
+
+for k in $(seq "$FIRST" "$ITERATIONS"); do
+  run="$OUT/iter-$k"
+  echo "== iteration $k: train on $(query "SELECT count(*) || ' episodes, ' || sum(num_steps) || ' steps' FROM episodes WHERE complete")"
+  # shellcheck disable=SC2086
+  nice -n 10 "$PY" -m learner.experiment train --data-dir "$STORE" --task "$TASK" --ablation full --steps "$STEPS" \
+    --eval-every 1000 --seed 0 $TRAIN_FLAGS --out "$run" >"$run.log" 2>&1
+  tail -n 3 "$run.log"
+
+  rm -rf "$run/serve"; cp -r "$run/checkpoint" "$run/serve"
+  nice -n 10 "$FW" --log-level WARNING storage --data-dir "$STORE" --listen "tcp/127.0.0.1:$PORT" --namespace "$NS" \
+    >>"$STORE/logs/loop-storage.log" 2>&1 &
+  PIDS=($!)
+  nice -n 10 "$FW" --log-level WARNING learner --checkpoint-dir "$run/serve" --steps "$STEPS" --linger \
+    --policy-name "loop-$k" --task "$TASK" --reward-source "annotation:$TASK:latest" "${BUS[@]}" \
+    >>"$STORE/logs/loop-learner-$k.log" 2>&1 &
+  PIDS+=($!)
+  nice -n 10 "$FW" --log-level INFO reward --tasks "$TASK" --variant state --model-dir "$STORE/reward_models" \
+    --min-sketches 20 --retrain-every "$RETRAIN" --annotate-batch 64 --poll-interval-s 1 "${BUS[@]}" \
+    >>"$STORE/logs/loop-reward.log" 2>&1 &
+  PIDS+=($!)
+  sleep 3
+  actors=()
+  for i in $(seq 0 $((ACTORS - 1))); do
+    nice -n 10 "$FW" --log-level WARNING actor --actor-id "loop-$k-$i" --policy "agent:loop-$k" --task "$TASK" \
+      --exploration-noise "$NOISE" --episodes $((EPISODES / ACTORS)) --seed $((100000 * k + 1000 * i)) \
+      --cameras none --spool-dir "$STORE/spool" "${BUS[@]}" >>"$STORE/logs/loop-actor-$k-$i.log" 2>&1 &
+    actors+=($!)
+  done
+  for pid in "${actors[@]}"; do wait "$pid"; done
+  if [ "$SKETCH" -gt 0 ]; then
+    "$FW" oracle-sketch --task "$TASK" --annotators 2 --limit "$SKETCH" --episode-type agent "${BUS[@]}"
+  fi
+  expected=$(( ($(query "SELECT count(*) FROM reward_sketches WHERE task = '$TASK'") ) ))
+  until [ "$(query "SELECT coalesce(max(num_sketches), 0) FROM reward_models WHERE task = '$TASK'")" -gt \
+          $((expected - RETRAIN)) ] && [ "$(unannotated)" -eq 0 ]; do
+    kill -0 "${PIDS[2]}" || { echo "reward service died; see $STORE/logs/loop-reward.log"; exit 1; }
+    sleep 5
+  done
+  cleanup; wait || true; PIDS=()
+  query "SELECT 'iteration $k agent episodes: ' || count(*) || ', env success ' || round(avg(env_success), 2)
+    FROM episodes WHERE episode_type = 'agent' AND policy_name LIKE '%loop-$k'"
+done
+"$PY" -m learner.experiment table "$OUT"/iter-*
