@@ -103,6 +103,10 @@ class RunSettings:
     held_actions: str = ""
     """Comma-separated action indices the policy holds at 0 (AgentConfig.held_actions), e.g. "3,4"."""
     task_share: float = 0.25
+    all_filter: str = ""
+    """SQL condition of the "all" subset instead of the ablation's ("": the ablation's); for data studies."""
+    task_filter: str = ""
+    """SQL condition of the task subset instead of the ablation's ("": the ablation's)."""
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -149,6 +153,7 @@ def sampler_config_for(s: RunSettings):
     from storage_service.sampler import SamplerConfig
 
     all_filter, task_filter = subset_filters(s.ablation, s.task)
+    all_filter, task_filter = s.all_filter or all_filter, s.task_filter or task_filter
     return SamplerConfig(task_filter=task_filter, all_filter=all_filter, task_share=s.task_share,
                          batch_size=s.batch_size, sequence_length=s.sequence_length, reward_source=s.rewards,
                          streams=("proprio", "privileged"), refresh_every_s=86_400.0, cache_episodes=100_000,

@@ -87,4 +87,8 @@ for k in $(seq "$FIRST" "$ITERATIONS"); do
   query "SELECT 'iteration $k agent episodes: ' || count(*) || ', env success ' || round(avg(env_success), 2)
     FROM episodes WHERE episode_type = 'agent' AND policy_name LIKE '%loop-$k'"
 done
-"$PY" -m learner.experiment table "$OUT"/iter-*
+for k in $(seq "$FIRST" "$ITERATIONS"); do  # one line per iteration: its training run's final success and mean Q
+  "$PY" -c "import json, sys; m = json.load(open(sys.argv[1])); f = m['final']
+print('iteration $k:', ', '.join(f'{s} {f[s][\"success\"]:.0%}' for s in f), '| mean Q of data', round(m['curve'][-1]['q_mean'], 1))" \
+    "$OUT/iter-$k/metrics.json"
+done

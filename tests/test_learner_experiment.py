@@ -54,6 +54,8 @@ def store(tmp_path_factory):
 @pytest.mark.parametrize("ablation, allowed_all, allowed_task", [
     ("full", {"lift_green/scripted", "lift_green/random_watcher", "reach/scripted"},
      {"lift_green/scripted", "lift_green/random_watcher"}),
+    ({"all_filter": "complete AND episode_type = 'scripted'", "task_filter": "complete AND task = 'reach'"},
+     {"lift_green/scripted", "reach/scripted"}, {"reach/scripted"}),  # SQL overrides of the subsets
     ("scalar_critic", {"lift_green/scripted", "lift_green/random_watcher", "reach/scripted"},
      {"lift_green/scripted", "lift_green/random_watcher"}),
     ("task_only", {"lift_green/scripted"}, {"lift_green/scripted"}),
@@ -64,7 +66,8 @@ def test_each_ablation_samples_exactly_its_subsets(store, ablation, allowed_all,
     from storage_service.sampler import FixedRatioSampler
 
     data_dir, types = store
-    settings = RunSettings(ablation=ablation, reward_source="env", batch_size=64, sequence_length=6, seed=1)
+    overrides = ablation if isinstance(ablation, dict) else {"ablation": ablation}
+    settings = RunSettings(**overrides, reward_source="env", batch_size=64, sequence_length=6, seed=1)
     with open_metadata(None, data_dir) as metadata:
         sampler = FixedRatioSampler(metadata, data_dir, sampler_config_for(settings))
         seen_all, seen_task = set(), set()
