@@ -25,6 +25,7 @@ import shutil
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 import safetensors.torch
 import torch
@@ -39,6 +40,7 @@ TENSORS_FILE = "tensors.safetensors"
 META_FILE = "meta.json"
 _TMP_PREFIX = ".tmp-ckpt-"
 _NAME = re.compile(r"^ckpt-(\d{10})$")
+T = TypeVar("T")
 
 
 def flatten_optimizer(prefix: str, optimizer: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict]:
@@ -179,13 +181,19 @@ def load_latest_checkpoint(directory: str | os.PathLike) -> D4PGLearner | None:
 
     Only call this while no save into the same directory is running (the learner that owns it resumes).
     """
+    return newest_readable(directory, load_checkpoint)
+
+
+def newest_readable(directory: str | os.PathLike, read: Callable[[Path], T]) -> T | None:
+    """`read` of the newest complete checkpoint under `directory` that reads, or None; half-written `.tmp-`
+    saves are removed first and a damaged checkpoint falls back to the one before (both learners' loaders)."""
     root = Path(directory)
     if not root.is_dir():
         return None
     remove_stale_saves(root)
     for path in reversed(checkpoints(root)):
         try:
-            return load_checkpoint(path)
+            return read(path)
         except Exception as exc:  # a damaged checkpoint: fall back to the one before
             log.warning("skipping unreadable checkpoint %s: %s", path, exc)
     return None

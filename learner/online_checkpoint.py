@@ -19,7 +19,6 @@ a checkpoint written under another one raises `CheckpointMismatch` instead of be
 from __future__ import annotations
 
 import json
-import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,11 +27,9 @@ import safetensors.torch
 import torch
 from torch import nn
 
-from learner.checkpoint import (checkpoints, flatten_optimizer, remove_stale_saves, unflatten_optimizer,
-                                write_checkpoint_dir)
+from learner.checkpoint import flatten_optimizer, newest_readable, unflatten_optimizer, write_checkpoint_dir
 from learner.online_trainer import OnlineTrainer
 
-log = logging.getLogger(__name__)
 
 FORMAT = "flywheel-online-checkpoint/1"
 TENSORS_FILE = "tensors.safetensors"
@@ -155,19 +152,10 @@ def load_latest_online_checkpoint(directory: str | os.PathLike, identity: dict) 
     """The newest complete checkpoint under `directory` that reads whole, or None; half-written `.tmp-` saves
     are removed first and a damaged checkpoint falls back to the one before. Raises `CheckpointMismatch` if the
     one found was written for another `identity`. Only while no save into `directory` runs (its owner starting)."""
-    root = Path(directory)
-    if not root.is_dir():
-        return None
-    remove_stale_saves(root)
-    for path in reversed(checkpoints(root)):
-        try:
-            checkpoint = read_online_checkpoint(path)
-        except Exception as exc:  # damaged: fall back to the one before
-            log.warning("skipping unreadable checkpoint %s: %s", path, exc)
-            continue
+    checkpoint = newest_readable(directory, read_online_checkpoint)
+    if checkpoint is not None:
         check_identity(checkpoint, identity)
-        return checkpoint
-    return None
+    return checkpoint
 
 
 def restore_trainer(trainer: OnlineTrainer, checkpoint: OnlineCheckpoint) -> None:
