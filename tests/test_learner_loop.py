@@ -49,3 +49,41 @@ def test_exploration_noise_is_refused_for_other_policies(tmp_path):
         proc = c.actor("x", 1, "--exploration-noise", noise, policy=policy)
         assert proc.wait(timeout=60) == 2
         assert "bad settings" in c.log("x") and "exploration" in c.log("x")
+
+
+def test_the_iterate_script_runs_one_turn_of_the_loop(tmp_path):
+    """learner/iterate.sh on a tiny store: train offline, serve, store noisy agent episodes, sketch them,
+    retrain the reward model, annotate every episode with it, report the iteration."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from tests.cluster import ROOT
+
+    c = Cluster(tmp_path)
+    try:
+        c.storage()
+        wait_ready(c)
+        assert wait_exit(c.actor("e0", 3, task="lift_green", policy="expert"), 120, c, "e0") == 0
+        assert c.run_cli("oracle-sketch", "--task", "lift_green", "--annotators", "2").returncode == 0
+        c.reward("--min-sketches", "4", "--train-steps", "50")
+        wait_for(lambda: c.rows("SELECT count(*) FROM reward_annotations")[0][0] == 3, 120, "the 3 episodes annotated")
+    finally:
+        c.stop_all()
+    flywheel = Path(sys.executable).parent / "flywheel"
+    env = {**os.environ, "MUJOCO_GL": "egl", "FW": str(flywheel), "PY": sys.executable, "PORT": str(c.port),
+           "NS": "loop", "STEPS": "3", "EPISODES": "2", "ACTORS": "1", "SKETCH": "2", "RETRAIN": "4",
+           "TRAIN_FLAGS": "--torso-dim 8 --core-dim 8 --batch-size 4 --sequence-length 8 --eval-conditions 1"}
+    done = subprocess.run(["bash", "learner/iterate.sh", str(c.data_dir), str(tmp_path / "loop"), "1"], cwd=ROOT,
+                          env=env, capture_output=True, text=True, timeout=400)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert re.search(r"iteration 1: normal \d+%, hard \d+%, unseen \d+% \| mean Q of data [\d.]+", done.stdout)
+    assert (tmp_path / "loop" / "iter-1" / "metrics.json").exists()
+    rows = c.rows("SELECT policy_name, policy_version, count(*) FROM episodes WHERE episode_type = 'agent' GROUP BY 1, 2")
+    assert rows == [("loop-1", 3, 2)]  # served at the run's 3 updates
+    sketched = c.rows("SELECT e.episode_type, count(*) FROM reward_sketches s JOIN episodes e USING (episode_id) "
+                      "GROUP BY 1 ORDER BY 1")
+    assert sketched == [("agent", 4), ("scripted", 6)]
+    assert c.rows("SELECT max(version), max(num_sketches) FROM reward_models") == [(2, 10)]  # retrained on them
+    assert c.rows("SELECT count(*) FROM reward_annotations WHERE version = 2") == [(5,)]  # every episode, anew
