@@ -7,10 +7,10 @@
 # 1. train: `python -m learner.experiment train` on the store as it is now, from scratch, into OUT/iter-k.
 #    Training reads the store only (no cage interaction); its evaluation runs the normal / hard / unseen sets.
 # 2. deploy: one `flywheel storage` on the store; `flywheel learner --linger` resumed from a copy of that
-#    run's checkpoint serves its weights as policy `loop-k` without training further; ACTORS `flywheel actor
-#    --policy agent:loop-k --exploration-noise NOISE` processes each store EPISODES / ACTORS episodes of
-#    TASK on the train conditions (seeds 100000 * k + 1000 * i + episode), state only.
-# 3. sketch and annotate: `flywheel oracle-sketch` sketches SKETCH of the new agent episodes (2 simulated
+#    run's checkpoint serves its weights as policy `loop-k` without training further; once NES records them,
+#    ACTORS `flywheel actor --policy agent:loop-k --exploration-noise NOISE` processes each store
+#    EPISODES / ACTORS episodes of TASK on the train conditions (seeds 100000 * k + 1000 * i + episode), state only.
+# 3. sketch and annotate: `flywheel oracle-sketch` sketches SKETCH of this iteration's agent episodes (2 simulated
 #    annotators each), `flywheel reward` retrains TASK's reward model once RETRAIN new sketches are in and
 #    annotates every stored episode with the newest model; the phase ends when no episode lacks it.
 # The store then holds the agent's episodes (episode_type 'agent', policy version = the run's updates),
@@ -27,7 +27,7 @@ NOISE=${NOISE:-0.3}
 SKETCH=${SKETCH:-30}
 RETRAIN=${RETRAIN:-50}
 STEPS=${STEPS:-6000}
-TRAIN_FLAGS=${TRAIN_FLAGS:---torso-dim 128 --core-dim 128 --actor-lr 3e-4 --critic-lr 3e-4 --normalise-inputs}
+TRAIN_FLAGS=${TRAIN_FLAGS---torso-dim 128 --core-dim 128 --actor-lr 3e-4 --critic-lr 3e-4 --normalise-inputs}
 PORT=${PORT:-7462}
 NS=${NS:-loop}
 FW=${FW:-.venv/bin/flywheel}
@@ -35,9 +35,13 @@ PY=${PY:-.venv/bin/python}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 BUS=(--namespace "$NS" --connect "tcp/127.0.0.1:$PORT")
 mkdir -p "$OUT" "$STORE/logs"
-PIDS=()
-cleanup() { for pid in "${PIDS[@]}"; do kill "$pid" 2>/dev/null || true; done; }
+PIDS=()     # storage, learner, reward service of the running iteration
+ACTOR_PIDS=()
+cleanup() { for pid in "${PIDS[@]}" "${ACTOR_PIDS[@]}"; do kill "$pid" 2>/dev/null || true; done; }
 trap cleanup EXIT
+trap 'exit 143' TERM  # so that the EXIT trap stops the services
+trap 'exit 130' INT
+alive() { for pid in "${PIDS[@]}"; do kill -0 "$pid" 2>/dev/null || { echo "a service died; see $STORE/logs/loop-*.log"; exit 1; }; done; }
 query() { "$FW" query --data-dir "$STORE" --format csv "$1" | tail -n 1; }
 unannotated() {  # complete episodes without an annotation by TASK's newest reward model
   query "SELECT count(*) FROM episodes e WHERE e.complete AND e.file_path <> '' AND NOT EXISTS (
@@ -65,23 +69,29 @@ for k in $(seq "$FIRST" "$ITERATIONS"); do
     --min-sketches 20 --retrain-every "$RETRAIN" --annotate-batch 64 --poll-interval-s 1 "${BUS[@]}" \
     >>"$STORE/logs/loop-reward.log" 2>&1 &
   PIDS+=($!)
-  sleep 3
-  actors=()
+  until [ "$(query "SELECT count(*) FROM policies WHERE name = 'loop-$k'")" -gt 0 ]; do  # its weights are out
+    alive; sleep 1
+  done
+  ACTOR_PIDS=()
   for i in $(seq 0 $((ACTORS - 1))); do
     nice -n 10 "$FW" --log-level WARNING actor --actor-id "loop-$k-$i" --policy "agent:loop-$k" --task "$TASK" \
       --exploration-noise "$NOISE" --episodes $((EPISODES / ACTORS)) --seed $((100000 * k + 1000 * i)) \
       --cameras none --spool-dir "$STORE/spool" "${BUS[@]}" >>"$STORE/logs/loop-actor-$k-$i.log" 2>&1 &
-    actors+=($!)
+    ACTOR_PIDS+=($!)
   done
-  for pid in "${actors[@]}"; do wait "$pid"; done
-  if [ "$SKETCH" -gt 0 ]; then
-    "$FW" oracle-sketch --task "$TASK" --annotators 2 --limit "$SKETCH" --episode-type agent "${BUS[@]}"
+  for pid in "${ACTOR_PIDS[@]}"; do
+    wait "$pid" || { echo "actor $pid failed; see $STORE/logs/loop-actor-$k-*.log"; exit 1; }
+  done
+  ACTOR_PIDS=()
+  if [ "$SKETCH" -gt 0 ]; then  # this iteration's agent episodes only
+    "$FW" oracle-sketch --task "$TASK" --annotators 2 --limit "$SKETCH" --episode-type agent \
+      --policy-name "loop-$k" "${BUS[@]}"
   fi
-  expected=$(( ($(query "SELECT count(*) FROM reward_sketches WHERE task = '$TASK'") ) ))
+  sketches=$(query "SELECT count(*) FROM reward_sketches WHERE task = '$TASK'")
+  # the reward model retrains once RETRAIN new sketches are in; then every episode gets its annotation
   until [ "$(query "SELECT coalesce(max(num_sketches), 0) FROM reward_models WHERE task = '$TASK'")" -gt \
-          $((expected - RETRAIN)) ] && [ "$(unannotated)" -eq 0 ]; do
-    kill -0 "${PIDS[2]}" || { echo "reward service died; see $STORE/logs/loop-reward.log"; exit 1; }
-    sleep 5
+          $((sketches - RETRAIN)) ] && [ "$(unannotated)" -eq 0 ]; do
+    alive; sleep 5
   done
   cleanup; wait || true; PIDS=()
   query "SELECT 'iteration $k agent episodes: ' || count(*) || ', env success ' || round(avg(env_success), 2)

@@ -130,9 +130,9 @@ class D4PGLearner:
         # actor: ascend Q(x_t, h_t, pi(x_t)) of the updated critic on every real step
         policy_action = self.policy(obs)  # (B, T, A)
         q_policy = self._q(self.critic(obs, action, eval_actions=policy_action))  # (B, T)
+        weights, judged = None, mask  # BC filter weights (B * T,) and the rows a filter can judge (B, T)
         if cfg.bc_alpha > 0:  # TD3+BC's regulariser (off by default: the paper's actor is plain DPG)
             a_dim = action.shape[-1]
-            weights = None
             if cfg.bc_q_filter:  # Q(x_t, a_t) of the updated critic on every step, against Q(x_t, pi(x_t))
                 with torch.no_grad():
                     q_taken = self._q(self.critic(obs, action))
@@ -141,6 +141,7 @@ class D4PGLearner:
                 values = self._q(target_all)  # (B, T)
                 kept = losses.return_filter_weights(returns, bootstrap, values[:, n:], values[:, :width]) * valid
                 weights = torch.cat((kept, torch.zeros_like(mask[:, width:])), dim=1).reshape(-1)
+                judged = torch.cat((valid, torch.zeros_like(mask[:, width:])), dim=1)  # the last n: never cloned
             actor_loss = losses.bc_regularised_actor_loss(q_policy.reshape(-1), policy_action.reshape(-1, a_dim),
                                                           action.reshape(-1, a_dim), cfg.bc_alpha, mask.reshape(-1),
                                                           weights)
@@ -158,8 +159,8 @@ class D4PGLearner:
 
         q_data = self._q(online_out.detach())
         extra = {} if cql is None else {"cql_penalty": cql.item()}
-        if cfg.bc_alpha > 0 and weights is not None:
-            extra["bc_kept"] = float(losses.masked_mean(weights.reshape(mask.shape), mask))
+        if weights is not None:  # the share of the rows the filter judged that it cloned
+            extra["bc_kept"] = float(losses.masked_mean(weights.reshape(mask.shape), judged))
         return {
             **extra,
             "critic_loss": critic_loss.item(),

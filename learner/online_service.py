@@ -387,8 +387,9 @@ class OnlineLearnerService:
         while not stop.is_set() and not self.done():
             if not self.step():
                 stop.wait(min(0.2, self.config.poll_interval_s))
-        if self.started and self.trainer.summary.updates and self.trainer.summary.updates % self.config.publish_every:
-            self.publish()  # what was learned since the last broadcast is sent
+        updates = self.trainer.summary.updates
+        if self.started and updates % self.config.publish_every and self.base_version + updates > self.version:
+            self.publish()  # what was learned since the last broadcast is sent (not again after a bare resume)
 
     def close(self) -> None:
         self._token.undeclare()

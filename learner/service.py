@@ -182,8 +182,8 @@ class LearnerService:
     def run(self, stop: threading.Event) -> None:
         while not stop.is_set() and not self.done():
             self.step()
-        if self.learner.steps % self.config.publish_every or not self.published:
-            self.publish()  # what was learned since the last broadcast is kept, and sent
+        if self.learner.steps % self.config.publish_every or (self.config.linger and not self.published):
+            self.publish()  # what was learned since the last broadcast is kept, and sent (and served, lingering)
         if self.config.linger and not stop.is_set():
             self.stream.close()  # no more batches: only late joiners' queries from here on
             log.info("learner: done at step %d; serving v%d until stopped", self.learner.steps, self.learner.steps)

@@ -10,7 +10,7 @@ from deploy.common import add_bus_arguments, bus_config, stop_event_on_signals
 from reward_service.config import VARIANTS, RewardServiceConfig
 from wire.bus import open_session
 from wire.keys import Keys
-from wire.messages import RewardSketch
+from wire.messages import EpisodeType, RewardSketch
 from wire.nes import NesClient, NesError
 
 log = logging.getLogger(__name__)
@@ -18,7 +18,7 @@ log = logging.getLogger(__name__)
 UNSKETCHED_SQL = (
     "SELECT e.episode_id FROM episodes e WHERE e.task = ? AND e.complete AND e.file_path <> '' AND NOT EXISTS ("
     "SELECT 1 FROM reward_sketches s WHERE s.episode_id = e.episode_id AND s.task = ?) "
-    "AND (? = '' OR e.episode_type = ?) ORDER BY e.start_time_ns LIMIT ?"
+    "AND (? = '' OR e.episode_type = ?) AND (? = '' OR e.policy_name = ?) ORDER BY e.start_time_ns LIMIT ?"
 )
 
 
@@ -42,8 +42,10 @@ def add_parsers(subparsers) -> None:
     o.add_argument("--task", required=True)
     o.add_argument("--annotators", type=int, default=2, help="simulated annotators per episode (default 2)")
     o.add_argument("--limit", type=int, default=1000, help="episodes to sketch at most (default 1000; per round with --follow)")
-    o.add_argument("--episode-type", default="", metavar="TYPE",
+    o.add_argument("--episode-type", default="", choices=["", *(t.value for t in EpisodeType)],
                    help="only episodes of this type, e.g. agent (default: every type)")
+    o.add_argument("--policy-name", default="", metavar="NAME",
+                   help="only episodes of this policy, e.g. one learner's (default: every policy)")
     o.add_argument("--follow", action="store_true",
                    help="keep sketching episodes as they land until stopped (stands in for people at `flywheel sketch`)")
     o.add_argument("--poll-interval-s", type=float, default=2.0, help="with --follow: seconds between rounds")
@@ -71,13 +73,14 @@ def main(args: argparse.Namespace) -> int:
     return 0
 
 
-def sketch_with_oracle(nes: NesClient, task: str, annotators: int, limit: int, episode_type: str = "") -> int:
+def sketch_with_oracle(nes: NesClient, task: str, annotators: int, limit: int, episode_type: str = "",
+                       policy_name: str = "") -> int:
     """Oracle sketches for `task`'s unsketched episodes of that task (their stored progress), oldest first,
-    only of `episode_type` if given; returns how many."""
+    only of `episode_type` and of `policy_name` if given; returns how many."""
     from reward_service.oracle import oracle_sketch
 
     count = 0
-    for (episode_id,) in nes.query(UNSKETCHED_SQL, [task, task, episode_type, episode_type, limit]).rows:
+    for (episode_id,) in nes.query(UNSKETCHED_SQL, [task, task, episode_type, episode_type, policy_name, policy_name, limit]).rows:
         steps = nes.fetch_episode(episode_id).steps
         for a in range(annotators):
             values = oracle_sketch(steps.progress, episode_id, f"oracle-{a}", success=steps.env_success)
@@ -93,7 +96,7 @@ def oracle_main(args: argparse.Namespace) -> int:
         nes = NesClient(session, Keys(args.namespace))
         while True:
             try:
-                n = sketch_with_oracle(nes, args.task, args.annotators, args.limit, args.episode_type)
+                n = sketch_with_oracle(nes, args.task, args.annotators, args.limit, args.episode_type, args.policy_name)
             except NesError as e:
                 if not args.follow:
                     raise

@@ -214,7 +214,7 @@ def test_exploration_noise_is_gaussian_seeded_per_episode_and_spares_held_action
     assert not np.array_equal(a, b)
     assert (a[:, [3, 4]] == 0).all()  # held actions stay held
     assert a.min() >= -1 and a.max() <= 1
-    inside = np.abs(base[:, [0, 1, 2, 5, 6]]) < 0.5  # far from the clip: the noise is untouched there
+    inside = np.abs(base[:, [0, 1, 2, 5, 6]]) < 0.3  # the clip needs > 2.3 sigma of noise here: about 1% of steps
     noise = (a - base)[:, [0, 1, 2, 5, 6]][inside]
     assert noise.size > 500 and abs(noise.mean()) < 0.05 and abs(noise.std() - 0.3) < 0.03
     np.testing.assert_array_equal(episode(experiment.eval_policy(learner, exploration_noise=0.0), 5), base)

@@ -253,6 +253,25 @@ def test_return_filter_clones_the_behaviour_that_paid_off(return_filter):
         AgentConfig(bc_alpha=1.0, bc_q_filter=True, bc_return_filter=True)
 
 
+def test_return_filter_judges_each_step_by_its_n_step_return_against_the_targets_value():
+    """n = 2 on 5-step sequences without terminals: the share cloned is, by hand from the target networks,
+    mean over t < 3 of 1[r_t + g r_{t+1} + g^2 V'(x_{t+2}) > V'(x_t)]; the last 2 steps are never judged."""
+    config = tiny_config(bc_alpha=0.01, bc_return_filter=True, target_update_period=1000, discount=0.9)
+    learner = D4PGLearner(config, seed=4)
+    batch = random_batch(config, b=16, t=5, seed=5)
+    obs = {k: torch.as_tensor(v) for k, v in batch["observation"].items()}
+    with torch.no_grad():
+        values = learner._q(learner.target_critic.eval()(obs, batch["action"],
+                                                          eval_actions=learner.target_policy.eval()(obs)))  # (B, 5)
+    r = batch["reward"]
+    want = (r[:, :3] + 0.9 * r[:, 1:4] + 0.81 * values[:, 2:] > values[:, :3]).float().mean()
+    shifted = (r[:, :3] + 0.9 * r[:, 1:4] + 0.81 * values[:, 1:4] > values[:, :3]).float().mean()
+    assert want != shifted  # the check below tells the right bootstrap state from its neighbour
+    assert learner.step(batch)["bc_kept"] == pytest.approx(float(want))
+    with pytest.raises(ValueError, match="need bc_alpha > 0"):
+        AgentConfig(bc_return_filter=True)
+
+
 def chain_batch(gen: torch.Generator, b: int = 64) -> dict:
     """Two-step episodes: x_0 (reward 0, discount 1), then x_1 (reward r(a_1), terminal); step 2 is padding.
 

@@ -45,10 +45,10 @@ def test_a_lingering_learner_serves_late_actors_and_the_oracle_sketches_their_ep
 
 def test_exploration_noise_is_refused_for_other_policies(tmp_path):
     c = Cluster(tmp_path)
-    for policy, noise in (("expert", "0.3"), ("agent:reach", "1.5"), ("online:reach", "0.2")):
-        proc = c.actor("x", 1, "--exploration-noise", noise, policy=policy)
+    for i, (policy, noise) in enumerate((("expert", "0.3"), ("agent:reach", "1.5"), ("online:reach", "0.2"))):
+        proc = c.actor(f"x{i}", 1, "--exploration-noise", noise, policy=policy)
         assert proc.wait(timeout=60) == 2
-        assert "bad settings" in c.log("x") and "exploration" in c.log("x")
+        assert "bad settings" in c.log(f"x{i}") and "exploration" in c.log(f"x{i}")
 
 
 def test_the_iterate_script_runs_one_turn_of_the_loop(tmp_path):

@@ -169,6 +169,8 @@ class AgentConfig:
             raise ValueError(f"bc_alpha must be finite and >= 0, got {self.bc_alpha}")
         if self.bc_q_filter and self.bc_return_filter:
             raise ValueError("choose one of bc_q_filter and bc_return_filter")
+        if (self.bc_q_filter or self.bc_return_filter) and self.bc_alpha == 0:
+            raise ValueError("bc_q_filter and bc_return_filter filter the BC term: they need bc_alpha > 0")
         if not 0.0 <= self.logit_noise < 10.0:
             raise ValueError(f"logit_noise must be in [0, 10), got {self.logit_noise}")
 

@@ -52,6 +52,7 @@ def policy_from_weights(weights: PolicyWeights, max_bytes: int = MAX_WEIGHTS_BYT
 
 
 def checked_noise(sigma: float) -> float:
+    """`sigma` as the exploration noise, or ValueError outside [0, 1] (actions live in [-1, 1])."""
     if not 0.0 <= sigma <= 1.0:
         raise ValueError(f"exploration_noise must be in [0, 1], got {sigma}")
     return float(sigma)
