@@ -25,4 +25,5 @@ def to_learner_batch(batch: TrainingBatch) -> dict:
         "reward": shift(batch.reward) * mask,
         "discount": shift(batch.discount) * mask + (1 - mask),  # padding never terminates
         "mask": mask,
+        "task_rows": batch.task_rows,  # rows 0 .. task_rows - 1 came from the task's subset
     }

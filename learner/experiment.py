@@ -96,6 +96,8 @@ class RunSettings:
     """With bc_alpha > 0: clone only the data's actions the critic rates above the policy's (AgentConfig.bc_q_filter)."""
     bc_return_filter: bool = False
     """With bc_alpha > 0: clone only the data's actions whose n-step return beats V'(x) (AgentConfig.bc_return_filter)."""
+    bc_task_rows: bool = False
+    """With bc_alpha > 0: clone only each batch's task-subset rows; the critic learns from all (AgentConfig.bc_task_rows)."""
     cql_alpha: float = 0.0
     """0: the paper's critic; > 0: CQL(H)'s conservative penalty with this weight (AgentConfig.cql_alpha), outside the paper."""
     state_inputs: str = "raw"
@@ -145,7 +147,7 @@ def agent_config_for(s: RunSettings) -> AgentConfig:
                        discount=s.discount, actor_lr=s.actor_lr, critic_lr=s.critic_lr,
                        target_update_period=s.target_update_period, v_min=s.v_min, v_max=s.v_max,
                        torso_dim=s.torso_dim, core_dim=s.core_dim, bc_alpha=s.bc_alpha, bc_q_filter=s.bc_q_filter,
-                       bc_return_filter=s.bc_return_filter, cql_alpha=s.cql_alpha, normalise_inputs=s.normalise_inputs,
+                       bc_return_filter=s.bc_return_filter, bc_task_rows=s.bc_task_rows, cql_alpha=s.cql_alpha, normalise_inputs=s.normalise_inputs,
                        state_inputs=s.state_inputs, held_actions=tuple(int(i) for i in s.held_actions.split(",") if i.strip()))
 
 

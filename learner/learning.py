@@ -7,6 +7,7 @@ A batch is a dict of (B, T, ...) tensors from the sequence sampler:
     "reward":      (B, T)         r_t, received after a_t
     "discount":    (B, T)         dm_env d_t after a_t: 0 at a true terminal, 1 otherwise (also at truncation)
     "mask":        (B, T)         optional; 1 where the transition at t is real, 0 at padding (learner/data.py)
+    "task_rows":   int            optional; rows 0 .. task_rows - 1 are the task subset's (needed by bc_task_rows)
 
 One step: the target policy and critic, unrolled from a zero state over the whole sequence, give the
 bootstrap at x_{t+n}; the online critic is trained towards the n-step target of every step t < T - n
@@ -47,6 +48,19 @@ def _to_tensors(batch: Batch) -> tuple[dict[str, torch.Tensor], torch.Tensor, to
             f"{tuple(reward.shape)}, {tuple(discount.shape)}, {tuple(mask.shape)}"
         )
     return obs, action, reward, discount, mask
+
+
+def task_row_weights(task_rows: int | None, mask: torch.Tensor) -> torch.Tensor:
+    """(B, T) weights that turn a mean over the mask's rows into a mean over the task rows' (rows 0 ..
+    task_rows - 1): n_mask / n_task_mask there, 0 elsewhere. ValueError without task rows to clone."""
+    if task_rows is None or not 0 < int(task_rows) <= mask.shape[0]:
+        raise ValueError(f"bc_task_rows needs a batch with 1..{mask.shape[0]} task rows, got task_rows={task_rows}")
+    rows = torch.zeros_like(mask)
+    rows[: int(task_rows)] = 1.0
+    task_mask = float((rows * mask).sum())
+    if task_mask == 0:
+        raise ValueError("bc_task_rows: the batch's task rows are all padding")
+    return rows * (float(mask.sum()) / task_mask)
 
 
 class D4PGLearner:
@@ -142,9 +156,13 @@ class D4PGLearner:
                 kept = losses.return_filter_weights(returns, bootstrap, values[:, n:], values[:, :width]) * valid
                 weights = torch.cat((kept, torch.zeros_like(mask[:, width:])), dim=1).reshape(-1)
                 judged = torch.cat((valid, torch.zeros_like(mask[:, width:])), dim=1)  # the last n: never cloned
+            bc_weights = weights
+            if cfg.bc_task_rows:
+                rows = task_row_weights(batch.get("task_rows"), mask).reshape(-1)
+                bc_weights = rows if weights is None else weights * rows
             actor_loss = losses.bc_regularised_actor_loss(q_policy.reshape(-1), policy_action.reshape(-1, a_dim),
                                                           action.reshape(-1, a_dim), cfg.bc_alpha, mask.reshape(-1),
-                                                          weights)
+                                                          bc_weights)
         else:
             actor_loss = losses.dpg_actor_loss(q_policy.reshape(-1), mask.reshape(-1))
         self.policy_optimizer.zero_grad(set_to_none=True)

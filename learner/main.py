@@ -29,6 +29,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--bc-q-filter", action="store_true", help="with --bc-alpha: clone only actions the critic rates higher")
     p.add_argument("--bc-return-filter", action="store_true",
                    help="with --bc-alpha: clone only actions whose observed n-step return beats the state's value")
+    p.add_argument("--bc-task-rows", action="store_true",
+                   help="with --bc-alpha: clone only the batch's task-subset rows (the critic still sees all)")
     p.add_argument("--cql-alpha", type=float, default=0.0, help="> 0: CQL(H)'s conservative critic penalty (not the paper's)")
     p.add_argument("--linger", action="store_true",
                    help="after --steps, keep serving the last weights to actors until stopped (collecting agent data)")
@@ -49,7 +51,7 @@ def agent_config(args: argparse.Namespace):
     return AgentConfig(recurrent=args.recurrent, distributional=not args.no_distributional,
                        batch_size=args.batch_size, sequence_length=args.sequence_length,
                        state_inputs=args.state_inputs, bc_alpha=args.bc_alpha, bc_q_filter=args.bc_q_filter,
-                       bc_return_filter=args.bc_return_filter,
+                       bc_return_filter=args.bc_return_filter, bc_task_rows=args.bc_task_rows,
                        cql_alpha=args.cql_alpha)
 
 

@@ -23,3 +23,4 @@ def test_rewards_and_discounts_follow_the_action():
     assert out["mask"][:, -1].tolist() == [0, 0, 0]
     assert out["action"].flags.writeable and out["observation"]["proprio"].flags.writeable
     np.testing.assert_array_equal(out["observation"]["front_left"], tb.observations["front_left"])
+    assert out["task_rows"] == tb.task_rows  # which rows bc_task_rows clones

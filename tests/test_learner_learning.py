@@ -272,6 +272,52 @@ def test_return_filter_judges_each_step_by_its_n_step_return_against_the_targets
         AgentConfig(bc_return_filter=True)
 
 
+def task_and_other_batch(gen: torch.Generator, b: int = 64, task_rows: int = 16) -> dict:
+    """Two-behaviour rows from one state (two_behaviour_batch), ordered as the sampler orders them: the
+    first task_rows rows take GOOD_ACTION (the task's subset), the others its negation."""
+    batch = two_behaviour_batch(gen, b)
+    sign = torch.where(torch.arange(b) < task_rows, 1.0, -1.0)[:, None, None]
+    batch["action"] = (sign * GOOD_ACTION + 0.05 * torch.randn(b, 2, 7, generator=gen)).clamp(-1, 1)
+    return {**batch, "task_rows": task_rows}
+
+
+@pytest.mark.parametrize("task_rows_only", [False, True])
+def test_bc_task_rows_clones_the_task_subset_only(task_rows_only):
+    """Near-pure BC on batches whose task rows (a quarter) act GOOD_ACTION and the rest its negation: all
+    rows clone the mixture's weighted mean (-GOOD_ACTION / 2); bc_task_rows clones GOOD_ACTION."""
+    config = AgentConfig(recurrent=False, n_step=1, sequence_length=2, v_min=-1.5, v_max=1.5, embed_dim=16,
+                         torso_dim=32, core_dim=32, actor_lr=1e-3, critic_lr=1e-3, target_update_period=10,
+                         bc_alpha=0.01, bc_task_rows=task_rows_only)
+    learner = D4PGLearner(config, seed=0)
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(300):
+        learner.step(task_and_other_batch(gen))
+    with torch.no_grad():
+        action = learner.policy(two_behaviour_batch(gen, b=4)["observation"])[0, 0]
+    want = GOOD_ACTION if task_rows_only else -GOOD_ACTION / 2
+    assert (action - want).abs().max() < 0.15, action
+
+
+def test_bc_task_rows_averages_the_clone_term_over_the_task_rows():
+    """With a negligible DPG term the first step's actor loss is, by hand, the mean over the unpadded
+    task rows of mean_i (pi(x)_i - a_i)^2; a batch without task rows is a clear error."""
+    config = tiny_config(bc_alpha=1e-9, bc_task_rows=True)
+    learner = D4PGLearner(config, seed=1)
+    batch = random_batch(config, b=6, t=5, seed=2)
+    batch["mask"][1, 3:] = 0.0  # padding inside the task rows
+    batch["task_rows"] = 2
+    with torch.no_grad():
+        sq = ((learner.policy(batch["observation"]) - batch["action"]) ** 2).mean(-1)  # (B, T)
+    want = (sq[:2] * batch["mask"][:2]).sum() / batch["mask"][:2].sum()
+    assert learner.step(batch)["actor_loss"] == pytest.approx(float(want), rel=1e-5)
+    for task_rows in (None, 0, 7):
+        bad = {**batch, "task_rows": task_rows}
+        with pytest.raises(ValueError, match="task rows"):
+            learner.step(bad)
+    with pytest.raises(ValueError, match="needs bc_alpha > 0"):
+        AgentConfig(bc_task_rows=True)
+
+
 def chain_batch(gen: torch.Generator, b: int = 64) -> dict:
     """Two-step episodes: x_0 (reward 0, discount 1), then x_1 (reward r(a_1), terminal); step 2 is padding.
 

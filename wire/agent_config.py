@@ -116,6 +116,10 @@ class AgentConfig:
     V'(x) = Q'(x, pi'(x)) (learner.losses.return_filter_weights). Unlike bc_q_filter it judges the
     action by what followed it in the data, not by the critic's Q of it (CRR's binary filter with a
     one-sample advantage)."""
+    bc_task_rows: bool = False
+    """With bc_alpha > 0: the clone term averages over the batch's task rows only (the first
+    `task_rows` rows, drawn from the target task's subset), while the critic and the DPG term still
+    learn from every row: clone the task's data, evaluate actions on all of it. False: clone every row."""
     cql_alpha: float = 0.0
     """0: the paper's critic. > 0: adds cql_alpha * CQL(H)'s penalty (learner.losses.conservative_penalty),
     in units of the value support's width v_max - v_min, to the critic loss: an offline regulariser
@@ -171,6 +175,8 @@ class AgentConfig:
             raise ValueError("choose one of bc_q_filter and bc_return_filter")
         if (self.bc_q_filter or self.bc_return_filter) and self.bc_alpha == 0:
             raise ValueError("bc_q_filter and bc_return_filter filter the BC term: they need bc_alpha > 0")
+        if self.bc_task_rows and self.bc_alpha == 0:
+            raise ValueError("bc_task_rows limits the BC term to the task rows: it needs bc_alpha > 0")
         if not 0.0 <= self.logit_noise < 10.0:
             raise ValueError(f"logit_noise must be in [0, 10), got {self.logit_noise}")
 
