@@ -475,7 +475,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     t.add_argument("--data-dir", type=Path, required=True, help="the store (learner/build_store.sh)")
     t.add_argument("--out", type=Path, required=True)
     t.add_argument("--eval-every", type=int, default=1000, help="updates between normal-set evaluations")
-    t.add_argument("--eval-repeats", type=int, default=1, help="seeds per condition in the final evaluation")
+    t.add_argument("--eval-repeats", type=int, default=1, help="seeds per condition in the final evaluation (a noise-free policy in the deterministic cage repeats the same episode)")
     t.add_argument("--eval-conditions", type=int, default=10, choices=range(1, 11), metavar="1..10",
                    help="conditions per set (default all 10; fewer only for smoke runs)")
     defaults = RunSettings()

@@ -14,7 +14,8 @@
 #    annotators each), `flywheel reward` retrains TASK's reward model once RETRAIN new sketches are in and
 #    annotates every stored episode with the newest model; the phase ends when no episode lacks it.
 # The store then holds the agent's episodes (episode_type 'agent', policy version = the run's updates),
-# and iteration k + 1 trains on all of it. TRAIN_FLAGS are passed to every training run.
+# and iteration k + 1 trains on all of it. TRAIN_FLAGS are passed to every training run, and TASK_FILTER (an SQL
+# condition, e.g. "task = 'lift_green' AND complete AND episode_type <> 'random_watcher'") as its --task-filter.
 set -euo pipefail
 STORE=${1:?usage: learner/iterate.sh STORE OUT [ITERATIONS]}
 OUT=${2:?usage: learner/iterate.sh STORE OUT [ITERATIONS]}
@@ -27,6 +28,7 @@ NOISE=${NOISE:-0.3}
 SKETCH=${SKETCH:-30}
 RETRAIN=${RETRAIN:-50}
 STEPS=${STEPS:-6000}
+TASK_FILTER=${TASK_FILTER:-}
 TRAIN_FLAGS=${TRAIN_FLAGS---torso-dim 128 --core-dim 128 --actor-lr 3e-4 --critic-lr 3e-4 --normalise-inputs}
 PORT=${PORT:-7462}
 NS=${NS:-loop}
@@ -54,7 +56,7 @@ for k in $(seq "$FIRST" "$ITERATIONS"); do
   echo "== iteration $k: train on $(query "SELECT count(*) || ' episodes, ' || sum(num_steps) || ' steps' FROM episodes WHERE complete")"
   # shellcheck disable=SC2086
   nice -n 10 "$PY" -m learner.experiment train --data-dir "$STORE" --task "$TASK" --ablation full --steps "$STEPS" \
-    --eval-every 1000 --seed 0 $TRAIN_FLAGS --out "$run" >"$run.log" 2>&1
+    --eval-every 1000 --seed 0 $TRAIN_FLAGS ${TASK_FILTER:+--task-filter "$TASK_FILTER"} --out "$run" >"$run.log" 2>&1
   tail -n 3 "$run.log"
 
   rm -rf "$run/serve"; cp -r "$run/checkpoint" "$run/serve"

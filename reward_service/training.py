@@ -190,7 +190,7 @@ def validation_loss(model: RewardNet, examples: Sequence[RewardExample], constan
         if ex.episode_id not in predictions:
             predictions[ex.episode_id] = predict_rewards(model, ex.observations)
         reward = torch.as_tensor(predictions[ex.episode_id])
-        losses.append(float(sketch_loss(reward, torch.as_tensor(ex.sketch), constants=constants)["loss"]))
+        losses.append(float(sketch_loss(reward, torch.tensor(ex.sketch), constants=constants)["loss"]))
     return float(np.mean(losses))
 
 

@@ -4,6 +4,7 @@ noise, and the oracle sketches only the agent's episodes (`--episode-type agent`
 
 from __future__ import annotations
 
+import json
 import re
 
 import pytest
@@ -74,12 +75,15 @@ def test_the_iterate_script_runs_one_turn_of_the_loop(tmp_path):
     flywheel = Path(sys.executable).parent / "flywheel"
     env = {**os.environ, "MUJOCO_GL": "egl", "FW": str(flywheel), "PY": sys.executable, "PORT": str(c.port),
            "NS": "loop", "STEPS": "3", "EPISODES": "2", "ACTORS": "1", "SKETCH": "2", "RETRAIN": "4",
-           "TRAIN_FLAGS": "--torso-dim 8 --core-dim 8 --batch-size 4 --sequence-length 8 --eval-conditions 1"}
+           "TRAIN_FLAGS": "--torso-dim 8 --core-dim 8 --batch-size 4 --sequence-length 8 --eval-conditions 1 "
+                          "--bc-alpha 0.05 --bc-task-rows",
+           "TASK_FILTER": "task = 'lift_green' AND complete AND episode_type <> 'random_watcher'"}
     done = subprocess.run(["bash", "learner/iterate.sh", str(c.data_dir), str(tmp_path / "loop"), "1"], cwd=ROOT,
                           env=env, capture_output=True, text=True, timeout=400)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert re.search(r"iteration 1: normal \d+%, hard \d+%, unseen \d+% \| mean Q of data [\d.]+", done.stdout)
-    assert (tmp_path / "loop" / "iter-1" / "metrics.json").exists()
+    settings = json.loads((tmp_path / "loop" / "iter-1" / "metrics.json").read_text())["settings"]
+    assert settings["task_filter"] == env["TASK_FILTER"] and settings["bc_task_rows"]  # one SQL word, not split
     rows = c.rows("SELECT policy_name, policy_version, count(*) FROM episodes WHERE episode_type = 'agent' GROUP BY 1, 2")
     assert rows == [("loop-1", 3, 2)]  # served at the run's 3 updates
     sketched = c.rows("SELECT e.episode_type, count(*) FROM reward_sketches s JOIN episodes e USING (episode_id) "
