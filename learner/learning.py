@@ -99,6 +99,8 @@ class D4PGLearner:
         """One update of critic then actor on a batch of sequences; returns scalar metrics."""
         cfg = self.config
         obs, action, reward, discount, mask = _to_tensors(batch)
+        # checked before any update, so that a bad batch leaves the learner as it was
+        rows = task_row_weights(batch.get("task_rows"), mask).reshape(-1) if cfg.bc_task_rows else None
         n = cfg.n_step
         t_len = action.shape[1]
         if t_len <= n:
@@ -156,10 +158,7 @@ class D4PGLearner:
                 kept = losses.return_filter_weights(returns, bootstrap, values[:, n:], values[:, :width]) * valid
                 weights = torch.cat((kept, torch.zeros_like(mask[:, width:])), dim=1).reshape(-1)
                 judged = torch.cat((valid, torch.zeros_like(mask[:, width:])), dim=1)  # the last n: never cloned
-            bc_weights = weights
-            if cfg.bc_task_rows:
-                rows = task_row_weights(batch.get("task_rows"), mask).reshape(-1)
-                bc_weights = rows if weights is None else weights * rows
+            bc_weights = weights if rows is None else rows if weights is None else weights * rows
             actor_loss = losses.bc_regularised_actor_loss(q_policy.reshape(-1), policy_action.reshape(-1, a_dim),
                                                           action.reshape(-1, a_dim), cfg.bc_alpha, mask.reshape(-1),
                                                           bc_weights)
@@ -177,7 +176,7 @@ class D4PGLearner:
 
         q_data = self._q(online_out.detach())
         extra = {} if cql is None else {"cql_penalty": cql.item()}
-        if weights is not None:  # the share of the rows the filter judged that it cloned
+        if weights is not None:  # the share of the rows the filter judged that it cloned (all rows, task or not)
             extra["bc_kept"] = float(losses.masked_mean(weights.reshape(mask.shape), judged))
         return {
             **extra,

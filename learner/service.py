@@ -102,6 +102,7 @@ class LearnerService:
             log.info("learner: resumed run %s at step %d", self.learner.run_id, self.learner.steps)
         self.metrics: dict[str, float] = {}
         self.published = 0
+        self._published_step: int | None = None  # the learner step of the last broadcast
         self._latest: bytes | None = None
         self._publisher = declare_data_publisher(session, self.keys.policy(config.policy_name))
         self._queryable = session.declare_queryable(self.keys.policy(config.policy_name), self._on_latest)
@@ -132,6 +133,7 @@ class LearnerService:
         self._latest = payload
         self._publisher.put(payload)
         self.published += 1
+        self._published_step = self.learner.steps
         self.telemetry.learner_published(self.learner.steps, weights.version)
         try:
             self.nes.record(weights)  # the policies table: lineage queryable by SQL
@@ -182,7 +184,7 @@ class LearnerService:
     def run(self, stop: threading.Event) -> None:
         while not stop.is_set() and not self.done():
             self.step()
-        if self.learner.steps % self.config.publish_every or (self.config.linger and not self.published):
+        if self._published_step != self.learner.steps:
             self.publish()  # what was learned since the last broadcast is kept, and sent (and served, lingering)
         if self.config.linger and not stop.is_set():
             self.stream.close()  # no more batches: only late joiners' queries from here on

@@ -273,8 +273,9 @@ def test_return_filter_judges_each_step_by_its_n_step_return_against_the_targets
 
 
 def task_and_other_batch(gen: torch.Generator, b: int = 64, task_rows: int = 16) -> dict:
-    """Two-behaviour rows from one state (two_behaviour_batch), ordered as the sampler orders them: the
-    first task_rows rows take GOOD_ACTION (the task's subset), the others its negation."""
+    """One-step rows from one state, ordered as the sampler orders them: the first task_rows rows take
+    GOOD_ACTION (the task's subset), the others its negation (rewards as two_behaviour_batch drew them,
+    unrelated to the actions: the test is near-pure BC)."""
     batch = two_behaviour_batch(gen, b)
     sign = torch.where(torch.arange(b) < task_rows, 1.0, -1.0)[:, None, None]
     batch["action"] = (sign * GOOD_ACTION + 0.05 * torch.randn(b, 2, 7, generator=gen)).clamp(-1, 1)
@@ -310,10 +311,13 @@ def test_bc_task_rows_averages_the_clone_term_over_the_task_rows():
         sq = ((learner.policy(batch["observation"]) - batch["action"]) ** 2).mean(-1)  # (B, T)
     want = (sq[:2] * batch["mask"][:2]).sum() / batch["mask"][:2].sum()
     assert learner.step(batch)["actor_loss"] == pytest.approx(float(want), rel=1e-5)
+    before = {k: v.clone() for k, v in learner.critic.state_dict().items()}
     for task_rows in (None, 0, 7):
         bad = {**batch, "task_rows": task_rows}
         with pytest.raises(ValueError, match="task rows"):
             learner.step(bad)
+    assert learner.steps == 1  # a refused batch updates nothing
+    assert all(torch.equal(v, learner.critic.state_dict()[k]) for k, v in before.items())
     with pytest.raises(ValueError, match="needs bc_alpha > 0"):
         AgentConfig(bc_task_rows=True)
 

@@ -32,7 +32,11 @@ def test_a_lingering_learner_serves_late_actors_and_the_oracle_sketches_their_ep
         rows = c.rows("SELECT policy_version, count(*) FROM episodes WHERE episode_type = 'agent' GROUP BY 1")
         assert rows == [(10, 4)]
 
-        sketched = c.run_cli("oracle-sketch", "--task", "reach", "--annotators", "2", "--episode-type", "agent")
+        other = c.run_cli("oracle-sketch", "--task", "reach", "--annotators", "2", "--episode-type", "agent",
+                          "--policy-name", "another-policy")  # iterate.sh sketches only its own generation's
+        assert other.returncode == 0 and "0 sketches stored" in other.stdout, other.stdout + other.stderr
+        sketched = c.run_cli("oracle-sketch", "--task", "reach", "--annotators", "2", "--episode-type", "agent",
+                             "--policy-name", "reach")
         assert sketched.returncode == 0, sketched.stderr
         assert "8 sketches stored" in sketched.stdout
         types = c.rows("SELECT DISTINCT e.episode_type FROM reward_sketches s JOIN episodes e USING (episode_id)")
