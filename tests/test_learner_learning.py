@@ -230,19 +230,25 @@ def two_behaviour_batch(gen: torch.Generator, b: int = 64) -> dict:
     }
 
 
+def near_bc_action(make_batch, **bc_flags) -> tuple[torch.Tensor, dict]:
+    """A feed-forward learner with bc_alpha 0.01 (near-pure BC) and `bc_flags`, 300 steps on
+    make_batch(gen) batches of one state: its action in that state, and the last step's metrics."""
+    config = AgentConfig(recurrent=False, n_step=1, sequence_length=2, v_min=-1.5, v_max=1.5, embed_dim=16,
+                         torso_dim=32, core_dim=32, actor_lr=1e-3, critic_lr=1e-3, target_update_period=10,
+                         bc_alpha=0.01, **bc_flags)
+    learner = D4PGLearner(config, seed=0)
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(300):
+        metrics = learner.step(make_batch(gen))
+    with torch.no_grad():
+        return learner.policy(two_behaviour_batch(gen, b=4)["observation"])[0, 0], metrics
+
+
 @pytest.mark.parametrize("return_filter", [False, True])
 def test_return_filter_clones_the_behaviour_that_paid_off(return_filter):
     """Near-pure BC on a 50/50 mixture clones its mean (about 0); with the return filter it clones the
     half whose return beat V'(x) (the rewarded action). bc_kept is the share of rows cloned."""
-    config = AgentConfig(recurrent=False, n_step=1, sequence_length=2, v_min=-1.5, v_max=1.5, embed_dim=16,
-                         torso_dim=32, core_dim=32, actor_lr=1e-3, critic_lr=1e-3, target_update_period=10,
-                         bc_alpha=0.01, bc_return_filter=return_filter)
-    learner = D4PGLearner(config, seed=0)
-    gen = torch.Generator().manual_seed(0)
-    for _ in range(300):
-        metrics = learner.step(two_behaviour_batch(gen))
-    with torch.no_grad():
-        action = learner.policy(two_behaviour_batch(gen, b=4)["observation"])[0, 0]
+    action, metrics = near_bc_action(two_behaviour_batch, bc_return_filter=return_filter)
     if return_filter:
         assert (action - GOOD_ACTION).abs().max() < 0.15, action
         assert 0.3 < metrics["bc_kept"] < 0.7  # the rewarded half, about
@@ -286,15 +292,7 @@ def task_and_other_batch(gen: torch.Generator, b: int = 64, task_rows: int = 16)
 def test_bc_task_rows_clones_the_task_subset_only(task_rows_only):
     """Near-pure BC on batches whose task rows (a quarter) act GOOD_ACTION and the rest its negation: all
     rows clone the mixture's weighted mean (-GOOD_ACTION / 2); bc_task_rows clones GOOD_ACTION."""
-    config = AgentConfig(recurrent=False, n_step=1, sequence_length=2, v_min=-1.5, v_max=1.5, embed_dim=16,
-                         torso_dim=32, core_dim=32, actor_lr=1e-3, critic_lr=1e-3, target_update_period=10,
-                         bc_alpha=0.01, bc_task_rows=task_rows_only)
-    learner = D4PGLearner(config, seed=0)
-    gen = torch.Generator().manual_seed(0)
-    for _ in range(300):
-        learner.step(task_and_other_batch(gen))
-    with torch.no_grad():
-        action = learner.policy(two_behaviour_batch(gen, b=4)["observation"])[0, 0]
+    action, _ = near_bc_action(task_and_other_batch, bc_task_rows=task_rows_only)
     want = GOOD_ACTION if task_rows_only else -GOOD_ACTION / 2
     assert (action - want).abs().max() < 0.15, action
 
