@@ -97,7 +97,8 @@ class RunSettings:
     bc_return_filter: bool = False
     """With bc_alpha > 0: clone only the data's actions whose n-step return beats V'(x) (AgentConfig.bc_return_filter)."""
     bc_task_rows: bool = False
-    """With bc_alpha > 0: clone only each batch's task-subset rows; the critic learns from all (AgentConfig.bc_task_rows)."""
+    """With bc_alpha > 0: clone only each batch's task-subset rows; the critic learns from all rows
+    (AgentConfig.bc_task_rows)."""
     cql_alpha: float = 0.0
     """0: the paper's critic; > 0: CQL(H)'s conservative penalty with this weight (AgentConfig.cql_alpha), outside the paper."""
     state_inputs: str = "raw"
@@ -147,7 +148,8 @@ def agent_config_for(s: RunSettings) -> AgentConfig:
                        discount=s.discount, actor_lr=s.actor_lr, critic_lr=s.critic_lr,
                        target_update_period=s.target_update_period, v_min=s.v_min, v_max=s.v_max,
                        torso_dim=s.torso_dim, core_dim=s.core_dim, bc_alpha=s.bc_alpha, bc_q_filter=s.bc_q_filter,
-                       bc_return_filter=s.bc_return_filter, bc_task_rows=s.bc_task_rows, cql_alpha=s.cql_alpha, normalise_inputs=s.normalise_inputs,
+                       bc_return_filter=s.bc_return_filter, bc_task_rows=s.bc_task_rows, cql_alpha=s.cql_alpha,
+                       normalise_inputs=s.normalise_inputs,
                        state_inputs=s.state_inputs, held_actions=tuple(int(i) for i in s.held_actions.split(",") if i.strip()))
 
 
@@ -475,7 +477,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     t.add_argument("--data-dir", type=Path, required=True, help="the store (learner/build_store.sh)")
     t.add_argument("--out", type=Path, required=True)
     t.add_argument("--eval-every", type=int, default=1000, help="updates between normal-set evaluations")
-    t.add_argument("--eval-repeats", type=int, default=1, help="seeds per condition in the final evaluation (a noise-free policy in the deterministic cage repeats the same episode)")
+    t.add_argument("--eval-repeats", type=int, default=1,
+                   help="seeds per condition in the final evaluation (a noise-free policy in the deterministic "
+                        "cage repeats the same episode)")
     t.add_argument("--eval-conditions", type=int, default=10, choices=range(1, 11), metavar="1..10",
                    help="conditions per set (default all 10; fewer only for smoke runs)")
     defaults = RunSettings()

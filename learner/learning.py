@@ -158,7 +158,9 @@ class D4PGLearner:
                 kept = losses.return_filter_weights(returns, bootstrap, values[:, n:], values[:, :width]) * valid
                 weights = torch.cat((kept, torch.zeros_like(mask[:, width:])), dim=1).reshape(-1)
                 judged = torch.cat((valid, torch.zeros_like(mask[:, width:])), dim=1)  # the last n: never cloned
-            bc_weights = weights if rows is None else rows if weights is None else weights * rows
+            bc_weights = weights  # the filter's, then restricted to the task rows
+            if rows is not None:
+                bc_weights = rows if weights is None else weights * rows
             actor_loss = losses.bc_regularised_actor_loss(q_policy.reshape(-1), policy_action.reshape(-1, a_dim),
                                                           action.reshape(-1, a_dim), cfg.bc_alpha, mask.reshape(-1),
                                                           bc_weights)

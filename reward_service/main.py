@@ -80,7 +80,8 @@ def sketch_with_oracle(nes: NesClient, task: str, annotators: int, limit: int, e
     from reward_service.oracle import oracle_sketch
 
     count = 0
-    for (episode_id,) in nes.query(UNSKETCHED_SQL, [task, task, episode_type, episode_type, policy_name, policy_name, limit]).rows:
+    params = [task, task, episode_type, episode_type, policy_name, policy_name, limit]
+    for (episode_id,) in nes.query(UNSKETCHED_SQL, params).rows:
         steps = nes.fetch_episode(episode_id).steps
         for a in range(annotators):
             values = oracle_sketch(steps.progress, episode_id, f"oracle-{a}", success=steps.env_success)
