@@ -48,6 +48,8 @@ from storage_service.schema import (
     SchemaTooNewError,
     current_version,
     migrate,
+    unpack_values,
+    value_summary,
 )
 from wire.messages import EPISODE_ID_RE, EpisodeEnd, EpisodeStart, EpisodeType
 
@@ -172,10 +174,6 @@ def _pack(values: np.ndarray, name: str, *, unit_interval: bool) -> bytes:
     if unit_interval and ((arr < 0) | (arr > 1)).any():
         raise ValueError(f"{name} must lie in [0, 1]")
     return arr.astype("<f4").tobytes()
-
-
-def _unpack(blob: bytes) -> np.ndarray:
-    return np.frombuffer(bytes(blob), dtype="<f4").copy()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -414,7 +412,7 @@ class MetadataStore:
         with self._db.reading() as ex:
             rows = ex("SELECT id, episode_id, annotator, task, step_values, created_time_ns FROM reward_sketches "
                       "WHERE episode_id = ? ORDER BY id", (episode_id,)).fetchall()
-        return [SketchRow(r[0], r[1], r[2], r[3], _unpack(r[4]), r[5]) for r in rows]
+        return [SketchRow(r[0], r[1], r[2], r[3], unpack_values(r[4]), r[5]) for r in rows]
 
     def add_reward_model(self, task: str, version: int, num_sketches: int, metrics: dict) -> bool:
         """Register a trained reward model; False (nothing changes) if (task, version) exists."""
@@ -438,16 +436,17 @@ class MetadataStore:
             self._require_episode(ex, episode_id)
             if ex("SELECT 1 FROM reward_models WHERE task = ? AND version = ?", (task, int(version))).fetchone() is None:
                 raise MetadataError(f"no reward model {task!r} version {version} in the store")
-            cursor = ex("INSERT INTO reward_annotations (episode_id, task, version, step_values, created_time_ns) "
-                        "VALUES (?, ?, ?, ?, ?) ON CONFLICT (episode_id, task, version) DO NOTHING RETURNING version",
-                        (episode_id, task, int(version), blob, time.time_ns()))
+            cursor = ex("INSERT INTO reward_annotations (episode_id, task, version, step_values, created_time_ns, "
+                        "max_value, final_value, mean_value) VALUES (?, ?, ?, ?, ?, ?, ?, ?) "
+                        "ON CONFLICT (episode_id, task, version) DO NOTHING RETURNING version",
+                        (episode_id, task, int(version), blob, time.time_ns(), *value_summary(blob)))
             return cursor.fetchone() is not None
 
     def annotation(self, episode_id: str, task: str, version: int) -> np.ndarray | None:
         with self._db.reading() as ex:
             r = ex("SELECT step_values FROM reward_annotations WHERE episode_id = ? AND task = ? AND version = ?",
                    (episode_id, task, int(version))).fetchone()
-        return _unpack(r[0]) if r else None
+        return unpack_values(r[0]) if r else None
 
     def unannotated_episodes(self, task: str, version: int, limit: int = 1000) -> list[str]:
         """Complete episodes that reward model (task, version) has not annotated yet, oldest first."""

@@ -14,6 +14,8 @@ from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+import numpy as np
+
 
 class MetadataError(Exception):
     """Base of every error the metadata store raises on purpose; `str(e)` is a one-line message."""
@@ -122,8 +124,40 @@ CREATE INDEX reward_annotations_model ON reward_annotations (task, version)
 """
 
 
+# Each annotation's summary as plain columns, so that SQL can slice episodes by what a reward model thinks
+# of them (e.g. "agent episodes the newest lift_green model rates as successes"); `reward_latest` is
+# every task's newest model's annotation. Rows stored before this step are filled in by `_summarise_old`.
+_V3_SUMMARIES = """
+ALTER TABLE reward_annotations ADD COLUMN max_value DOUBLE PRECISION;
+ALTER TABLE reward_annotations ADD COLUMN final_value DOUBLE PRECISION;
+ALTER TABLE reward_annotations ADD COLUMN mean_value DOUBLE PRECISION;
+CREATE INDEX reward_annotations_max ON reward_annotations (task, version, max_value);
+CREATE VIEW reward_latest AS
+SELECT a.episode_id, a.task, a.version, a.max_value, a.final_value, a.mean_value FROM reward_annotations a
+WHERE a.version = (SELECT max(m.version) FROM reward_models m WHERE m.task = a.task)
+"""
+
+
 def _statements(script: str) -> Callable[[Dialect], list[str]]:
     return lambda d: [s.strip().format(blob=d.blob, autoid=d.autoid) for s in script.split(";") if s.strip()]
+
+
+def unpack_values(blob: bytes) -> np.ndarray:
+    """A `step_values` blob (little-endian float32) as a float32 array."""
+    return np.frombuffer(bytes(blob), dtype="<f4").copy()
+
+
+def value_summary(blob: bytes) -> tuple[float, float, float]:
+    """(max, final, mean) of a `step_values` blob, as the summary columns store them."""
+    values = unpack_values(blob).astype(np.float64)
+    return float(values.max()), float(values[-1]), float(values.mean())
+
+
+def _summarise_old(ex: Execute) -> None:
+    rows = ex("SELECT episode_id, task, version, step_values FROM reward_annotations").fetchall()
+    for episode_id, task, version, blob in rows:
+        ex("UPDATE reward_annotations SET max_value = ?, final_value = ?, mean_value = ? "
+           "WHERE episode_id = ? AND task = ? AND version = ?", (*value_summary(blob), episode_id, task, version))
 
 
 @dataclass(frozen=True)
@@ -131,11 +165,14 @@ class Migration:
     version: int
     description: str
     statements: Callable[[Dialect], list[str]]
+    backfill: Callable[[Execute], None] | None = None  # Python run after the statements, in their transaction
 
 
 MIGRATIONS: tuple[Migration, ...] = (
     Migration(1, "episodes, tags, reward sketches, reward models, reward annotations, policies", _statements(_V1_TABLES)),
     Migration(2, "indexes for slicing episodes by task, type, time, success, completeness and tag", _statements(_V2_INDEXES)),
+    Migration(3, "annotation summaries (max, final, mean reward) as columns and the reward_latest view",
+              _statements(_V3_SUMMARIES), _summarise_old),
 )
 assert [m.version for m in MIGRATIONS] == list(range(1, len(MIGRATIONS) + 1)), "migrations must be numbered 1..N"
 SCHEMA_VERSION = MIGRATIONS[-1].version
@@ -194,6 +231,8 @@ def migrate(db: Transactional, migrations: tuple[Migration, ...] = MIGRATIONS) -
                 continue  # another process applied it meanwhile
             for statement in m.statements(db.dialect):
                 ex(statement)
+            if m.backfill is not None:
+                m.backfill(ex)
             ex("INSERT INTO schema_version (version, description, applied_time_ns) VALUES (?, ?, ?)",
                (m.version, m.description, time.time_ns()))
             version = m.version

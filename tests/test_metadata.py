@@ -237,6 +237,36 @@ def test_annotations_once_per_model_version(store):
         store.add_annotation(samples.episode_id(79), "lift_green", 1, values)
 
 
+def test_annotation_summaries_slice_episodes_by_reward(db_url, tmp_path):
+    """Annotations stored before migration 3 get their summary columns filled; new ones get them on insert;
+    `reward_latest` holds each task's newest model's annotations; read-only queries can filter on them."""
+    early, late = np.array([0.1, 0.7, 0.4]), np.array([0.0, 0.2, 0.95, 0.9])
+    with open_metadata(db_url, tmp_path, migrations=MIGRATIONS[:2]) as s:
+        s.record_episodes([row(i) for i in range(3)])
+        s.add_reward_model("lift_green", 1, 10, {})
+        with s._db.transaction() as ex:  # as the code before migration 3 stored them: no summary columns
+            for seed, values in ((0, early), (1, late)):
+                ex("INSERT INTO reward_annotations (episode_id, task, version, step_values, created_time_ns) "
+                   "VALUES (?, ?, ?, ?, ?)", (samples.episode_id(seed), "lift_green", 1, values.astype("<f4").tobytes(), 1))
+    with open_metadata(db_url, tmp_path) as s:
+        assert s.schema_version == SCHEMA_VERSION >= 3
+        rows = s.query("SELECT episode_id, max_value, final_value, mean_value FROM reward_annotations "
+                       "ORDER BY episode_id").rows
+        expected = [(samples.episode_id(0), 0.7, 0.4, 0.4), (samples.episode_id(1), 0.95, 0.9, 0.5125)]
+        assert [r[0] for r in rows] == [e[0] for e in expected]
+        np.testing.assert_allclose([r[1:] for r in rows], [e[1:] for e in expected], rtol=1e-6)  # float32 blobs
+        s.add_reward_model("lift_green", 2, 20, {})
+        s.add_annotation(samples.episode_id(2), "lift_green", 2, late[::-1])
+        s.add_annotation(samples.episode_id(0), "lift_green", 2, early * 0)
+        assert s.query("SELECT max_value, final_value FROM reward_annotations WHERE version = 2 "
+                       "AND episode_id = ?", (samples.episode_id(2),)).rows == [(pytest.approx(0.95), 0.0)]
+        assert s.query("SELECT episode_id, version FROM reward_latest ORDER BY episode_id").rows == [
+            (samples.episode_id(0), 2), (samples.episode_id(2), 2)]
+        rated = s.query("SELECT episode_id FROM episodes WHERE EXISTS (SELECT 1 FROM reward_latest r WHERE "
+                        "r.episode_id = episodes.episode_id AND r.task = 'lift_green' AND r.max_value >= 0.9)").rows
+        assert rated == [(samples.episode_id(2),)]
+
+
 def test_policies(store):
     assert store.latest_policy("sac") is None
     assert store.add_policy("sac", 1, 1000, "a" * 64)

@@ -186,6 +186,27 @@ def test_reward_sources_are_substituted(store):
         env.start_steps[0] + 1]
 
 
+def test_task_subset_by_reward_model_rating(store):
+    """A task filter on `reward_latest`: the task rows are the episodes the newest model rates highly,
+    and a new model's ratings take over at the next refresh."""
+    metadata, data_dir, reach, lift = store
+    n_steps = {eid: metadata.get_episode(eid).num_steps for eid in lift}
+    now = [0.0]
+    rated = ("task = 'lift_green' AND complete AND EXISTS (SELECT 1 FROM reward_latest r WHERE "
+             "r.episode_id = episodes.episode_id AND r.task = 'lift_green' AND r.max_value >= 0.9)")
+    metadata.add_reward_model("lift_green", 1, 3, {})
+    for eid, peak in zip(lift, (0.95, 0.5, 0.2)):
+        metadata.add_annotation(eid, "lift_green", 1, np.linspace(0, peak, n_steps[eid]))
+    sampler = FixedRatioSampler(metadata, data_dir, config(task_filter=rated, refresh_every_s=60), clock=lambda: now[0])
+    task_rows = {e for _ in range(20) for e in sampler.sample().episode_ids[:4]}
+    assert task_rows == {lift[0]}
+    metadata.add_reward_model("lift_green", 2, 6, {})  # v2 rates lift[2] a success; it has not annotated lift[0]
+    metadata.add_annotation(lift[2], "lift_green", 2, np.linspace(0, 1, n_steps[lift[2]]))
+    now[0] = 61.0
+    task_rows = {e for _ in range(20) for e in sampler.sample().episode_ids[:4]}
+    assert task_rows == {lift[2]}
+
+
 def test_new_episodes_join_after_a_refresh(store):
     metadata, data_dir, reach, lift = store
     now = [0.0]
