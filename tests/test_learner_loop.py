@@ -95,3 +95,6 @@ def test_the_iterate_script_runs_one_turn_of_the_loop(tmp_path):
     assert sketched == [("agent", 4), ("scripted", 6)]
     assert c.rows("SELECT max(version), max(num_sketches) FROM reward_models") == [(2, 10)]  # retrained on them
     assert c.rows("SELECT count(*) FROM reward_annotations WHERE version = 2") == [(5,)]  # every episode, anew
+    # the newest model's ratings, as the summary columns the storage service wrote, slice by SQL
+    assert c.rows("SELECT count(*), min(version) FROM reward_latest WHERE max_value >= mean_value "
+                  "AND max_value >= final_value AND mean_value > 0") == [(5, 2)]
