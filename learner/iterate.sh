@@ -16,6 +16,8 @@
 # The store then holds the agent's episodes (episode_type 'agent', policy version = the run's updates),
 # and iteration k + 1 trains on all of it. TRAIN_FLAGS are passed to every training run, and TASK_FILTER (an SQL
 # condition, e.g. "task = 'lift_green' AND complete AND episode_type <> 'random_watcher'") as its --task-filter.
+# To clone only what the newest reward model rates a success, add e.g. "AND EXISTS (SELECT 1 FROM reward_latest r
+# WHERE r.episode_id = episodes.episode_id AND r.task = 'lift_green' AND r.max_value >= 0.9)" (docs/LEARNER.md).
 set -euo pipefail
 STORE=${1:?usage: learner/iterate.sh STORE OUT [ITERATIONS]}
 OUT=${2:?usage: learner/iterate.sh STORE OUT [ITERATIONS]}
