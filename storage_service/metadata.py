@@ -45,8 +45,10 @@ from storage_service.schema import (
     Execute,
     MetadataError,
     Migration,
+    SUMMARIES_VERSION,
     SchemaTooNewError,
     current_version,
+    fill_summaries,
     migrate,
     unpack_values,
     value_summary,
@@ -314,6 +316,9 @@ class MetadataStore:
         self._db = backend
         try:
             self.schema_version = migrate(backend, migrations)
+            if self.schema_version >= SUMMARIES_VERSION:
+                with backend.transaction() as ex:
+                    fill_summaries(ex)
         except BaseException:
             backend.close()
             raise

@@ -126,7 +126,7 @@ CREATE INDEX reward_annotations_model ON reward_annotations (task, version)
 
 # Each annotation's summary as plain columns, so that SQL can slice episodes by what a reward model thinks
 # of them (e.g. "agent episodes the newest lift_green model rates as successes"); `reward_latest` is
-# every task's newest model's annotation. Rows stored before this step are filled in by `_summarise_old`.
+# every task's newest model's annotation. Rows stored before this step are filled in by `fill_summaries`.
 _V3_SUMMARIES = """
 ALTER TABLE reward_annotations ADD COLUMN max_value DOUBLE PRECISION;
 ALTER TABLE reward_annotations ADD COLUMN final_value DOUBLE PRECISION;
@@ -153,11 +153,16 @@ def value_summary(blob: bytes) -> tuple[float, float, float]:
     return float(values.max()), float(values[-1]), float(values.mean())
 
 
-def _summarise_old(ex: Execute) -> None:
-    rows = ex("SELECT episode_id, task, version, step_values FROM reward_annotations").fetchall()
+def fill_summaries(ex: Execute) -> int:
+    """Compute the summary columns of every annotation that lacks them; return how many rows it filled.
+
+    Migration 3 runs it on the rows stored before it. Every writer's open runs it too, for rows that a
+    process still running older code inserted after the migration (they leave the columns NULL)."""
+    rows = ex("SELECT episode_id, task, version, step_values FROM reward_annotations WHERE max_value IS NULL").fetchall()
     for episode_id, task, version, blob in rows:
         ex("UPDATE reward_annotations SET max_value = ?, final_value = ?, mean_value = ? "
            "WHERE episode_id = ? AND task = ? AND version = ?", (*value_summary(blob), episode_id, task, version))
+    return len(rows)
 
 
 @dataclass(frozen=True)
@@ -165,17 +170,19 @@ class Migration:
     version: int
     description: str
     statements: Callable[[Dialect], list[str]]
-    backfill: Callable[[Execute], None] | None = None  # Python run after the statements, in their transaction
+    backfill: Callable[[Execute], object] | None = None  # Python run after the statements, in their transaction
 
 
 MIGRATIONS: tuple[Migration, ...] = (
     Migration(1, "episodes, tags, reward sketches, reward models, reward annotations, policies", _statements(_V1_TABLES)),
     Migration(2, "indexes for slicing episodes by task, type, time, success, completeness and tag", _statements(_V2_INDEXES)),
     Migration(3, "annotation summaries (max, final, mean reward) as columns and the reward_latest view",
-              _statements(_V3_SUMMARIES), _summarise_old),
+              _statements(_V3_SUMMARIES), fill_summaries),
 )
 assert [m.version for m in MIGRATIONS] == list(range(1, len(MIGRATIONS) + 1)), "migrations must be numbered 1..N"
 SCHEMA_VERSION = MIGRATIONS[-1].version
+SUMMARIES_VERSION = 3
+"""The migration that added the annotation summary columns."""
 
 
 # ---------------------------------------------------------------------------------------------

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import re
 
+import numpy as np
 import pytest
 
 from tests.cluster import Cluster, wait_for
@@ -95,6 +96,10 @@ def test_the_iterate_script_runs_one_turn_of_the_loop(tmp_path):
     assert sketched == [("agent", 4), ("scripted", 6)]
     assert c.rows("SELECT max(version), max(num_sketches) FROM reward_models") == [(2, 10)]  # retrained on them
     assert c.rows("SELECT count(*) FROM reward_annotations WHERE version = 2") == [(5,)]  # every episode, anew
-    # the newest model's ratings, as the summary columns the storage service wrote, slice by SQL
-    assert c.rows("SELECT count(*), min(version) FROM reward_latest WHERE max_value >= mean_value "
-                  "AND max_value >= final_value AND mean_value > 0") == [(5, 2)]
+    # the newest model's ratings: the summary columns the storage service wrote are those of the stored values
+    rated = c.rows("SELECT a.step_values, r.version, r.max_value, r.final_value, r.mean_value FROM reward_latest r "
+                   "JOIN reward_annotations a USING (episode_id, task, version)")
+    assert len(rated) == 5 and {r[1] for r in rated} == {2}
+    for blob, _, *summary in rated:
+        values = np.frombuffer(blob, dtype="<f4").astype(np.float64)
+        assert summary == pytest.approx([values.max(), values[-1], values.mean()], rel=1e-6)

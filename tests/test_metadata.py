@@ -258,13 +258,21 @@ def test_annotation_summaries_slice_episodes_by_reward(db_url, tmp_path):
         s.add_reward_model("lift_green", 2, 20, {})
         s.add_annotation(samples.episode_id(2), "lift_green", 2, late[::-1])
         s.add_annotation(samples.episode_id(0), "lift_green", 2, early * 0)
-        assert s.query("SELECT max_value, final_value FROM reward_annotations WHERE version = 2 "
-                       "AND episode_id = ?", (samples.episode_id(2),)).rows == [(pytest.approx(0.95), 0.0)]
+        assert s.query("SELECT max_value, final_value, mean_value FROM reward_annotations WHERE version = 2 "
+                       "AND episode_id = ?", (samples.episode_id(2),)).rows == [
+            (pytest.approx(0.95), 0.0, pytest.approx(0.5125))]
         assert s.query("SELECT episode_id, version FROM reward_latest ORDER BY episode_id").rows == [
             (samples.episode_id(0), 2), (samples.episode_id(2), 2)]
         rated = s.query("SELECT episode_id FROM episodes WHERE EXISTS (SELECT 1 FROM reward_latest r WHERE "
                         "r.episode_id = episodes.episode_id AND r.task = 'lift_green' AND r.max_value >= 0.9)").rows
         assert rated == [(samples.episode_id(2),)]
+        with s._db.transaction() as ex:  # a process still running the older code, after the migration
+            ex("INSERT INTO reward_annotations (episode_id, task, version, step_values, created_time_ns) "
+               "VALUES (?, ?, ?, ?, ?)", (samples.episode_id(1), "lift_green", 2, late.astype("<f4").tobytes(), 1))
+    with open_metadata(db_url, tmp_path) as s:  # the next writer to open fills its summaries in
+        assert s.query("SELECT max_value, final_value, mean_value FROM reward_latest WHERE episode_id = ?",
+                       (samples.episode_id(1),)).rows == [(pytest.approx(0.95), pytest.approx(0.9), pytest.approx(0.5125))]
+        assert s.query("SELECT count(*) FROM reward_annotations WHERE max_value IS NULL").rows == [(0,)]
 
 
 def test_policies(store):
