@@ -45,10 +45,8 @@ from storage_service.schema import (
     Execute,
     MetadataError,
     Migration,
-    SUMMARIES_VERSION,
     SchemaTooNewError,
     current_version,
-    fill_summaries,
     migrate,
     unpack_values,
     value_summary,
@@ -316,9 +314,6 @@ class MetadataStore:
         self._db = backend
         try:
             self.schema_version = migrate(backend, migrations)
-            if self.schema_version >= SUMMARIES_VERSION:
-                with backend.transaction() as ex:
-                    fill_summaries(ex)
         except BaseException:
             backend.close()
             raise

@@ -153,16 +153,13 @@ def value_summary(blob: bytes) -> tuple[float, float, float]:
     return float(values.max()), float(values[-1]), float(values.mean())
 
 
-def fill_summaries(ex: Execute) -> int:
-    """Compute the summary columns of every annotation that lacks them; return how many rows it filled.
-
-    Migration 3 runs it on the rows stored before it. Every writer's open runs it too, for rows that a
-    process still running older code inserted after the migration (they leave the columns NULL)."""
+def fill_summaries(ex: Execute) -> None:
+    """Compute the summary columns of every annotation that lacks them: the rows stored before migration 3,
+    and later any that a process still running older code inserted (they leave the columns NULL)."""
     rows = ex("SELECT episode_id, task, version, step_values FROM reward_annotations WHERE max_value IS NULL").fetchall()
     for episode_id, task, version, blob in rows:
         ex("UPDATE reward_annotations SET max_value = ?, final_value = ?, mean_value = ? "
            "WHERE episode_id = ? AND task = ? AND version = ?", (*value_summary(blob), episode_id, task, version))
-    return len(rows)
 
 
 @dataclass(frozen=True)
@@ -170,7 +167,9 @@ class Migration:
     version: int
     description: str
     statements: Callable[[Dialect], list[str]]
-    backfill: Callable[[Execute], object] | None = None  # Python run after the statements, in their transaction
+    # Python run after the statements, in their transaction, and again at every later open (so it must be
+    # idempotent): it fills in what rows written by code older than this migration lack.
+    backfill: Callable[[Execute], None] | None = None
 
 
 MIGRATIONS: tuple[Migration, ...] = (
@@ -181,8 +180,6 @@ MIGRATIONS: tuple[Migration, ...] = (
 )
 assert [m.version for m in MIGRATIONS] == list(range(1, len(MIGRATIONS) + 1)), "migrations must be numbered 1..N"
 SCHEMA_VERSION = MIGRATIONS[-1].version
-SUMMARIES_VERSION = 3
-"""The migration that added the annotation summary columns."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -219,8 +216,9 @@ def _refuse_newer(version: int, known: int) -> None:
 def migrate(db: Transactional, migrations: tuple[Migration, ...] = MIGRATIONS) -> int:
     """Bring the database up to the last of `migrations`; return the version it is at.
 
-    Idempotent: a database already there is left alone. Safe against a concurrent opener, because
-    every step re-reads the version inside its own serialised transaction.
+    Idempotent: on a database already there it only re-runs the applied migrations' backfills, which
+    change nothing unless older code wrote rows since. Safe against a concurrent opener, because every
+    step re-reads the version inside its own serialised transaction.
     """
     known = migrations[-1].version if migrations else 0
     with db.transaction(exclusive=True) as ex:
@@ -230,6 +228,9 @@ def migrate(db: Transactional, migrations: tuple[Migration, ...] = MIGRATIONS) -
     _refuse_newer(version, known)
     for m in migrations:
         if m.version <= version:
+            if m.backfill is not None:  # rows a process still running older code wrote since
+                with db.transaction() as ex:
+                    m.backfill(ex)
             continue
         with db.transaction(exclusive=True) as ex:
             version = current_version(ex)
