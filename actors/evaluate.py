@@ -15,7 +15,7 @@ from actors.cage import TASKS
 from actors.config import ActorConfig
 from actors.main import policy_name
 from actors.service import ActorService
-from deploy.common import add_bus_arguments, bus_config, stop_event_on_signals
+from wire.cli import add_bus_arguments, bus_config, stop_event_on_signals
 from wire.bus import open_session
 from wire.telemetry import Telemetry
 

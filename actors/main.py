@@ -11,7 +11,7 @@ from actors.config import ActorConfig
 from actors.episodes import CONDITIONS, parse_cameras
 from actors.policies import BUS_PREFIXES, POLICY_NAMES
 from actors.service import ActorService
-from deploy.common import add_bus_arguments, bus_config, stop_event_on_signals
+from wire.cli import add_bus_arguments, bus_config, stop_event_on_signals
 from wire.bus import open_session
 from wire.messages import IDENTIFIER_RE
 

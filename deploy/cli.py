@@ -9,14 +9,14 @@ import sys
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from actors import bench, bench_telemetry, episodes, evaluate
+    from actors import bench, episodes, evaluate
     from actors import main as actor_main
     from actors.teleop import main as teleop_main
-    from deploy import rerun_screenshot, up
-    from learner import bench as bench_learner
-    from learner import bench_broadcast
-    from learner import main as learner_main
-    from learner import online_experiment
+    from deploy import bench_telemetry, rerun_screenshot, up
+    from learner.d4pg import bench as bench_learner
+    from learner.d4pg import bench_broadcast
+    from learner.d4pg import main as learner_main
+    from learner.online import main as online_main
     from storage_service import bench_ingest, bench_query, query_cli
     from reward_service import bench_annotate
     from reward_service import main as reward_main
@@ -33,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_parser(sub)
     storage_main.add_parser(sub)
     learner_main.add_parser(sub)
-    online_experiment.add_parser(sub)
+    online_main.add_parser(sub)
     query_cli.add_parsers(sub)
     reward_main.add_parsers(sub)
     sketch_cli.add_parser(sub)

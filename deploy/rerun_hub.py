@@ -29,7 +29,8 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from deploy.common import die_with_parent, free_port
+from deploy.supervisor import die_with_parent
+from wire.bus import free_port
 from wire.telemetry import RECORDING_ID_ENV, URL_ENV, Telemetry, blueprint
 
 log = logging.getLogger(__name__)

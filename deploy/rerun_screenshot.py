@@ -18,7 +18,7 @@ import time
 import urllib.parse
 from pathlib import Path
 
-from deploy.common import free_port
+from wire.bus import free_port
 from deploy.rerun_hub import START_TIMEOUT_S, _wait_listening, rerun_binary, rerun_env
 
 log = logging.getLogger(__name__)

@@ -31,14 +31,13 @@ import json
 import logging
 import os
 import signal
-import subprocess
 import sys
 import time
 import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
-from deploy.common import die_with_parent
+from deploy.supervisor import ProcessSpec, StopStage, Supervisor
 from wire.bus import BusConfig, open_session
 from wire.keys import Keys
 
@@ -46,9 +45,11 @@ log = logging.getLogger(__name__)
 
 FLYWHEEL = (sys.executable, "-m", "deploy.cli")
 ROLES = ("storage", "sketcher", "reward", "learner", "actor")
-BACKOFF_FIRST_S, BACKOFF_MAX_S, STABLE_AFTER_S = 0.5, 10.0, 30.0
 PRODUCER_GRACE_S = 8.0  # actors: finish the step, seal the episode, drain 3 s
 STORAGE_GRACE_S = 6.0
+COMMAND = (*FLYWHEEL, "--log-level", "INFO")
+STOP_STAGES = (StopStage(None, PRODUCER_GRACE_S), StopStage(frozenset({"storage"}), STORAGE_GRACE_S))
+"""Producers first (actors seal and drain their spools), storage last: nothing acknowledged is lost."""
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -86,14 +87,14 @@ LEARNED_POLICIES = ("agent", "online")
 def learned(policy: str) -> bool:
     """Whether an actor policy (`agent`, `online:reach`, ...) runs a learner's weights."""
     return policy.partition(":")[0] in LEARNED_POLICIES
-ONLINE_TASKS = ("reach", "push_button")  # learner.online_experiment.SERVE_TASKS (importing it here would import torch)
+ONLINE_TASKS = ("reach", "push_button")  # learner.online.main.SERVE_TASKS (importing it here would import torch)
 
 
 @dataclass(frozen=True)
 class LearnerSettings:
     enabled: bool = True
     kind: str = "d4pg"  # "d4pg": batch RL from the store (`flywheel learner`); "online": `flywheel online serve`
-    method: str = "sac-stir2"  # online only: learner.online_config.METHODS
+    method: str = "sac-stir2"  # online only: learner.online.config.METHODS
     args: tuple[str, ...] = ()  # more flags for the learner's command line, verbatim (e.g. --hidden 64,64)
     steps: int | None = 200  # None: forever
     publish_every: int = 50
@@ -208,14 +209,6 @@ def parse_actor_list(text: str, episodes: int | None) -> tuple[ActorGroup, ...]:
 # the processes
 
 
-@dataclass(frozen=True)
-class ProcessSpec:
-    name: str
-    role: str
-    argv: tuple[str, ...]
-    finite: bool  # it exits 0 when its work is done; the others run until stopped
-
-
 def plan(config: ClusterConfig, data_dir: Path) -> list[ProcessSpec]:
     """The processes of the cluster, in start order."""
     endpoint = f"tcp/127.0.0.1:{config.port}"
@@ -255,126 +248,6 @@ def plan(config: ClusterConfig, data_dir: Path) -> list[ProcessSpec]:
                 "--cameras", config.cameras, "--spool-dir", str(data_dir / "spool"), *client), group.episodes is not None))
             i += 1
     return specs
-
-
-class Managed:
-    """One supervised process: its current OS process, restarts and exits."""
-
-    def __init__(self, spec: ProcessSpec, log_path: Path, env: dict[str, str],
-                 command: tuple[str, ...] = (*FLYWHEEL, "--log-level", "INFO")) -> None:
-        self.spec, self.log_path, self.env, self.command = spec, log_path, env, command
-        self.proc: subprocess.Popen | None = None
-        self.restarts = 0
-        self.exits: list[int] = []
-        self.done = False  # a finite process that exited 0
-        self.started_at = 0.0
-        self.restart_at: float | None = None
-        self._backoff = BACKOFF_FIRST_S
-
-    @property
-    def alive(self) -> bool:
-        return self.proc is not None and self.proc.poll() is None
-
-    def start(self) -> None:
-        with open(self.log_path, "ab") as out:
-            self.proc = subprocess.Popen([*self.command, *self.spec.argv], stdout=out,
-                                         stderr=subprocess.STDOUT, env=self.env, process_group=0,
-                                         preexec_fn=die_with_parent)
-        self.started_at = time.monotonic()
-        self.restart_at = None
-
-    def signal(self, signum: int) -> None:
-        if self.alive:
-            try:
-                self.proc.send_signal(signum)
-            except ProcessLookupError:
-                pass
-
-
-class Supervisor:
-    """Starts the processes, restarts the ones that die, and stops them in order."""
-
-    def __init__(self, specs: list[ProcessSpec], logs: Path, env: dict[str, str], events_path: Path,
-                 command: tuple[str, ...] = (*FLYWHEEL, "--log-level", "INFO")) -> None:
-        self.processes = {s.name: Managed(s, logs / f"{s.name}.log", env, command) for s in specs}
-        self.events: list[str] = []
-        self._events_path = events_path
-        self.stopping = False
-
-    def event(self, text: str) -> None:
-        line = f"{time.strftime('%H:%M:%S')} {text}"
-        self.events.append(line)
-        print(f"event: {text}", flush=True)
-        with open(self._events_path, "a") as f:
-            f.write(line + "\n")
-
-    def start(self, names: list[str] | None = None) -> None:
-        for name, m in self.processes.items():
-            if names is None or name in names:
-                m.start()
-
-    def poll(self) -> None:
-        """Notice exits; restart what died (after its backoff) unless it finished its work."""
-        now = time.monotonic()
-        for name, m in self.processes.items():
-            if m.done or self.stopping:
-                continue
-            if m.restart_at is not None:
-                if now >= m.restart_at:
-                    m.restarts += 1
-                    m.start()
-                continue
-            code = m.proc.poll() if m.proc is not None else None
-            if code is None:
-                continue
-            m.exits.append(code)
-            if code == 0 and m.spec.finite:
-                m.done = True
-                self.event(f"{name} finished its work")
-                continue
-            if now - m.started_at >= STABLE_AFTER_S:
-                m._backoff = BACKOFF_FIRST_S
-            delay, m._backoff = m._backoff, min(m._backoff * 2, BACKOFF_MAX_S)
-            m.restart_at = now + delay
-            self.event(f"{name} exited ({_describe(code)}); restarting in {delay:.1f} s (restart {m.restarts + 1}, "
-                       f"log {m.log_path})")
-
-    def finite_work_done(self) -> bool:
-        finite = [m for m in self.processes.values() if m.spec.finite]
-        return bool(finite) and all(m.done for m in finite)
-
-    def stop(self) -> None:
-        """Producers first, storage last; SIGKILL whatever outlives its grace."""
-        self.stopping = True
-        groups = ([m for m in self.processes.values() if m.spec.role != "storage"],
-                  [m for m in self.processes.values() if m.spec.role == "storage"])
-        for group, grace in zip(groups, (PRODUCER_GRACE_S, STORAGE_GRACE_S)):
-            for m in group:
-                m.signal(signal.SIGTERM)
-            deadline = time.monotonic() + grace
-            for m in group:
-                if m.proc is None:
-                    continue
-                try:
-                    m.proc.wait(timeout=max(0.05, deadline - time.monotonic()))
-                except subprocess.TimeoutExpired:
-                    self.event(f"{m.spec.name} did not stop within {grace:.0f} s; killed")
-                    m.proc.kill()
-                    m.proc.wait()
-
-    def snapshot(self, statuses: dict[str, dict]) -> dict:
-        return {name: {"role": m.spec.role, "pid": m.proc.pid if m.proc else None, "alive": m.alive,
-                       "restarts": m.restarts, "exits": m.exits, "done": m.done,
-                       "status": statuses.get(name)} for name, m in self.processes.items()}
-
-
-def _describe(code: int) -> str:
-    if code < 0:
-        try:
-            return f"killed by {signal.Signals(-code).name}"
-        except ValueError:
-            return f"signal {-code}"
-    return f"exit code {code}"
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -558,7 +431,7 @@ def main(args: argparse.Namespace) -> int:
         hub = _start_rerun(config, specs, data_dir, viewer=args.viewer, web=args.web)
         if hub is not None:
             env.update(hub.env)
-    supervisor = Supervisor(specs, logs, env, logs / "events.log")
+    supervisor = Supervisor(specs, logs, env, logs / "events.log", command=COMMAND, stop_stages=STOP_STAGES)
     print(f"flywheel up: {', '.join(s.name + ('' if s.role != 'actor' else ' ' + s.argv[4]) for s in specs)}; "
           f"task {config.task}; data in {data_dir}; logs in {logs}", flush=True)
     # SIGTERM stops the cluster like Ctrl-C; SIGINT explicitly too (a background job inherits it ignored)

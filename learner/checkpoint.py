@@ -1,4 +1,5 @@
-"""Atomic learner checkpoints: safetensors for every tensor, a JSON sidecar for the rest. Never pickle.
+"""Atomic checkpoint directories, shared by both learner families: safetensors for every tensor, a JSON
+sidecar for the rest. Never pickle.
 
 Layout under the checkpoint directory:
 
@@ -8,16 +9,13 @@ Layout under the checkpoint directory:
 
 A save writes both files into a fresh `.tmp-` directory, fsyncs them, renames the directory to its final
 name in one `os.rename` and fsyncs the parent, so a reader sees a whole checkpoint or none; the oldest
-complete checkpoints beyond `keep` are then deleted. `write_checkpoint_dir` and `remove_stale_saves` are that
-discipline alone, shared with the online learner's checkpoints (learner.online_checkpoint).
-
-    save_checkpoint("ckpt", learner)
-    learner = load_latest_checkpoint("ckpt")     # None when there is none
+complete checkpoints beyond `keep` are then deleted. `write_checkpoint_dir`, `newest_readable` and the
+optimiser (un)flattening are that discipline alone; what goes into the files is each family's:
+`learner.d4pg.checkpoint` (the D4PG learner) and `learner.online.checkpoint` (the online trainers).
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import re
@@ -27,11 +25,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TypeVar
 
-import safetensors.torch
 import torch
 
-from wire.agent_config import AgentConfig
-from learner.learning import D4PGLearner
 from wire.episode_file import fsync_dir
 
 log = logging.getLogger(__name__)
@@ -88,40 +83,6 @@ def checkpoints(directory: str | os.PathLike) -> list[Path]:
     return sorted(found, key=lambda p: int(_NAME.match(p.name).group(1)))
 
 
-def save_checkpoint(directory: str | os.PathLike, learner: D4PGLearner, keep: int = 3) -> Path:
-    """Write the learner's state atomically as checkpoint `ckpt-<step>`; keep the newest `keep`. Returns its path.
-
-    Appends the current policy version to the learner's lineage (unless it is already the last entry).
-    """
-    if keep < 1:
-        raise ValueError(f"keep must be >= 1, got {keep}")
-    root = Path(directory)
-    if not learner.lineage or learner.lineage[-1] != learner.policy_version:
-        learner.lineage.append(learner.policy_version)
-
-    tensors: dict[str, torch.Tensor] = {}
-    for prefix, module in learner.modules().items():
-        for name, value in module.state_dict().items():
-            tensors[f"{prefix}/{name}"] = value.detach().cpu().contiguous()
-    optimizer_layout = {}
-    for prefix, optimizer in learner.optimizers().items():
-        flat, layout = flatten_optimizer(prefix, optimizer)
-        tensors.update(flat)
-        optimizer_layout[prefix] = layout
-    meta = {
-        "format": "flywheel-learner-checkpoint/1",
-        "step": learner.steps,
-        "run_id": learner.run_id,
-        "lineage": list(learner.lineage),
-        "config": learner.config.to_json_dict(),
-        "optimizers": optimizer_layout,
-    }
-
-    def write(tmp: Path) -> None:
-        safetensors.torch.save_file(tensors, str(tmp / TENSORS_FILE))
-        (tmp / META_FILE).write_text(json.dumps(meta, indent=1))
-
-    return write_checkpoint_dir(root, learner.steps, write, keep)
 
 
 def checkpoint_path(directory: str | os.PathLike, step: int) -> Path:
@@ -160,28 +121,8 @@ def remove_stale_saves(directory: str | os.PathLike) -> None:
         shutil.rmtree(stale, ignore_errors=True)
 
 
-def load_checkpoint(path: str | os.PathLike) -> D4PGLearner:
-    """Rebuild a learner from one complete checkpoint directory."""
-    path = Path(path)
-    meta = json.loads((path / META_FILE).read_text())
-    tensors = safetensors.torch.load_file(str(path / TENSORS_FILE))
-    learner = D4PGLearner(AgentConfig.from_json_dict(meta["config"]), run_id=meta["run_id"])
-    for prefix, module in learner.modules().items():
-        own = {k[len(prefix) + 1 :]: v for k, v in tensors.items() if k.startswith(prefix + "/")}
-        module.load_state_dict(own, strict=True)
-    for prefix, optimizer in learner.optimizers().items():
-        optimizer.load_state_dict(unflatten_optimizer(prefix, tensors, meta["optimizers"][prefix]))
-    learner.steps = int(meta["step"])
-    learner.lineage = list(meta["lineage"])
-    return learner
 
 
-def load_latest_checkpoint(directory: str | os.PathLike) -> D4PGLearner | None:
-    """The newest checkpoint under `directory` that loads, or None; removes half-written `.tmp-` saves first.
-
-    Only call this while no save into the same directory is running (the learner that owns it resumes).
-    """
-    return newest_readable(directory, load_checkpoint)
 
 
 def newest_readable(directory: str | os.PathLike, read: Callable[[Path], T]) -> T | None:

@@ -1,20 +1,42 @@
-"""The learner's side of policy weights: its online policy as safetensors bytes (validated on receipt by
-`wire.policy_weights.load_policy_safetensors`)."""
+"""The torch side of the policy weights format (`wire.policy_weights`), shared by both learner families and
+by the actors that run their policies.
+
+`state_spec(module)` is what a receiver expects: the names, shapes and dtype codes of its own network's
+tensors. `load_policy_safetensors(data, expected, max_bytes)` runs the wire's checks on the bytes and only
+then deserialises them into tensors. Never pickle.
+
+    tensors = load_policy_safetensors(data, state_spec(policy), max_bytes=64 << 20)
+    policy.load_state_dict(tensors, strict=True)
+"""
 
 from __future__ import annotations
 
-import json
-
 import safetensors.torch
+import torch
+from torch import nn
 
-from learner.learning import D4PGLearner
+from wire.policy_weights import Spec, WeightsError, check_policy_safetensors
+
+DTYPE_CODES = {
+    torch.float64: "F64", torch.float32: "F32", torch.float16: "F16", torch.bfloat16: "BF16",
+    torch.int64: "I64", torch.int32: "I32", torch.int16: "I16", torch.int8: "I8", torch.uint8: "U8",
+    torch.bool: "BOOL",
+}
+"""torch dtype -> safetensors dtype code (`wire.policy_weights.DTYPE_BYTES`)."""
 
 
-def policy_to_safetensors(learner: D4PGLearner) -> bytes:
-    """The learner's online policy as safetensors bytes, with its policy version and config in the metadata."""
-    metadata = {
-        "format": "flywheel-policy/1",
-        "policy_version": learner.policy_version,
-        "config": json.dumps(learner.config.to_json_dict()),
-    }
-    return safetensors.torch.save(learner.policy_state_dict(), metadata=metadata)
+def state_spec(module: nn.Module) -> Spec:
+    """Names, shapes and dtype codes of `module`'s state dict: what its weights must look like on the wire."""
+    return {k: (tuple(v.shape), DTYPE_CODES[v.dtype]) for k, v in module.state_dict().items()}
+
+
+def load_policy_safetensors(data: bytes, expected: Spec, max_bytes: int) -> dict[str, torch.Tensor]:
+    """Validate (`wire.policy_weights.check_policy_safetensors`), then load received policy weights.
+
+    Raises WeightsError naming every mismatch; returns name -> tensor exactly as `expected` describes.
+    """
+    check_policy_safetensors(data, expected, max_bytes)
+    try:
+        return safetensors.torch.load(bytes(data))
+    except Exception as exc:  # safetensors' own checks (overlaps, alignment)
+        raise WeightsError(f"policy weights rejected by safetensors: {exc}") from None

@@ -25,7 +25,7 @@ from wire.keys import Keys
 from wire.messages import RewardModelRecord
 from wire.nes import NesClient, NesError
 
-from deploy.common import free_port
+from wire.bus import free_port
 
 FLYWHEEL = [sys.executable, "-m", "deploy.cli"]
 TASK = "lift_green"

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from wire.agent_config import VARIANTS  # the agent's two variants: state features, or cameras
+from learner.d4pg.config import VARIANTS  # the agent's two variants: state features, or cameras
 from wire.bus import BusConfig
 from wire.messages import check_identifier
 

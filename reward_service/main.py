@@ -6,7 +6,7 @@ import argparse
 import logging
 import uuid
 
-from deploy.common import add_bus_arguments, bus_config, stop_event_on_signals
+from wire.cli import add_bus_arguments, bus_config, stop_event_on_signals
 from reward_service.config import VARIANTS, RewardServiceConfig
 from wire.bus import open_session
 from wire.keys import Keys

@@ -27,8 +27,8 @@ import torch
 from torch import nn
 
 from reward_service.config import VARIANTS
-from wire.agent_config import check_camera_encoder
-from wire.encoders import CameraEncoder, vector_embedding
+from learner.d4pg.config import check_camera_encoder
+from learner.encoders import CameraEncoder, vector_embedding
 
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from deploy.common import add_bus_arguments, bus_config, stop_event_on_signals
+from wire.cli import add_bus_arguments, bus_config, stop_event_on_signals
 from reward_service.sketch_ui.server import SketchApi, SketchServer, SketchUiConfig
 from wire.bus import open_session
 from wire.keys import Keys

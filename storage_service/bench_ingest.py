@@ -26,7 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from deploy.common import free_port, storage_status
+from wire.bus import free_port
+from wire.nes import storage_status
 
 PUBLISHER_COUNTS = (1, 2, 4, 8)
 

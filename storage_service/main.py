@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from deploy.common import add_bus_arguments, bus_config, stop_event_on_signals
+from wire.cli import add_bus_arguments, bus_config, stop_event_on_signals
 from storage_service.config import StorageConfig
 from storage_service.metadata import open_metadata
 from storage_service.service import StorageService

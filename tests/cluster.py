@@ -12,7 +12,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 
-from deploy.common import free_port, storage_status
+from wire.bus import free_port
+from wire.nes import storage_status
 
 ROOT = Path(__file__).resolve().parents[1]
 FLYWHEEL = [sys.executable, "-m", "deploy.cli"]

@@ -5,7 +5,7 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
-from deploy.common import free_port  # noqa: E402  (re-exported for the tests)
+from wire.bus import free_port  # noqa: E402  (re-exported for the tests)
 
 
 @pytest.fixture

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from learner.data import to_learner_batch
+from learner.d4pg.data import to_learner_batch
 from tests import samples
 
 

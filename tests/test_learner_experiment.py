@@ -1,4 +1,4 @@
-"""learner/experiment.py: ablation subsets on a real store of cage episodes, the eval policy, tables, curves, a smoke run."""
+"""learner/experiments/d4pg.py: ablation subsets on a real store of cage episodes, the eval policy, tables, curves, a smoke run."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from learner import experiment
-from learner.experiment import RunSettings, agent_config_for, sampler_config_for, subset_filters, summarise_runs
-from learner.learning import D4PGLearner
-from wire.agent_config import AgentConfig
+from learner.experiments import d4pg as experiment
+from learner.experiments.d4pg import RunSettings, agent_config_for, sampler_config_for, subset_filters, summarise_runs
+from learner.d4pg.learning import D4PGLearner
+from learner.d4pg.config import AgentConfig
 
 torch.set_num_threads(1)
 
@@ -272,7 +272,7 @@ def test_input_normalisation_reaches_actors():
 
 def test_learner_command_line_reaches_the_offline_switches():
     from deploy.cli import build_parser
-    from learner.main import agent_config
+    from learner.d4pg.main import agent_config
 
     args = build_parser().parse_args(["learner", "--state-inputs", "relative", "--bc-alpha", "2.5", "--bc-q-filter",
                                       "--cql-alpha", "5"])

@@ -10,12 +10,13 @@ from pathlib import Path
 import pytest
 import torch
 
-from learner import checkpoint
-from wire.agent_config import AgentConfig
-from learner.learning import D4PGLearner
-from wire.agent_networks import Critic, Policy
-from learner.weights import policy_to_safetensors
-from wire.policy_weights import WeightsError, load_policy_safetensors, policy_spec
+from learner.d4pg import checkpoint
+from learner.d4pg.config import AgentConfig
+from learner.d4pg.learning import D4PGLearner
+from learner.d4pg.networks import Critic, Policy
+from learner.d4pg.weights import policy_spec, policy_to_safetensors
+from learner.weights import load_policy_safetensors
+from wire.policy_weights import WeightsError
 
 torch.set_num_threads(1)
 
@@ -68,8 +69,8 @@ def test_network_shapes_and_learner_step(variant, recurrent):
 
 def test_relative_state_inputs_match_the_cage_layout_and_hand_values():
     from actors.cage.env import PRIVILEGED_LAYOUT, PROPRIO_LAYOUT, PROPRIO_SIZE, PRIVILEGED_SIZE
-    from wire.agent_config import OBJECT_POSITIONS, PINCH_POS, WRIST_WRENCH
-    from wire.agent_networks import state_vector
+    from learner.d4pg.config import OBJECT_POSITIONS, PINCH_POS, WRIST_WRENCH
+    from learner.d4pg.networks import state_vector
 
     assert PINCH_POS == PROPRIO_LAYOUT["pinch_pos"]
     assert (WRIST_WRENCH.start, WRIST_WRENCH.stop) == (PROPRIO_LAYOUT["wrist_force"].start, PROPRIO_LAYOUT["wrist_torque"].stop)
@@ -404,7 +405,8 @@ _KILLED_SAVE = textwrap.dedent(
     """
     import sys, torch
     torch.set_num_threads(1)
-    from learner import checkpoint
+    from learner import checkpoint as files
+    from learner.d4pg import checkpoint
     learner = checkpoint.load_latest_checkpoint(sys.argv[1])
     learner.steps += 1
 
@@ -412,7 +414,7 @@ _KILLED_SAVE = textwrap.dedent(
         print("publishing", flush=True)
         sys.stdin.readline()  # blocks until the parent kills us
 
-    checkpoint._publish = stuck_publish
+    files._publish = stuck_publish
     checkpoint.save_checkpoint(sys.argv[1], learner)
     """
 )

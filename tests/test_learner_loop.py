@@ -1,4 +1,4 @@
-"""The loop's deploy phase as processes (learner/iterate.sh): a learner that has finished its updates
+"""The loop's deploy phase as processes (learner/experiments/iterate.sh): a learner that has finished its updates
 keeps serving its last weights (`--linger`), an actor that joins afterwards runs them with exploration
 noise, and the oracle sketches only the agent's episodes (`--episode-type agent`)."""
 
@@ -58,7 +58,7 @@ def test_exploration_noise_is_refused_for_other_policies(tmp_path):
 
 
 def test_the_iterate_script_runs_one_turn_of_the_loop(tmp_path):
-    """learner/iterate.sh on a tiny store: train offline, serve, store noisy agent episodes, sketch them,
+    """learner/experiments/iterate.sh on a tiny store: train offline, serve, store noisy agent episodes, sketch them,
     retrain the reward model, annotate every episode with it, report the iteration."""
     import os
     import subprocess
@@ -83,7 +83,7 @@ def test_the_iterate_script_runs_one_turn_of_the_loop(tmp_path):
            "TRAIN_FLAGS": "--torso-dim 8 --core-dim 8 --batch-size 4 --sequence-length 8 --eval-conditions 1 "
                           "--bc-alpha 0.05 --bc-task-rows",
            "TASK_FILTER": "task = 'lift_green' AND complete AND episode_type <> 'random_watcher'"}
-    done = subprocess.run(["bash", "learner/iterate.sh", str(c.data_dir), str(tmp_path / "loop"), "1"], cwd=ROOT,
+    done = subprocess.run(["bash", "learner/experiments/iterate.sh", str(c.data_dir), str(tmp_path / "loop"), "1"], cwd=ROOT,
                           env=env, capture_output=True, text=True, timeout=400)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert re.search(r"iteration 1: normal \d+%, hard \d+%, unseen \d+% \| mean Q of data [\d.]+", done.stdout)

@@ -5,8 +5,8 @@ import math
 import pytest
 import torch
 
-from learner import losses
-from wire.agent_config import AgentConfig
+from learner.d4pg import losses
+from learner.d4pg.config import AgentConfig
 
 torch.set_num_threads(1)
 
@@ -190,7 +190,7 @@ def test_agent_config_validation():
 
 
 def test_bc_regularised_actor_loss_by_hand():
-    from learner.losses import bc_regularised_actor_loss
+    from learner.d4pg.losses import bc_regularised_actor_loss
 
     q = torch.tensor([2.0, -4.0], requires_grad=True)
     pi = torch.tensor([[1.0, 0.0], [0.0, 0.0]])
@@ -239,7 +239,7 @@ def test_conservative_penalty_by_hand_and_its_gradient():
 
 
 def test_cql_alpha_lowers_q_of_actions_the_data_never_took():
-    from learner.learning import D4PGLearner
+    from learner.d4pg.learning import D4PGLearner
 
     torch.manual_seed(0)
     base = dict(recurrent=False, embed_dim=8, torso_dim=32, core_dim=32, num_atoms=21, v_max=20.0, n_step=1,

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 from learner.rate_limiter import RateLimit, samples_allowed
-from learner.service import LearnerConfig, LearnerService
+from learner.d4pg.service import LearnerConfig, LearnerService
 from tests.inprocess import running_storage
-from wire.agent_config import AgentConfig
+from learner.d4pg.config import AgentConfig
 
 TINY = AgentConfig(recurrent=False, batch_size=4, sequence_length=6, n_step=2, embed_dim=8, torso_dim=16,
                    core_dim=16, num_atoms=11, v_max=10.0)

@@ -1,4 +1,4 @@
-"""The online actor on the wire (wire.online_actor) and on the actor (online:<name>): one network for the
+"""The online actor on the wire (learner.online.networks) and on the actor (online:<name>): one network for the
 learner and the actors, validated weights, seeded exploration, and stored episodes back into transitions."""
 
 from __future__ import annotations
@@ -16,15 +16,15 @@ from actors.cage import CageEnv
 from actors.policies.experts import EXPERTS
 from actors.policies.online import OnlinePolicy
 from actors.runner import run_episode
-from learner.online import _episode
-from learner.online_config import method_config
-from learner.online_experiment import state_features
-from learner.online_service import episode_transitions
-from learner.sac import OnlineLearner
+from learner.online.loop import _episode
+from learner.online.config import method_config
+from learner.online.cage import state_features
+from learner.online.service import episode_transitions
+from learner.online.sac import OnlineLearner
 from wire import codec
 from wire.episode_file import read_episode_file, write_episode_file
 from wire.messages import EpisodeEnd, EpisodeStart, PolicyWeights, StepBatch
-from wire.online_actor import actor_from_safetensors, actor_spec
+from learner.online.networks import actor_from_safetensors, actor_spec
 from wire.policy_weights import WeightsError
 
 MAX = 1 << 20

@@ -15,12 +15,12 @@ import safetensors.torch
 import torch
 
 from learner.checkpoint import checkpoints
-from learner.online_checkpoint import (CheckpointMismatch, load_latest_online_checkpoint, restore_trainer,
+from learner.online.checkpoint import (CheckpointMismatch, load_latest_online_checkpoint, restore_trainer,
                                        save_online_checkpoint, trainer_tensors)
-from learner.online_config import method_config
-from learner.online_experiment import state_features
-from learner.online_service import OnlineLearnerService, OnlineServiceConfig, checkpoint_identity
-from learner.online_trainer import OnlineTrainer
+from learner.online.config import method_config
+from learner.online.cage import state_features
+from learner.online.service import OnlineLearnerService, OnlineServiceConfig, checkpoint_identity
+from learner.online.trainer import OnlineTrainer
 from tests.cluster import Cluster, wait_for
 from tests.inprocess import running_storage
 from tests.test_nes_processes import wait_exit, wait_ready

@@ -7,7 +7,7 @@ import numpy as np
 from actors.cage import CageEnv
 from actors.cage.env import PRIVILEGED_LAYOUT
 from actors.policies.experts import EXPERTS
-from learner.online_experiment import SPARSE_LIFT_REWARD, SparseSuccess, cage_task, lift_features
+from learner.online.cage import SPARSE_LIFT_REWARD, SparseSuccess, cage_task, lift_features
 
 
 def rewards_until_end(env, seed: int):

@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from learner.online import OnlineLoop
-from learner.online_config import method_config
-from learner.online_experiment import cage_task
-from learner.r2 import max_bonus, relabel_mask
+from learner.online.loop import OnlineLoop
+from learner.online.config import method_config
+from learner.online.cage import cage_task
+from learner.online.r2 import max_bonus, relabel_mask
 
 TINY = dict(hidden_dims=(16, 16), random_interactions=100, pretrain_updates=5, batch_size=16, replay_capacity=20_000)
 
@@ -64,7 +64,7 @@ def test_separate_demo_buffer_fixed_share_and_resets_to_demo_states():
 
 
 def test_report_reads_steps_to_90_and_curves():
-    from learner.online_experiment import curve_on_grid, first_reaching, summarise
+    from learner.experiments.online import curve_on_grid, first_reaching, summarise
 
     hist = [{"episode": i, "updates": 100 * i, "env_steps": 10 * i, "success": i >= 2, "success_rate": r}
             for i, r in enumerate([0.0, 0.5, 0.9, 0.95])]
@@ -79,7 +79,7 @@ def test_report_reads_steps_to_90_and_curves():
 
 
 def test_report_merges_an_earlier_results_json(tmp_path):
-    from learner.online_experiment import merge_results, plot_task, results_json, summarise
+    from learner.experiments.online import merge_results, plot_task, results_json, summarise
 
     def run(method, seed, rates):
         hist = [{"episode": i, "updates": 100 * i, "env_steps": 10 * i, "success": r > 0.5, "success_rate": r}

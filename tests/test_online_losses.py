@@ -9,10 +9,10 @@ import pytest
 import torch
 from torch import nn
 
-from learner import online_losses as L
-from learner.online_config import METHODS, OnlineConfig, method_config
-from learner.replay import ReplayBuffer, SumTree, concat_samples, importance_weights
-from learner.sac import GaussianActor, OnlineLearner
+from learner.online import losses as L
+from learner.online.config import METHODS, OnlineConfig, method_config
+from learner.online.replay import ReplayBuffer, SumTree, concat_samples, importance_weights
+from learner.online.sac import GaussianActor, OnlineLearner
 
 T = torch.tensor
 

@@ -4,9 +4,9 @@ hold, the broadcast a late-joining `online:` actor picks up, and versions above 
 from __future__ import annotations
 
 from actors.policies.online import OnlinePolicy
-from learner.online_config import method_config
-from learner.online_experiment import state_features
-from learner.online_service import OnlineLearnerService, OnlineServiceConfig
+from learner.online.config import method_config
+from learner.online.cage import state_features
+from learner.online.service import OnlineLearnerService, OnlineServiceConfig
 from learner.rate_limiter import samples_allowed
 from tests.inprocess import running_storage
 from wire.keys import Keys

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from learner.r2 import (
+from learner.online.r2 import (
     R2Schedule,
     episode_bonuses,
     max_bonus,
@@ -15,7 +15,7 @@ from learner.r2 import (
     sampled_rewards,
     scheduled_bonus,
 )
-from learner.replay import ReplayBuffer
+from learner.online.replay import ReplayBuffer
 
 
 def test_max_bonus_is_the_bound_of_eq_4_2():

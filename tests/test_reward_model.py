@@ -10,7 +10,7 @@ import torch
 
 from reward_service.metrics import average_ranks, evaluate, pair_accuracy, precision_recall, spearman
 from reward_service.networks import RewardModelConfig, build_reward_model, predict_rewards
-from wire.encoders import SpatialSoftmax
+from learner.encoders import SpatialSoftmax
 from reward_service.oracle import oracle_sketch
 from reward_service.training import (
     RewardExample,

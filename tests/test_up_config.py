@@ -1,17 +1,14 @@
-"""`flywheel up`'s config (TOML and flags), its process plan, and the supervisor with real OS processes."""
+"""`flywheel up`'s config (TOML and flags), its process plan, its stop order and status line (the supervisor itself: tests/test_supervisor.py)."""
 
 from __future__ import annotations
 
-import signal
-import sys
-import time
 from pathlib import Path
 
 import pytest
 
 from deploy import up
 from deploy.cli import build_parser
-from deploy.up import ActorGroup, ClusterConfig, ProcessSpec, Supervisor, config_from_toml, parse_actor_list, plan
+from deploy.up import ActorGroup, ClusterConfig, Supervisor, config_from_toml, parse_actor_list, plan
 
 
 def args_of(*argv: str):
@@ -82,47 +79,6 @@ def test_bad_config_is_a_clear_error(tmp_path, capsys):
     assert not (tmp_path / "d").exists()  # nothing started, nothing written
 
 
-def _python(name: str, code: str, finite: bool) -> ProcessSpec:
-    return ProcessSpec(name, "actor", (code,), finite)
-
-
-def test_supervisor_restarts_with_backoff_and_stops_in_order(tmp_path):
-    marker = tmp_path / "stopped"
-    specs = [
-        _python("crasher", "import sys; sys.exit(3)", finite=True),
-        _python("worker", "print('working')", finite=True),
-        # a service that records how it was stopped
-        _python("storage", f"import signal, time, pathlib\n"
-                           f"signal.signal(signal.SIGTERM, lambda *a: (pathlib.Path({str(marker)!r}).write_text('term'), exit(0)))\n"
-                           f"time.sleep(60)", finite=False),
-    ]
-    sup = Supervisor(specs, tmp_path, env={}, events_path=tmp_path / "events.log", command=(sys.executable, "-c"))
-    sup.start()
-    deadline = time.monotonic() + 20
-    while sup.processes["crasher"].restarts < 3 and time.monotonic() < deadline:
-        sup.poll()
-        time.sleep(0.05)
-    crasher, worker = sup.processes["crasher"], sup.processes["worker"]
-    assert crasher.restarts == 3 and crasher.exits[:3] == [3, 3, 3] and not crasher.done
-    assert worker.done and worker.exits == [0] and worker.restarts == 0
-    assert not sup.finite_work_done()  # the crasher never finishes
-    assert any("restarting in 0.5 s (restart 1" in e for e in sup.events)
-    assert any("restarting in 2.0 s (restart 3" in e for e in sup.events)  # 0.5, 1, 2: doubling
-    assert "exit code 3" in (tmp_path / "events.log").read_text()
-    sup.processes["storage"].proc.send_signal(signal.SIGKILL)
-    sup.processes["storage"].proc.wait()
-    sup.poll()
-    assert "killed by SIGKILL" in sup.events[-1]
-    while not sup.processes["storage"].alive:
-        sup.poll()
-        time.sleep(0.05)
-    time.sleep(0.5)  # let it install its handler
-    began = time.monotonic()
-    sup.stop()
-    assert time.monotonic() - began < 5 and marker.read_text() == "term"
-    assert not any(m.alive for m in sup.processes.values())
-
-
 def test_status_line_shows_progress_of_finite_work(tmp_path):
     sup = Supervisor(plan(ClusterConfig(), tmp_path), tmp_path, env={}, events_path=tmp_path / "events.log")
     line = up.status_line(61.0, sup, {
@@ -160,3 +116,12 @@ def test_the_online_config_plans_the_online_learner_and_online_actors(tmp_path):
 def test_online_config_mistakes_are_clear_errors(text, message):
     with pytest.raises(ValueError, match=message):
         config_from_toml(text)
+
+
+def test_up_stops_every_producer_before_storage(tmp_path):
+    sup = Supervisor(plan(ClusterConfig(), tmp_path), tmp_path, env={}, events_path=tmp_path / "events.log",
+                     command=up.COMMAND, stop_stages=up.STOP_STAGES)
+    (producers, producer_grace), (storage, storage_grace) = sup.stages()
+    assert [m.spec.name for m in storage] == ["storage"] and storage_grace == up.STORAGE_GRACE_S
+    assert {m.spec.name for m in producers} == {"sketcher", "reward", "learner", "actor-0", "actor-1", "actor-2"}
+    assert producer_grace == up.PRODUCER_GRACE_S

@@ -1,8 +1,12 @@
-"""The wire: what every Flywheel process speaks.
+"""The wire: what every Flywheel process speaks, and nothing else.
 
-messages (typed, frozen, self-validating), codec (binary, versioned, never pickle), keys (every
-Zenoh key expression), bus (the Zenoh configuration and publishing rules), episode_file (the MCAP
-layout of one episode). docs/PROTOCOL.md is the normative description.
+Owns: messages (typed, frozen, self-validating), codec (binary, versioned, never pickle), keys (every
+Zenoh key expression), bus (the Zenoh configuration and publishing rules), cli (the bus flags and the
+stop-on-signal every service shares), episode_file (the MCAP layout of one episode), policy_weights
+(the weights format and its checks), batches (training batches on the bus), nes (the client of NES's
+queryables), telemetry (the live Rerun log). docs/PROTOCOL.md is the normative description.
+May import: the standard library, zenoh, numpy, mcap, protobuf, rerun; never torch, never another
+Flywheel package. Imported by every other package; it is the ground floor.
 """
 
 from wire.bus import BusConfig, declare_data_publisher, open_session, put_data

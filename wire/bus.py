@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import re
+import socket
 import threading
 import time
 from dataclasses import dataclass, replace
@@ -168,3 +169,10 @@ def reply_latest(query: zenoh.Query, latest: bytes | None, missing: bytes = b"no
         query.reply_err(missing)
     else:
         query.reply(query.key_expr, latest)
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now (for benchmarks and tests)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

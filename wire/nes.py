@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import zenoh
 
 from wire import codec
+from wire.bus import BusConfig, open_session
 from wire.episode_file import EpisodeData, read_episode_file
 from wire.keys import Keys
 from wire.messages import EPISODE_ID_RE, PolicyWeights, RewardAnnotation, RewardModelRecord, RewardSketch
@@ -66,3 +67,12 @@ class NesClient:
         if not isinstance(msg, RECORD_TYPES):
             raise TypeError(f"cannot record a {type(msg).__name__}")
         return json.loads(self._ask(self.keys.nes_record(), codec.encode(msg)))["status"]
+
+
+def storage_status(endpoint: str, namespace: str, *, storage_id: str = "storage-0", timeout_s: float = 1.0) -> dict | None:
+    """The storage service's counters from its status queryable, or None if it does not answer (yet)."""
+    with open_session(BusConfig(namespace=namespace, connect=(endpoint,))) as session:
+        for reply in session.get(Keys(namespace).status("storage", storage_id), timeout=timeout_s):
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+    return None

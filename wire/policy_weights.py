@@ -1,14 +1,15 @@
 """Policy weights on the wire: safetensors bytes, validated before anything is loaded. Never pickle.
 
-The learner broadcasts `learner.weights.policy_to_safetensors(learner)`; an actor that receives bytes calls
-`load_policy_safetensors(data, expected, max_bytes)` with the names, shapes and dtypes its own `Policy`
-has (`policy_spec(config)`). The header is parsed and checked by hand first (size, framing, every name,
-shape, dtype and byte range), so a pickle, a truncated payload or weights of another architecture raise
-`WeightsError` without being deserialised.
+This module is the format and its checks, without torch: `check_policy_safetensors(data, expected,
+max_bytes)` parses the header by hand (size, framing, every name, shape, dtype and byte range) against
+`expected`, the names, shapes and safetensors dtype codes ("F32", ...) the receiver's own network has,
+so a pickle, a truncated payload or weights of another architecture raise `WeightsError` without being
+deserialised. The torch side (building `expected` from a network, then loading the checked bytes) is
+`learner.weights`; what each family puts in the metadata is `learner.d4pg.weights` (the D4PG policy)
+and `learner.online.networks` (the online actor). docs/PROTOCOL.md describes both payloads.
 
-    data = policy_to_safetensors(learner)
-    tensors = load_policy_safetensors(data, policy_spec(config), max_bytes=64 << 20)
-    policy.load_state_dict(tensors)
+    check_policy_safetensors(data, {"layer.weight": ((4, 3), "F32")}, max_bytes=64 << 20)
+    read_header(data)["__metadata__"]           # the sender's metadata (strings), after the check
 """
 
 from __future__ import annotations
@@ -16,30 +17,16 @@ from __future__ import annotations
 import json
 import math
 
-import safetensors.torch
-import torch
+Spec = dict[str, tuple[tuple[int, ...], str]]
+"""Tensor name -> (shape, safetensors dtype code)."""
 
-from wire.agent_config import AgentConfig
-from wire.agent_networks import Policy
-
-Spec = dict[str, tuple[tuple[int, ...], torch.dtype]]
-"""Tensor name -> (shape, dtype)."""
-
-_DTYPES = {
-    "F64": torch.float64, "F32": torch.float32, "F16": torch.float16, "BF16": torch.bfloat16,
-    "I64": torch.int64, "I32": torch.int32, "I16": torch.int16, "I8": torch.int8, "U8": torch.uint8,
-    "BOOL": torch.bool,
-}
+DTYPE_BYTES = {"F64": 8, "F32": 4, "F16": 2, "BF16": 2, "I64": 8, "I32": 4, "I16": 2, "I8": 1, "U8": 1, "BOOL": 1}
+"""The safetensors dtype codes a policy may use, with their element sizes."""
 _HEADER_BYTES = 8  # little-endian u64 length of the JSON header
 
 
 class WeightsError(ValueError):
     """Received policy weights are not the safetensors payload the actor expects."""
-
-
-def policy_spec(config: AgentConfig) -> Spec:
-    """Names, shapes and dtypes of the tensors of the `Policy` that `config` builds."""
-    return {k: (tuple(v.shape), v.dtype) for k, v in Policy(config).state_dict().items()}
 
 
 def read_header(data: bytes) -> dict:
@@ -62,10 +49,10 @@ def read_header(data: bytes) -> dict:
     return header
 
 
-def load_policy_safetensors(data: bytes, expected: Spec, max_bytes: int) -> dict[str, torch.Tensor]:
-    """Validate then load received policy weights: size, names, shapes, dtypes, byte ranges.
+def check_policy_safetensors(data: bytes, expected: Spec, max_bytes: int) -> None:
+    """Validate received policy weights: size, names, shapes, dtypes, byte ranges.
 
-    Raises WeightsError naming every mismatch; returns name -> tensor exactly as `expected` describes.
+    Raises WeightsError naming every mismatch; returns when the payload holds exactly `expected`.
     """
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise WeightsError(f"expected bytes, got {type(data).__name__}")
@@ -89,21 +76,16 @@ def load_policy_safetensors(data: bytes, expected: Spec, max_bytes: int) -> dict
         if not isinstance(entry, dict):
             problems.append(f"{name}: malformed header entry")
             continue
-        got_dtype = _DTYPES.get(entry.get("dtype"))
+        got_dtype = entry.get("dtype")
         got_shape = tuple(entry.get("shape", ()))
         if got_dtype != dtype:
             problems.append(f"{name}: dtype {entry.get('dtype')} != expected {dtype}")
         if got_shape != tuple(shape):
             problems.append(f"{name}: shape {list(got_shape)} != expected {list(shape)}")
         offsets = entry.get("data_offsets", ())
-        if got_dtype is not None and got_dtype == dtype and got_shape == tuple(shape):
-            size = math.prod(shape) * torch.empty((), dtype=dtype).element_size()
+        if got_dtype == dtype and dtype in DTYPE_BYTES and got_shape == tuple(shape):
+            size = math.prod(shape) * DTYPE_BYTES[dtype]
             if len(offsets) != 2 or not 0 <= offsets[0] <= offsets[1] <= body or offsets[1] - offsets[0] != size:
                 problems.append(f"{name}: byte range {offsets} does not hold {size} bytes inside the payload")
     if problems:
         raise WeightsError("policy weights rejected: " + "; ".join(problems))
-    try:
-        tensors = safetensors.torch.load(data)
-    except Exception as exc:  # safetensors' own checks (overlaps, alignment)
-        raise WeightsError(f"policy weights rejected by safetensors: {exc}") from None
-    return tensors

@@ -17,7 +17,6 @@ exactly as the learner's policy, as `flywheel eval` needs.
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 
@@ -26,12 +25,12 @@ import torch
 import zenoh
 
 from wire import codec
-from wire.agent_config import AgentConfig
-from wire.agent_networks import Policy
+from learner.d4pg.networks import Policy
+from learner.d4pg.weights import policy_from_safetensors
 from wire.errors import WireError
 from wire.keys import Keys
 from wire.messages import PolicyWeights
-from wire.policy_weights import WeightsError, load_policy_safetensors, policy_spec, read_header
+from wire.policy_weights import WeightsError
 
 log = logging.getLogger(__name__)
 
@@ -40,15 +39,7 @@ MAX_WEIGHTS_BYTES = 64 * 1024 * 1024
 
 def policy_from_weights(weights: PolicyWeights, max_bytes: int = MAX_WEIGHTS_BYTES) -> Policy:
     """Validate received weights and build the policy they describe; raises WeightsError."""
-    metadata = read_header(weights.safetensors).get("__metadata__") or {}
-    try:
-        config = AgentConfig.from_json_dict(json.loads(metadata["config"]))
-    except (KeyError, TypeError, ValueError) as e:
-        raise WeightsError(f"weights carry no valid agent config: {e}") from None
-    tensors = load_policy_safetensors(weights.safetensors, policy_spec(config), max_bytes)
-    policy = Policy(config)
-    policy.load_state_dict(tensors, strict=True)
-    return policy.eval()
+    return policy_from_safetensors(weights.safetensors, max_bytes)
 
 
 def checked_noise(sigma: float) -> float:

@@ -2,7 +2,7 @@
 
 The same machinery as `agent:<name>` (actors.policies.agent: subscribe to `flywheel/<ns>/policy/<name>`,
 fetch the latest at start, decode and check every payload, swap only between episodes and only to a
-newer version, log and count rejects), with the network of `wire.online_actor`: the weights'
+newer version, log and count rejects), with the network of `learner.online.networks`: the weights'
 metadata says SAC or DDPG, the hidden sizes and which proprio / privileged entries make the features;
 names, shapes, dtypes and size are checked before anything is loaded.
 
@@ -18,7 +18,7 @@ import numpy as np
 
 from actors.policies.agent import MAX_WEIGHTS_BYTES, AgentPolicy
 from wire.messages import PolicyWeights
-from wire.online_actor import OnlineActorNet, actor_from_safetensors
+from learner.online.networks import OnlineActorNet, actor_from_safetensors
 
 ACTION_DIM = 7
 

@@ -12,7 +12,7 @@ from actors.main import policy_name
 from actors.teleop.config import MODES, TeleopConfig
 from actors.teleop.keys import TerminalInput
 from actors.teleop.service import TeleopService
-from deploy.common import add_bus_arguments, bus_config, stop_event_on_signals
+from wire.cli import add_bus_arguments, bus_config, stop_event_on_signals
 from wire.bus import open_session
 
 

@@ -1,12 +1,12 @@
 """The online learners' actor network on the wire: one definition for the learner and the actors.
 
-`learner/sac.py` trains `GaussianActor` (SAC) or `DeterministicActor` (DDPG) on state features;
+`learner/online/sac.py` trains `GaussianActor` (SAC) or `DeterministicActor` (DDPG) on state features;
 actors run it as `--policy online:<name>` from the weights the online learner broadcasts. What both
 sides must agree on lives here: the networks, the feature vector (`StateFeatures`: which entries of
 the "proprio" and "privileged" streams, in order) and the observation normaliser (mean and std, sent
 as tensors next to the actor's). The payload is safetensors; its metadata holds the
 `OnlineActorConfig`, and it is checked name by name, shape by shape, dtype by dtype, size-capped, by
-`wire.policy_weights.load_policy_safetensors` before anything is loaded. Never pickle.
+`learner.weights.load_policy_safetensors` before anything is loaded. Never pickle.
 
     data = actor_to_safetensors(config, tensors)            # learner: actor.* + obs_mean + obs_std
     net = actor_from_safetensors(data, max_bytes=64 << 20)  # actor: validated, or WeightsError
@@ -24,7 +24,8 @@ import safetensors.torch
 import torch
 from torch import nn
 
-from wire.policy_weights import Spec, WeightsError, load_policy_safetensors, read_header
+from learner.weights import load_policy_safetensors, state_spec
+from wire.policy_weights import Spec, WeightsError, read_header
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 FORMAT = "flywheel-online-actor/1"
@@ -168,8 +169,8 @@ class OnlineActorNet(nn.Module):
 
 
 def actor_spec(config: OnlineActorConfig) -> Spec:
-    """Names, shapes and dtypes of the tensors of the `OnlineActorNet` that `config` builds."""
-    return {k: (tuple(v.shape), v.dtype) for k, v in OnlineActorNet(config).state_dict().items()}
+    """Names, shapes and dtype codes of the tensors of the `OnlineActorNet` that `config` builds."""
+    return state_spec(OnlineActorNet(config))
 
 
 def actor_to_safetensors(config: OnlineActorConfig, tensors: dict[str, torch.Tensor]) -> bytes:

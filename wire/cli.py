@@ -1,18 +1,27 @@
-"""Pieces every service's `main()` shares: bus flags, signal handling."""
+"""The command line every Flywheel service shares: the bus flags and how a service is stopped.
+
+Every service's `main` (storage, actors, reward, learners, the sketch UI, eval, teleop) takes the same
+bus flags, `--namespace --listen --connect --mode --multicast-scouting --max-message-bytes`, and turns
+them into a `wire.bus.BusConfig` the same way; and every one of them stops cleanly on SIGINT or
+SIGTERM (finish the step, seal what is open, exit), which is what `flywheel up` and any other
+supervisor rely on. Both are part of what a process must do to take part in a cluster, so they live
+with the protocol, below every service.
+
+    add_bus_arguments(parser, listen_by_default=False)   # a client of the hub
+    session = open_session(bus_config(args))
+    stop = stop_event_on_signals()
+"""
 
 from __future__ import annotations
 
 import argparse
-import ctypes
-import json
 import signal
-import socket
 import threading
 
-from wire.bus import BusConfig, open_session
-from wire.keys import Keys
+from wire.bus import BusConfig
 
 DEFAULT_PORT = 7447
+"""The hub's (storage's) loopback port when no endpoint is given."""
 
 
 def add_bus_arguments(p: argparse.ArgumentParser, *, listen_by_default: bool) -> None:
@@ -54,33 +63,3 @@ def stop_event_on_signals() -> threading.Event:
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
     return stop
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now (for benchmarks and tests)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def storage_status(endpoint: str, namespace: str, *, storage_id: str = "storage-0", timeout_s: float = 1.0) -> dict | None:
-    """The storage service's counters from its status queryable, or None if it does not answer (yet)."""
-    with open_session(BusConfig(namespace=namespace, connect=(endpoint,))) as session:
-        for reply in session.get(Keys(namespace).status("storage", storage_id), timeout=timeout_s):
-            if reply.ok is not None:
-                return json.loads(reply.ok.payload.to_bytes())
-    return None
-
-
-def die_with_parent() -> None:
-    """Run in a child between fork and exec (`preexec_fn`): it gets SIGTERM when its parent dies (Linux
-    PR_SET_PDEATHSIG), so a SIGKILLed `flywheel up` leaves no orphans holding ports; and SIGINT/SIGTERM
-    act by default again (a shell's background job inherits SIGINT ignored, and the `rerun` hub is
-    stopped with SIGINT)."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
-        for signum in (signal.SIGINT, signal.SIGTERM):
-            libc.signal(signum, 0)  # SIG_DFL; libc, not signal.signal: no Python-level handler state here
-    except (OSError, AttributeError):
-        pass

@@ -16,7 +16,7 @@ import multiprocessing as mp
 import statistics
 import time
 
-from deploy.common import free_port
+from wire.bus import free_port
 
 POLICY = "bench"
 NAMESPACE = "bench-broadcast"
@@ -63,10 +63,10 @@ def bench_broadcast(args: argparse.Namespace) -> int:
     import torch
 
     from actors.policies.agent import policy_from_weights
-    from learner.learning import D4PGLearner
-    from learner.weights import policy_to_safetensors
+    from learner.d4pg.learning import D4PGLearner
+    from learner.d4pg.weights import policy_to_safetensors
     from wire import codec
-    from wire.agent_config import AgentConfig
+    from learner.d4pg.config import AgentConfig
     from wire.bus import BusConfig, declare_data_publisher, open_session, wait_until_matched
     from wire.keys import Keys
     from wire.messages import PolicyWeights

@@ -22,7 +22,7 @@ CAMERA_NAMES = ("front_left", "back_left", "wrist")
 CRITIC_LOSSES = ("huber", "mse")
 
 STATE_INPUTS = ("raw", "relative")
-"""How the state variant builds its input vector from proprio and privileged (`wire.agent_networks.state_vector`)."""
+"""How the state variant builds its input vector from proprio and privileged (`learner.d4pg.networks.state_vector`)."""
 
 PINCH_POS = slice(0, 3)
 """The pinch point's world position within proprio (actors.cage.env.PROPRIO_LAYOUT["pinch_pos"])."""
@@ -33,7 +33,7 @@ OBJECT_POSITIONS = (slice(0, 3), slice(13, 16), slice(26, 29))
 
 
 def check_camera_encoder(cameras: tuple[str, ...], resnet_channels: tuple[int, ...]) -> None:
-    """The settings of `wire.encoders.CameraEncoder` every pixel network shares; ValueError if wrong."""
+    """The settings of `learner.encoders.CameraEncoder` every pixel network shares; ValueError if wrong."""
     if not cameras or len(set(cameras)) != len(cameras):
         raise ValueError(f"the pixel variant needs distinct cameras, got {cameras}")
     unknown = set(cameras) - set(CAMERA_NAMES)
@@ -100,20 +100,20 @@ class AgentConfig:
     """Half width of the U[-noise, noise] noise added to the keypoint logits in training mode."""
     normalise_inputs: bool = False
     """State variant: standardise [proprio, privileged] by a mean and std held as weights (set from the
-    data before training, `learner.learning.set_input_normalisation`); False: raw inputs, no such tensors."""
+    data before training, `learner.d4pg.learning.set_input_normalisation`); False: raw inputs, no such tensors."""
     bc_alpha: float = 0.0
     """0: the paper's DPG actor. > 0: TD3+BC's actor loss with this alpha (2.5 in TD3+BC), an offline
-    regulariser outside the paper's method (learner.losses.bc_regularised_actor_loss)."""
+    regulariser outside the paper's method (learner.d4pg.losses.bc_regularised_actor_loss)."""
     state_inputs: str = "raw"
     """State variant: "raw" = [proprio, privileged] (84 values); "relative" = proprio without the wrist
     force/torque (heavy-tailed actuator noise, 4-45 N std), privileged, and each object's position minus
     the pinch point's (18 + 60 + 9 = 87 values): what the policy must reach is then one vector away."""
     bc_q_filter: bool = False
-    """With bc_alpha > 0: clone only the data's actions whose Q beats the policy's (learner.losses.q_filter_weights)."""
+    """With bc_alpha > 0: clone only the data's actions whose Q beats the policy's (learner.d4pg.losses.q_filter_weights)."""
     bc_return_filter: bool = False
     """With bc_alpha > 0: clone only the data's actions whose observed n-step return beats the target
     networks' value of the state, 1[sum_k gamma^k r_{t+k} + gamma^n V'(x_{t+n}) > V'(x_t)] with
-    V'(x) = Q'(x, pi'(x)) (learner.losses.return_filter_weights). Unlike bc_q_filter it judges the
+    V'(x) = Q'(x, pi'(x)) (learner.d4pg.losses.return_filter_weights). Unlike bc_q_filter it judges the
     action by what followed it in the data, not by the critic's Q of it (CRR's binary filter with a
     one-sample advantage)."""
     bc_task_rows: bool = False
@@ -121,7 +121,7 @@ class AgentConfig:
     `task_rows` rows, drawn from the target task's subset), while the critic and the DPG term still
     learn from every row: clone the task's data, evaluate actions on all of it. False: clone every row."""
     cql_alpha: float = 0.0
-    """0: the paper's critic. > 0: adds cql_alpha * CQL(H)'s penalty (learner.losses.conservative_penalty),
+    """0: the paper's critic. > 0: adds cql_alpha * CQL(H)'s penalty (learner.d4pg.losses.conservative_penalty),
     in units of the value support's width v_max - v_min, to the critic loss: an offline regulariser
     against over-estimating actions the data never took, outside the paper's method."""
     cql_actions: int = 4

@@ -22,13 +22,13 @@ from pathlib import Path
 import torch
 import zenoh
 
-from learner.checkpoint import load_latest_checkpoint, save_checkpoint
-from learner.data import to_learner_batch
-from learner.learning import D4PGLearner
+from learner.d4pg.checkpoint import load_latest_checkpoint, save_checkpoint
+from learner.d4pg.data import to_learner_batch
+from learner.d4pg.learning import D4PGLearner
 from learner.rate_limiter import RateLimit, can_sample
-from learner.weights import policy_to_safetensors
+from learner.d4pg.weights import policy_to_safetensors
 from wire import codec
-from wire.agent_config import AgentConfig
+from learner.d4pg.config import AgentConfig
 from wire.batches import BatchStream, BatchTimeout
 from wire.bus import BusConfig, declare_data_publisher, reply_latest
 from wire.keys import Keys

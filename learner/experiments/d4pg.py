@@ -1,21 +1,21 @@
 """Batch-RL results (Table II): train offline from a store, evaluate on the normal / hard / unseen sets.
 
-    python -m learner.experiment train --data-dir /tmp/fw/store --task lift_green --ablation full --out runs/full-s0
-    python -m learner.experiment plot --out docs/images/learner_lift_green.png runs/full-s0 runs/task_only-s0 ...
-    python -m learner.experiment table runs/*                       # a Markdown table like Table II
-    python -m learner.experiment action-gap --data-dir /tmp/fw/store runs/full-s0   # Q(data) - Q(other actions)
+    python -m learner.experiments.d4pg train --data-dir /tmp/fw/store --task lift_green --ablation full --out runs/full-s0
+    python -m learner.experiments.d4pg plot --out docs/images/learner_lift_green.png runs/full-s0 runs/task_only-s0 ...
+    python -m learner.experiments.d4pg table runs/*                       # a Markdown table like Table II
+    python -m learner.experiments.d4pg action-gap --data-dir /tmp/fw/store runs/full-s0   # Q(data) - Q(other actions)
 
 `train` reads the store only: batches come from the real `FixedRatioSampler` run in this process on
 the store's SQLite metadata and MCAP files (the same sampling code the batch server runs; in-process
 only to skip the bus, which `flywheel bench learner` measures separately), go through the learner's
-own adapter (`learner.data.to_learner_batch`) and `D4PGLearner.step`. There is no interaction with
+own adapter (`learner.d4pg.data.to_learner_batch`) and `D4PGLearner.step`. There is no interaction with
 the cage during training. Every `--eval-every` updates, and at the end, the policy is evaluated in
 the cage: its weights go through the same safetensors bytes and checks as an `agent:<name>` actor
 (`actors.policies.agent.policy_from_weights`), and act through `AgentPolicy.act`, on the evaluation
 sets' 10 fixed conditions each (in process, not streamed to NES). Writes to `--out`:
   metrics.json   settings, store contents, the learning curve, final success per set, timings
   curve.png      success on the normal set (black) and Q of the data (blue) and of the policy (red) / v_max
-  checkpoint/    the final learner checkpoint (learner.checkpoint)
+  checkpoint/    the final learner checkpoint (learner.d4pg.checkpoint)
 
 Ablations (Table II, docs/LEARNER.md): `full` (75% all of NES / 25% the task's episodes, categorical
 critic), `task_only` (only the task's own non-random_watcher episodes), `no_random_watcher` (every task,
@@ -41,14 +41,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from learner.checkpoint import save_checkpoint
-from learner.data import to_learner_batch
-from learner.learning import D4PGLearner
-from learner.weights import policy_to_safetensors
-from wire.agent_config import AgentConfig
-from wire.agent_networks import state_vector
+from learner.d4pg.checkpoint import save_checkpoint
+from learner.d4pg.data import to_learner_batch
+from learner.d4pg.learning import D4PGLearner
+from learner.d4pg.weights import policy_to_safetensors
+from learner.d4pg.config import AgentConfig
+from learner.d4pg.networks import state_vector
 
-log = logging.getLogger("learner.experiment")
+log = logging.getLogger("learner.experiments.d4pg")
 
 ABLATIONS = ("full", "task_only", "no_random_watcher", "scalar_critic")
 EVAL_SETS = ("normal", "hard", "unseen")
@@ -376,7 +376,7 @@ def train(s: RunSettings, data_dir: Path, out: Path, eval_every: int, eval_repea
     save_checkpoint(out / "checkpoint", learner, keep=1)
     write_png(out / "curve.png", curve_image([curve], s.steps, s.v_max))
     summary = {
-        "command": " ".join(["python -m learner.experiment", *sys.argv[1:]]),
+        "command": " ".join(["python -m learner.experiments.d4pg", *sys.argv[1:]]),
         "settings": asdict(s),
         "agent_config": config.to_json_dict(),
         "sampler_config": {f.name: getattr(sampler_config, f.name) for f in fields(sampler_config)},
@@ -397,7 +397,7 @@ def print_rollout(run: Path, condition: str, index: int, every: int) -> None:
     """Pinch point, green object, action and progress every `every` steps of one evaluation episode."""
     from actors.cage import CageEnv
     from actors.cage.env import unpack_privileged, unpack_proprio
-    from learner.checkpoint import load_latest_checkpoint
+    from learner.d4pg.checkpoint import load_latest_checkpoint
 
     torch.set_num_threads(1)
     learner = load_latest_checkpoint(run / "checkpoint")
@@ -450,7 +450,7 @@ def action_gaps(learner: D4PGLearner, batches: Sequence[Mapping], uniform: int =
 
 def print_action_gaps(runs: Sequence[Path], data_dir: Path, batches: int, seed: int) -> None:
     """action_gaps of each run's final checkpoint on `batches` batches of its task's demonstrations."""
-    from learner.checkpoint import load_latest_checkpoint
+    from learner.d4pg.checkpoint import load_latest_checkpoint
     from storage_service.metadata import open_metadata
     from storage_service.sampler import FixedRatioSampler
 
@@ -471,10 +471,10 @@ def print_action_gaps(runs: Sequence[Path], data_dir: Path, batches: int, seed: 
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m learner.experiment", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m learner.experiments.d4pg", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
     t = sub.add_parser("train", help="train offline from a store, evaluate, write metrics.json and curve.png")
-    t.add_argument("--data-dir", type=Path, required=True, help="the store (learner/build_store.sh)")
+    t.add_argument("--data-dir", type=Path, required=True, help="the store (learner/experiments/build_store.sh)")
     t.add_argument("--out", type=Path, required=True)
     t.add_argument("--eval-every", type=int, default=1000, help="updates between normal-set evaluations")
     t.add_argument("--eval-repeats", type=int, default=1,

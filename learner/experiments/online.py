@@ -1,8 +1,8 @@
 """Experiment: online learning from demonstrations in the cage (thesis Table 5.1), in one process.
 
-    python -m learner.online_experiment run --task reach --method sac-stir2 --seed 0 --updates 20000 --out runs/online
-    python -m learner.online_experiment report --out runs/online        # results.json, curves_<task>.png, table
-    python -m learner.online_experiment report --out runs/online --include docs/online_results.json  # + earlier seeds
+    python -m learner.experiments.online run --task reach --method sac-stir2 --seed 0 --updates 20000 --out runs/online
+    python -m learner.experiments.online report --out runs/online        # results.json, curves_<task>.png, table
+    python -m learner.experiments.online report --out runs/online --include docs/online_results.json  # + earlier seeds
 
 `run` writes `<out>/<task>__<method>__s<seed>.json`: the config, every agent episode (updates,
 env steps, success, rolling success rate, R2 bonus, wall time), and the compute used. `report`
@@ -20,7 +20,6 @@ position (3), as the thesis's 19 + x.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import logging
 import os
@@ -32,20 +31,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from actors.cage import PRIVILEGED_LAYOUT, PROPRIO_LAYOUT, CageEnv, unpack_proprio
-from actors.policies.experts import EXPERTS
-from learner.online import OnlineLoop, OnlineTask
-from learner.online_config import METHODS, OnlineConfig, method_config
+from learner.online.cage import TASKS, cage_task
+from learner.online.config import METHODS, config_override
+from learner.online.loop import OnlineLoop
+from learner.online.main import method_config_from_args
 from reward_service.experiment import draw_panel, new_canvas, write_png
-from wire.online_actor import StateFeatures
 
 log = logging.getLogger(__name__)
 
-TASKS = ("reach", "push_button", "lift_green")
-SERVE_TASKS = ("reach", "push_button")
-"""Tasks of the distributed learner: their stored env rewards are already sparse (lift_green's are dense)."""
-SPARSE_LIFT_REWARD = 100.0
-"""lift_green made sparse (issue 6, item 4): +100 on the first step the object is lifted, a true terminal."""
 THRESHOLD = 0.9
 COLOURS = {"demo": (90, 90, 90), "bc": (230, 150, 0), "sail": (150, 80, 200), "fd": (0, 150, 220),
            "r2": (220, 40, 40), "stir2": (20, 160, 60)}
@@ -55,57 +48,6 @@ THESIS_TABLE = {  # Table 5.1 (RLBench), final training success / iterations to 
     "push_button": {"demo": ".60 / 170k", "bc": ".70 / 170k", "sail": ".95 / 140k", "fd": ".95 / 140k",
                     "r2": ".95 / 140k", "stir2": ".95 / 110k"},
 }
-_ROBOT = np.r_[tuple(PROPRIO_LAYOUT[k] for k in ("pinch_pos", "pinch_quat", "pinch_euler", "pinch_linvel", "pinch_angvel",
-                                                  "finger_width", "gripper_command"))]
-"""The robot's pose, velocities and gripper (18): RLBench's proprio has no wrist force/torque, and ours
-is heavy-tailed noise from the finger actuators (std 4-45 N, 20-sigma spikes) that the tasks never need."""
-_TARGET = np.r_[PRIVILEGED_LAYOUT["target"]]
-
-state_features = StateFeatures(proprio_indices=tuple(_ROBOT), privileged_indices=tuple(_TARGET))
-"""Robot state (18) + target / button position (3), float32 (21,): the thesis's 19 + x. A
-`wire.online_actor.StateFeatures`, so the online learner's weights carry it and actors apply the same."""
-
-lift_features = StateFeatures(proprio_indices=tuple(_ROBOT), privileged_indices=tuple(
-    np.r_[tuple(PRIVILEGED_LAYOUT[f"green_{k}"] for k in ("pos", "quat", "linvel"))]))
-"""Robot state (18) + the green object's position, orientation and velocity (10), float32 (28,)."""
-
-
-class SparseSuccess:
-    """A cage env whose reward is `reward` on the first step of success, which ends the episode as a true
-    terminal, and 0 otherwise: lift_green (1.0 on every lifted step, 200 steps) as a sparse task."""
-
-    def __init__(self, env: CageEnv, reward: float = SPARSE_LIFT_REWARD) -> None:
-        self.env, self.reward = env, reward
-
-    def reset(self, **kwargs):
-        return self.env.reset(**kwargs)
-
-    def step(self, action):
-        obs, _, terminated, truncated, info = self.env.step(action)
-        if info["success"]:
-            return obs, self.reward, True, False, {**info, "episode_success": True}
-        return obs, 0.0, terminated, truncated, info
-
-    def __getattr__(self, name):  # config, close, ... of the cage env
-        return getattr(self.env, name)
-
-
-def demo_reset_options(env: CageEnv, observations: list) -> list[dict]:
-    """Reset options that start an episode at each state of a demo: the same goal, the gripper where
-    the demonstrator's pinch point was (SAC-BC's reset to demonstrations)."""
-    config = env.config
-    return [{"config": dataclasses.replace(config, gripper_start=tuple(float(v) for v in unpack_proprio(o["proprio"])["pinch_pos"]))}
-            for o in observations]
-
-
-def cage_task(task: str) -> OnlineTask:
-    if task == "lift_green":
-        return OnlineTask(make_env=lambda: SparseSuccess(CageEnv(task, cameras=())), features=lift_features,
-                          make_expert=lambda seed: EXPERTS[task](seed=seed), demo_reset_options=demo_reset_options)
-    return OnlineTask(make_env=lambda: CageEnv(task, cameras=()), features=state_features,
-                      make_expert=lambda seed: EXPERTS[task](seed=seed), demo_reset_options=demo_reset_options)
-
-
 def compute_info() -> dict:
     return {"machine": platform.machine(), "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
             "python": platform.python_version(), "torch": torch.__version__,
@@ -114,7 +56,7 @@ def compute_info() -> dict:
 
 def run_one(args: argparse.Namespace) -> Path:
     torch.set_num_threads(1)
-    config = _method_config(args, **({"num_initial_demos": 0} if args.no_demos else {}))
+    config = method_config_from_args(args, **({"num_initial_demos": 0} if args.no_demos else {}))
     name = args.method + ("-nodemo" if args.no_demos else "")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -333,7 +275,8 @@ def report(args: argparse.Namespace) -> dict:
     return results
 
 
-def _add_arguments(sub) -> None:
+def add_run_parsers(sub) -> None:
+    """`run` and `report`, under `flywheel online` (learner.online.main) and this script's own command line."""
     run = sub.add_parser("run", help="one online run in one process")
     run.add_argument("--task", choices=TASKS, default="reach")
     run.add_argument("--method", choices=METHODS, default="sac-stir2")
@@ -347,10 +290,6 @@ def _add_arguments(sub) -> None:
                      help="override an OnlineConfig field, e.g. --set bc_weight=10 (repeatable)")
     run.add_argument("--out", default="runs/online")
     run.set_defaults(func=lambda a: run_one(a) and 0)
-    serve = sub.add_parser("serve", help="the distributed online learner: episodes from NES, weights to "
-                                          "`flywheel actor --policy online:<name>` actors")
-    _add_serve_arguments(serve)
-    serve.set_defaults(func=serve_main)
     rep = sub.add_parser("report", help="table, results.json and learning curves from the runs in --out")
     rep.add_argument("--out", default="runs/online")
     rep.add_argument("--min-episodes", type=int, default=100, help="episodes before 90%% may count (default 100)")
@@ -360,96 +299,9 @@ def _add_arguments(sub) -> None:
     rep.set_defaults(func=lambda a: report(a) and 0)
 
 
-def config_override(text: str) -> tuple[str, object]:
-    """`name=value` for an `OnlineConfig` field, the value parsed as JSON (bare words as strings)."""
-    name, sep, raw = text.partition("=")
-    if not sep or name not in {f.name for f in dataclasses.fields(OnlineConfig)}:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected <OnlineConfig field>=<value>")
-    try:
-        value = json.loads(raw)
-    except json.JSONDecodeError:
-        value = raw
-    return name, tuple(value) if isinstance(value, list) else value
-
-
-def _method_config(args: argparse.Namespace, **extra):
-    overrides = {"seed": args.seed, **extra, **dict(args.set or ())}
-    if args.hidden:
-        overrides["hidden_dims"] = tuple(int(h) for h in args.hidden.split(","))
-    if args.pretrain_updates is not None:
-        overrides["pretrain_updates"] = args.pretrain_updates
-    return method_config(args.method, **overrides)
-
-
-def _add_serve_arguments(p: argparse.ArgumentParser) -> None:
-    from deploy.common import add_bus_arguments
-
-    p.add_argument("--policy-name", default="reach", help="actors run it as --policy online:<name>")
-    p.add_argument("--task", choices=SERVE_TASKS, default="reach")
-    p.add_argument("--method", choices=METHODS, default="sac-stir2")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--hidden", default="", help="hidden widths, e.g. 128,128 (default: the config's)")
-    p.add_argument("--demos", type=int, default=None, help="demonstrations before training (default: the config's 200)")
-    p.add_argument("--random-steps", type=int, default=None,
-                   help="agent steps of version 0 (random actions) before training (default: the config's 1000)")
-    p.add_argument("--pretrain-updates", type=int, default=None)
-    p.add_argument("--replay-ratio", type=float, default=None, help="sampled per ingested agent transition (default 32)")
-    p.add_argument("--demo-buffer", choices=("shared", "separate"), default=None,
-                   help="separate: a fixed demo share of every batch (default: the method's)")
-    p.add_argument("--set", type=config_override, action="append", metavar="FIELD=VALUE",
-                   help="override an OnlineConfig field, e.g. --set bc_q_filter=false (repeatable)")
-    p.add_argument("--publish-every", type=int, default=100, help="updates between broadcasts")
-    p.add_argument("--updates", default="forever", help="total updates, or 'forever'")
-    p.add_argument("--learner-id", default="online-0")
-    p.add_argument("--checkpoint-dir", type=Path, default=None,
-                   help="save a checkpoint before every broadcast and resume from the newest at start "
-                        "(default: none, a restart trains from scratch)")
-    add_bus_arguments(p, listen_by_default=False)
-
-
-def serve_main(args: argparse.Namespace) -> int:
-    """`flywheel online serve`: this script knows the cage, so it hands the service the cage's features."""
-    from deploy.common import bus_config, stop_event_on_signals
-    from learner.online_checkpoint import CheckpointMismatch
-    from learner.online_service import OnlineLearnerService, OnlineServiceConfig
-    from wire.bus import open_session
-
-    extra = {k: v for k, v in (("num_initial_demos", args.demos), ("random_interactions", args.random_steps),
-                                ("replay_ratio", args.replay_ratio), ("demo_buffer", args.demo_buffer)) if v is not None}
-    config = OnlineServiceConfig(
-        bus=bus_config(args), online=_method_config(args, **extra), features=state_features,
-        policy_name=args.policy_name, task=args.task, publish_every=args.publish_every,
-        max_updates=None if args.updates == "forever" else int(args.updates), learner_id=args.learner_id,
-        checkpoint_dir=args.checkpoint_dir)
-    stop = stop_event_on_signals()
-    with open_session(config.bus, stop=stop) as session:
-        try:
-            service = OnlineLearnerService(config, session)
-        except CheckpointMismatch as e:
-            print(f"online learner: {e}", file=sys.stderr, flush=True)
-            return 2
-        resumed = f", resumed at update {service.resumed_from.updates}" if service.resumed_from is not None else ""
-        print(f"online learner: {args.method} for {args.task}, policy {args.policy_name} from v{service.base_version}"
-              f"{resumed}", flush=True)
-        try:
-            service.run(stop)
-        finally:
-            service.close()
-    print(f"online learner: stopped at {service.trainer.summary.updates} updates, {service.published} versions "
-          f"published, the newest v{service.version}", flush=True)
-    return 0
-
-
-def add_parser(subparsers) -> None:
-    """`flywheel online run|serve|report`."""
-    p = subparsers.add_parser("online", help="online SAC/DDPG from demonstrations (R2, STIR2): in one process "
-                                             "(run, report) or as the cluster's learner (serve)")
-    _add_arguments(p.add_subparsers(dest="online_command", required=True))
-
-
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    _add_arguments(parser.add_subparsers(dest="command", required=True))
+    add_run_parsers(parser.add_subparsers(dest="command", required=True))
     return parser.parse_args(argv)
 
 

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from learner.r2 import sampled_rewards
+from learner.online.r2 import sampled_rewards
 
 
 class SumTree:

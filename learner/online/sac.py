@@ -9,7 +9,7 @@ entropy temperature tuned towards -|A|. DDPG (Lillicrap et al. 2016): tanh deter
 critic, target actor and critic, Gaussian exploration noise. On top, switched by `OnlineConfig`:
 n-step critic loss (lambda_n), Q-filtered BC actor loss on the batch's demonstrations (lambda_BC),
 SAIL's modified reward (lambda_SAIL; SAC trains a value network V_psi with a target copy for it),
-L2 on the weight matrices. The losses themselves are `learner.online_losses`; the actor networks are `wire.online_actor`'s, the
+L2 on the weight matrices. The losses themselves are `learner.online.losses`; the actor networks are `learner.online.networks`'s, the
 same classes the actors run.
 """
 
@@ -22,10 +22,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from learner import online_losses as L
-from learner.online_config import OnlineConfig
-from learner.replay import Sample
-from wire.online_actor import DeterministicActor, GaussianActor, OnlineActorConfig, StateFeatures, actor_to_safetensors, mlp
+from learner.online import losses as L
+from learner.online.config import OnlineConfig
+from learner.online.replay import Sample
+from learner.online.networks import DeterministicActor, GaussianActor, OnlineActorConfig, StateFeatures, actor_to_safetensors, mlp
 
 
 class QNetwork(nn.Module):
@@ -113,7 +113,7 @@ class OnlineLearner:
         return np.clip(action, -1.0, 1.0).astype(np.float32)
 
     def actor_config(self, features: StateFeatures) -> OnlineActorConfig:
-        """What an actor needs to rebuild this actor (wire.online_actor), for `features`."""
+        """What an actor needs to rebuild this actor (learner.online.networks), for `features`."""
         return OnlineActorConfig(self.config.algorithm, self.action_dim, self.config.hidden_dims, features,
                                  self.config.exploration_noise)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from deploy.common import add_bus_arguments, bus_config, stop_event_on_signals
+from wire.cli import add_bus_arguments, bus_config, stop_event_on_signals
 from wire.bus import open_session
 
 
@@ -46,7 +46,7 @@ def add_parser(subparsers) -> None:
 
 def agent_config(args: argparse.Namespace):
     """The learner's AgentConfig from its flags (ValueError on a bad value)."""
-    from wire.agent_config import AgentConfig
+    from learner.d4pg.config import AgentConfig
 
     return AgentConfig(recurrent=args.recurrent, distributional=not args.no_distributional,
                        batch_size=args.batch_size, sequence_length=args.sequence_length,
@@ -57,7 +57,7 @@ def agent_config(args: argparse.Namespace):
 
 def main(args: argparse.Namespace) -> int:
     from learner.rate_limiter import RateLimit
-    from learner.service import LearnerConfig, LearnerService  # torch: only when the learner runs
+    from learner.d4pg.service import LearnerConfig, LearnerService  # torch: only when the learner runs
 
     try:
         agent = agent_config(args)

@@ -2,7 +2,7 @@
 # The batch-RL results' store (docs/LEARNER.md, "Results"): built with the real actors, storage and
 # reward service, state only (--cameras none), then oracle-sketched and annotated by learned reward models.
 #
-#   learner/build_store.sh runs/store            # DIR (default runs/store); PORT=7461 NS=results to override
+#   learner/experiments/build_store.sh runs/store            # DIR (default runs/store); PORT=7461 NS=results to override
 #
 # 1. one `flywheel storage` on the store, then per task a group of `flywheel actor` processes run in parallel
 #    (actor-i seeded 1000 * i, episode k of an actor seeded 1000 * i + k; train conditions):

@@ -14,7 +14,9 @@ papers give none), marked (ours).
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import json
 import math
 from dataclasses import dataclass
 
@@ -196,3 +198,24 @@ def method_config(method: str, **overrides) -> OnlineConfig:
     if algo not in ALGORITHMS or name not in _COMPONENTS:
         raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
     return OnlineConfig(**{"algorithm": algo, **_COMPONENTS[name], **overrides})
+
+
+def config_override(text: str) -> tuple[str, object]:
+    """`name=value` for an `OnlineConfig` field, the value parsed as JSON (bare words as strings)."""
+    name, sep, raw = text.partition("=")
+    if not sep or name not in {f.name for f in dataclasses.fields(OnlineConfig)}:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected <OnlineConfig field>=<value>")
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    return name, tuple(value) if isinstance(value, list) else value
+
+
+def _method_config(args: argparse.Namespace, **extra):
+    overrides = {"seed": args.seed, **extra, **dict(args.set or ())}
+    if args.hidden:
+        overrides["hidden_dims"] = tuple(int(h) for h in args.hidden.split(","))
+    if args.pretrain_updates is not None:
+        overrides["pretrain_updates"] = args.pretrain_updates
+    return method_config(args.method, **overrides)

@@ -10,8 +10,8 @@
 An episode is features (T+1, D) of every observation, actions (T, A), rewards (T,) received after
 each action, `terminated` (a true terminal, not a time-limit cut) and `success`. R2 relabels when an
 episode arrives whole: its last L non-final transitions get the current bonus b_k if it succeeded.
-Two collectors drive it: `learner.online.OnlineLoop` (its own env, one process) and
-`learner.online_service.OnlineLearnerService` (episodes from NES, the distributed cluster).
+Two collectors drive it: `learner.online.loop.OnlineLoop` (its own env, one process) and
+`learner.online.service.OnlineLearnerService` (episodes from NES, the distributed cluster).
 """
 
 from __future__ import annotations
@@ -21,10 +21,10 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from learner.online_config import OnlineConfig
-from learner.r2 import R2Schedule, episode_bonuses, max_bonus, rolling_success
-from learner.replay import ReplayBuffer, concat_samples
-from learner.sac import OnlineLearner
+from learner.online.config import OnlineConfig
+from learner.online.r2 import R2Schedule, episode_bonuses, max_bonus, rolling_success
+from learner.online.replay import ReplayBuffer, concat_samples
+from learner.online.sac import OnlineLearner
 
 
 @dataclass

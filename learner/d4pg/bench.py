@@ -18,7 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from deploy.common import free_port
+from wire.bus import free_port
 
 FLYWHEEL = [sys.executable, "-m", "deploy.cli"]
 
@@ -63,9 +63,9 @@ def bench_learner(args: argparse.Namespace) -> int:
 def _measure(args: argparse.Namespace, endpoint: str, namespace: str) -> dict:
     import torch
 
-    from wire.agent_config import AgentConfig
-    from learner.data import to_learner_batch
-    from learner.learning import D4PGLearner
+    from learner.d4pg.config import AgentConfig
+    from learner.d4pg.data import to_learner_batch
+    from learner.d4pg.learning import D4PGLearner
     from wire.batches import BatchStream
     from wire.bus import BusConfig, open_session
     from wire.keys import Keys

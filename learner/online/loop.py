@@ -26,8 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from learner.online_config import OnlineConfig
-from learner.online_trainer import EpisodeRecord, OnlineTrainer, RunSummary
+from learner.online.config import OnlineConfig
+from learner.online.trainer import EpisodeRecord, OnlineTrainer, RunSummary
 
 __all__ = ["DEMO_SEED_OFFSET", "EpisodeRecord", "OnlineLoop", "OnlineTask", "RunSummary"]
 

@@ -2,9 +2,10 @@
 
 Per camera: strided conv stages with residual blocks, then spatial-softmax keypoints (Sec. II-D and
 II-E of the reward-sketching paper); vectors (proprioception) through linear -> layer norm -> tanh.
-It lives in the shared package because the agent's policy, whose weights travel to actors, is built
-from it, and one definition keeps parameter names (and so safetensors files) identical everywhere.
-Importing it needs torch; `import wire` alone does not.
+It lives at `learner/`, beside both its users (the D4PG agent's networks, `learner.d4pg.networks`, and
+the reward models, `reward_service.networks`), so that one definition keeps parameter names (and so
+safetensors files) identical everywhere. Its settings are checked, without torch, by
+`learner.d4pg.config.check_camera_encoder`.
 """
 
 from __future__ import annotations

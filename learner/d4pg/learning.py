@@ -6,7 +6,7 @@ A batch is a dict of (B, T, ...) tensors from the sequence sampler:
     "action":      (B, T, 7)      a_t in [-1, 1]
     "reward":      (B, T)         r_t, received after a_t
     "discount":    (B, T)         dm_env d_t after a_t: 0 at a true terminal, 1 otherwise (also at truncation)
-    "mask":        (B, T)         optional; 1 where the transition at t is real, 0 at padding (learner/data.py)
+    "mask":        (B, T)         optional; 1 where the transition at t is real, 0 at padding (learner/d4pg/data.py)
     "task_rows":   int            optional; rows 0 .. task_rows - 1 are the task subset's (needed by bc_task_rows)
 
 One step: the target policy and critic, unrolled from a zero state over the whole sequence, give the
@@ -28,9 +28,9 @@ from collections.abc import Iterable, Mapping
 
 import torch
 
-from learner import losses
-from wire.agent_config import AgentConfig
-from wire.agent_networks import Critic, Policy
+from learner.d4pg import losses
+from learner.d4pg.config import AgentConfig
+from learner.d4pg.networks import Critic, Policy
 
 Batch = Mapping[str, object]
 

@@ -28,7 +28,7 @@ import torch
 from torch import nn
 
 from learner.checkpoint import flatten_optimizer, newest_readable, unflatten_optimizer, write_checkpoint_dir
-from learner.online_trainer import OnlineTrainer
+from learner.online.trainer import OnlineTrainer
 
 
 FORMAT = "flywheel-online-checkpoint/1"

@@ -29,8 +29,8 @@ from collections.abc import Mapping
 import torch
 from torch import nn
 
-from wire.agent_config import OBJECT_POSITIONS, PINCH_POS, WRIST_WRENCH, AgentConfig
-from wire.encoders import CameraEncoder, vector_embedding
+from learner.d4pg.config import OBJECT_POSITIONS, PINCH_POS, WRIST_WRENCH, AgentConfig
+from learner.encoders import CameraEncoder, vector_embedding
 
 LSTMState = list[tuple[torch.Tensor, torch.Tensor]]
 """Per layer (h, c), each (B, core_dim); an empty list is the zero state."""

@@ -18,11 +18,11 @@ The same `OnlineTrainer` as the one-process `OnlineLoop`, fed by storage instead
   `replay_ratio` x the agent steps ingested since training began, plus two batches. Actors are never
   held back; if they run ahead the learner simply never waits.
 - **Weights**: every `publish_every` updates the actor and normaliser go out as `PolicyWeights`
-  (safetensors, `wire.online_actor`) on `flywheel/<ns>/policy/<name>`; the latest answers queries on
+  (safetensors, `learner.online.networks`) on `flywheel/<ns>/policy/<name>`; the latest answers queries on
   that key (late joiners) and is recorded in NES's policies table. Version = base + updates, base =
   the highest version NES has recorded for the name when the service started, so versions only rise,
   across restarts too.
-- **Checkpoints** (`checkpoint_dir`, `learner.online_checkpoint`): before every broadcast, an atomic
+- **Checkpoints** (`checkpoint_dir`, `learner.online.checkpoint`): before every broadcast, an atomic
   checkpoint of everything but the buffers (networks, targets, optimisers, log alpha, the frozen
   normaliser, R2's state and zeta's successes, the update count, the replay-ratio accounting, the NES
   watermark, the version). At start the newest readable one is resumed: training goes on from its
@@ -50,11 +50,11 @@ import numpy as np
 import torch
 import zenoh
 
-from learner.online_checkpoint import (OnlineCheckpoint, load_latest_online_checkpoint, restore_trainer,
+from learner.online.checkpoint import (OnlineCheckpoint, load_latest_online_checkpoint, restore_trainer,
                                        save_online_checkpoint)
-from learner.online_config import OnlineConfig
-from learner.online_trainer import OnlineTrainer
-from learner.r2 import rolling_success
+from learner.online.config import OnlineConfig
+from learner.online.trainer import OnlineTrainer
+from learner.online.r2 import rolling_success
 from learner.rate_limiter import RateLimit, samples_allowed
 from wire import codec
 from wire.bus import BusConfig, declare_data_publisher, reply_latest
@@ -63,7 +63,7 @@ from wire.errors import WireError
 from wire.keys import Keys
 from wire.messages import PolicyWeights, StepType, check_identifier
 from wire.nes import NesClient, NesError
-from wire.online_actor import StateFeatures
+from learner.online.networks import StateFeatures
 
 log = logging.getLogger(__name__)
 
@@ -81,7 +81,7 @@ WATERMARK_SLACK_NS = 10 * 10**9
 class OnlineServiceConfig:
     bus: BusConfig
     online: OnlineConfig
-    """The method: losses, buffers, R2, replay ratio, pre-training (learner.online_config)."""
+    """The method: losses, buffers, R2, replay ratio, pre-training (learner.online.config)."""
     features: StateFeatures
     """Observation -> state features; sent with the weights, so actors compute the same."""
     policy_name: str = "reach"

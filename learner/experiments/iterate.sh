@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # The paper's loop on the batch-RL store (docs/LEARNER.md, "The loop"): train offline, deploy, store, sketch, retrain.
 #
-#   learner/iterate.sh /tmp/fw/store runs/loop 3        # STORE (learner/build_store.sh), OUT, ITERATIONS
+#   learner/experiments/iterate.sh /tmp/fw/store runs/loop 3        # STORE (learner/experiments/build_store.sh), OUT, ITERATIONS
 #
 # Iteration k (1..ITERATIONS) runs, one phase after the other:
-# 1. train: `python -m learner.experiment train` on the store as it is now, from scratch, into OUT/iter-k.
+# 1. train: `python -m learner.experiments.d4pg train` on the store as it is now, from scratch, into OUT/iter-k.
 #    Training reads the store only (no cage interaction); its evaluation runs the normal / hard / unseen sets.
 # 2. deploy: one `flywheel storage` on the store; `flywheel learner --linger` resumed from a copy of that
 #    run's checkpoint serves its weights as policy `loop-k` without training further; once NES records them,
@@ -19,8 +19,8 @@
 # To clone only what the newest reward model rates a success, add e.g. "AND EXISTS (SELECT 1 FROM reward_latest r
 # WHERE r.episode_id = episodes.episode_id AND r.task = 'lift_green' AND r.max_value >= 0.9)" (docs/LEARNER.md).
 set -euo pipefail
-STORE=${1:?usage: learner/iterate.sh STORE OUT [ITERATIONS]}
-OUT=${2:?usage: learner/iterate.sh STORE OUT [ITERATIONS]}
+STORE=${1:?usage: learner/experiments/iterate.sh STORE OUT [ITERATIONS]}
+OUT=${2:?usage: learner/experiments/iterate.sh STORE OUT [ITERATIONS]}
 ITERATIONS=${3:-3}
 FIRST=${FIRST:-1}
 TASK=${TASK:-lift_green}
@@ -57,7 +57,7 @@ for k in $(seq "$FIRST" "$ITERATIONS"); do
   run="$OUT/iter-$k"
   echo "== iteration $k: train on $(query "SELECT count(*) || ' episodes, ' || sum(num_steps) || ' steps' FROM episodes WHERE complete")"
   # shellcheck disable=SC2086
-  nice -n 10 "$PY" -m learner.experiment train --data-dir "$STORE" --task "$TASK" --ablation full --steps "$STEPS" \
+  nice -n 10 "$PY" -m learner.experiments.d4pg train --data-dir "$STORE" --task "$TASK" --ablation full --steps "$STEPS" \
     --eval-every 1000 --seed 0 $TRAIN_FLAGS ${TASK_FILTER:+--task-filter "$TASK_FILTER"} --out "$run" >"$run.log" 2>&1
   tail -n 3 "$run.log"
 

@@ -1,0 +1,8 @@
+"""The online family: SAC / DDPG from demonstrations with R2 and STIR2 (the thesis's chapters 4-5).
+
+config (OnlineConfig, the methods of Table 5.1), networks (the actor network and its safetensors, both
+sides: the one definition `online:` actors run), losses, sac (OnlineLearner), replay, r2, trainer
+(buffers + updates, whoever collects), loop (its own env, one process), service (episodes from NES,
+weights to actors), checkpoint, cage (the cage's tasks as features and sparse rewards), main
+(`flywheel online`). `online:` actors import only networks, which imports torch and `wire`.
+"""

@@ -1,0 +1,76 @@
+"""The cage's tasks as the online learners see them: state features, sparse rewards, the scripted experts.
+
+What both the in-process loop (`learner.online.loop`, `flywheel online run`) and the distributed learner
+(`learner.online.service`, `flywheel online serve`) need to know about the cage lives here: which
+entries of the "proprio" and "privileged" streams make the feature vector (`state_features`, the
+thesis's 19 + x; `lift_features`), lift_green made sparse (`SparseSuccess`), and SAC-BC's reset to a
+demonstration's states (`demo_reset_options`).
+
+    task = cage_task("reach")         # an OnlineTask: make_env, features, make_expert, demo_reset_options
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from actors.cage import PRIVILEGED_LAYOUT, PROPRIO_LAYOUT, CageEnv, unpack_proprio
+from actors.policies.experts import EXPERTS
+from learner.online.loop import OnlineTask
+from learner.online.networks import StateFeatures
+
+TASKS = ("reach", "push_button", "lift_green")
+"""Cage tasks with a sparse-reward form for the online learners."""
+SPARSE_LIFT_REWARD = 100.0
+"""lift_green made sparse (issue 6, item 4): +100 on the first step the object is lifted, a true terminal."""
+
+_ROBOT = np.r_[tuple(PROPRIO_LAYOUT[k] for k in ("pinch_pos", "pinch_quat", "pinch_euler", "pinch_linvel", "pinch_angvel",
+                                                  "finger_width", "gripper_command"))]
+"""The robot's pose, velocities and gripper (18): RLBench's proprio has no wrist force/torque, and ours
+is heavy-tailed noise from the finger actuators (std 4-45 N, 20-sigma spikes) that the tasks never need."""
+_TARGET = np.r_[PRIVILEGED_LAYOUT["target"]]
+
+state_features = StateFeatures(proprio_indices=tuple(_ROBOT), privileged_indices=tuple(_TARGET))
+"""Robot state (18) + target / button position (3), float32 (21,): the thesis's 19 + x. A
+`learner.online.networks.StateFeatures`, so the online learner's weights carry it and actors apply the same."""
+
+lift_features = StateFeatures(proprio_indices=tuple(_ROBOT), privileged_indices=tuple(
+    np.r_[tuple(PRIVILEGED_LAYOUT[f"green_{k}"] for k in ("pos", "quat", "linvel"))]))
+"""Robot state (18) + the green object's position, orientation and velocity (10), float32 (28,)."""
+
+
+class SparseSuccess:
+    """A cage env whose reward is `reward` on the first step of success, which ends the episode as a true
+    terminal, and 0 otherwise: lift_green (1.0 on every lifted step, 200 steps) as a sparse task."""
+
+    def __init__(self, env: CageEnv, reward: float = SPARSE_LIFT_REWARD) -> None:
+        self.env, self.reward = env, reward
+
+    def reset(self, **kwargs):
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        obs, _, terminated, truncated, info = self.env.step(action)
+        if info["success"]:
+            return obs, self.reward, True, False, {**info, "episode_success": True}
+        return obs, 0.0, terminated, truncated, info
+
+    def __getattr__(self, name):  # config, close, ... of the cage env
+        return getattr(self.env, name)
+
+
+def demo_reset_options(env: CageEnv, observations: list) -> list[dict]:
+    """Reset options that start an episode at each state of a demo: the same goal, the gripper where
+    the demonstrator's pinch point was (SAC-BC's reset to demonstrations)."""
+    config = env.config
+    return [{"config": dataclasses.replace(config, gripper_start=tuple(float(v) for v in unpack_proprio(o["proprio"])["pinch_pos"]))}
+            for o in observations]
+
+
+def cage_task(task: str) -> OnlineTask:
+    if task == "lift_green":
+        return OnlineTask(make_env=lambda: SparseSuccess(CageEnv(task, cameras=())), features=lift_features,
+                          make_expert=lambda seed: EXPERTS[task](seed=seed), demo_reset_options=demo_reset_options)
+    return OnlineTask(make_env=lambda: CageEnv(task, cameras=()), features=state_features,
+                      make_expert=lambda seed: EXPERTS[task](seed=seed), demo_reset_options=demo_reset_options)

@@ -1,0 +1,97 @@
+"""`flywheel online`: `serve` runs the distributed online learner (`learner.online.service`) on the bus;
+`run` and `report` are the in-process experiment (`learner.experiments.online`), imported only when
+the command line is built, so importing the online learner never imports it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from learner.online.config import METHODS, config_override, method_config
+from wire.cli import add_bus_arguments, bus_config, stop_event_on_signals
+
+SERVE_TASKS = ("reach", "push_button")
+"""Tasks of the distributed learner: their stored env rewards are already sparse (lift_green's are dense)."""
+
+
+def method_config_from_args(args: argparse.Namespace, **extra):
+    """The `OnlineConfig` of `--method`, with `--seed`, `--hidden`, `--pretrain-updates` and `--set` applied."""
+    overrides = {"seed": args.seed, **extra, **dict(args.set or ())}
+    if args.hidden:
+        overrides["hidden_dims"] = tuple(int(h) for h in args.hidden.split(","))
+    if args.pretrain_updates is not None:
+        overrides["pretrain_updates"] = args.pretrain_updates
+    return method_config(args.method, **overrides)
+
+
+def _add_serve_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--policy-name", default="reach", help="actors run it as --policy online:<name>")
+    p.add_argument("--task", choices=SERVE_TASKS, default="reach")
+    p.add_argument("--method", choices=METHODS, default="sac-stir2")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--hidden", default="", help="hidden widths, e.g. 128,128 (default: the config's)")
+    p.add_argument("--demos", type=int, default=None, help="demonstrations before training (default: the config's 200)")
+    p.add_argument("--random-steps", type=int, default=None,
+                   help="agent steps of version 0 (random actions) before training (default: the config's 1000)")
+    p.add_argument("--pretrain-updates", type=int, default=None)
+    p.add_argument("--replay-ratio", type=float, default=None, help="sampled per ingested agent transition (default 32)")
+    p.add_argument("--demo-buffer", choices=("shared", "separate"), default=None,
+                   help="separate: a fixed demo share of every batch (default: the method's)")
+    p.add_argument("--set", type=config_override, action="append", metavar="FIELD=VALUE",
+                   help="override an OnlineConfig field, e.g. --set bc_q_filter=false (repeatable)")
+    p.add_argument("--publish-every", type=int, default=100, help="updates between broadcasts")
+    p.add_argument("--updates", default="forever", help="total updates, or 'forever'")
+    p.add_argument("--learner-id", default="online-0")
+    p.add_argument("--checkpoint-dir", type=Path, default=None,
+                   help="save a checkpoint before every broadcast and resume from the newest at start "
+                        "(default: none, a restart trains from scratch)")
+    add_bus_arguments(p, listen_by_default=False)
+
+
+def serve_main(args: argparse.Namespace) -> int:
+    """`flywheel online serve`: the service on the cage's state features (`learner.online.cage`)."""
+    from learner.online.cage import state_features
+    from learner.online.checkpoint import CheckpointMismatch
+    from learner.online.service import OnlineLearnerService, OnlineServiceConfig
+    from wire.bus import open_session
+
+    extra = {k: v for k, v in (("num_initial_demos", args.demos), ("random_interactions", args.random_steps),
+                                ("replay_ratio", args.replay_ratio), ("demo_buffer", args.demo_buffer)) if v is not None}
+    config = OnlineServiceConfig(
+        bus=bus_config(args), online=method_config_from_args(args, **extra), features=state_features,
+        policy_name=args.policy_name, task=args.task, publish_every=args.publish_every,
+        max_updates=None if args.updates == "forever" else int(args.updates), learner_id=args.learner_id,
+        checkpoint_dir=args.checkpoint_dir)
+    stop = stop_event_on_signals()
+    with open_session(config.bus, stop=stop) as session:
+        try:
+            service = OnlineLearnerService(config, session)
+        except CheckpointMismatch as e:
+            print(f"online learner: {e}", file=sys.stderr, flush=True)
+            return 2
+        resumed = f", resumed at update {service.resumed_from.updates}" if service.resumed_from is not None else ""
+        print(f"online learner: {args.method} for {args.task}, policy {args.policy_name} from v{service.base_version}"
+              f"{resumed}", flush=True)
+        try:
+            service.run(stop)
+        finally:
+            service.close()
+    print(f"online learner: stopped at {service.trainer.summary.updates} updates, {service.published} versions "
+          f"published, the newest v{service.version}", flush=True)
+    return 0
+
+
+def add_parser(subparsers) -> None:
+    """`flywheel online run|serve|report`."""
+    from learner.experiments.online import add_run_parsers
+
+    p = subparsers.add_parser("online", help="online SAC/DDPG from demonstrations (R2, STIR2): in one process "
+                                             "(run, report) or as the cluster's learner (serve)")
+    sub = p.add_subparsers(dest="online_command", required=True)
+    add_run_parsers(sub)
+    serve = sub.add_parser("serve", help="the distributed online learner: episodes from NES, weights to "
+                                          "`flywheel actor --policy online:<name>` actors")
+    _add_serve_arguments(serve)
+    serve.set_defaults(func=serve_main)
