@@ -210,12 +210,3 @@ def config_override(text: str) -> tuple[str, object]:
     except json.JSONDecodeError:
         value = raw
     return name, tuple(value) if isinstance(value, list) else value
-
-
-def _method_config(args: argparse.Namespace, **extra):
-    overrides = {"seed": args.seed, **extra, **dict(args.set or ())}
-    if args.hidden:
-        overrides["hidden_dims"] = tuple(int(h) for h in args.hidden.split(","))
-    if args.pretrain_updates is not None:
-        overrides["pretrain_updates"] = args.pretrain_updates
-    return method_config(args.method, **overrides)

@@ -13,7 +13,8 @@ join whenever they fall below `demo_fraction` of the stored transitions. Each up
 bonus from the success rate of the last `success_window` episodes (scheduled and safety decays).
 
 The loop knows nothing of the cage: the environment, the feature vector, the expert and the reset to
-a demonstration's state are injected, so the learner package keeps importing only torch and numpy.
+a demonstration's state are injected (the cage's are `learner.online.cage.cage_task`), so the loop
+imports only torch and numpy.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The online learners' actor network on the wire: one definition for the learner and the actors.
+"""The online learners' actor network and its weights payload: one definition for the learner and the actors.
 
 `learner/online/sac.py` trains `GaussianActor` (SAC) or `DeterministicActor` (DDPG) on state features;
 actors run it as `--policy online:<name>` from the weights the online learner broadcasts. What both
