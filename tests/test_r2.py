@@ -123,3 +123,57 @@ def test_buffer_n_step_truncated_episode_bootstraps():
     assert s.n_reward.tolist() == [1 + 0.5 * 2, 2 + 0.5 * 4, 4.0]   # never crosses into the next episode
     assert s.n_discount.tolist() == [0.25, 0.25, 0.5]                # time-limit cut: bootstrap gamma^m
     assert s.n_obs[:, 0].tolist() == [2.0, 3.0, 3.0]
+
+
+# --- zeta over a part-filled window (issue 18) --------------------------------------------------
+
+
+def test_zeta_counts_the_missing_episodes_as_not_yet_seen():
+    # zeta is the fraction of successes in the last-100-episodes window (thesis Sec. 4.3.3, eq. 4.3):
+    # the divisor is the window, so one early chance success is 1 / 100, not 1 / 1
+    assert rolling_success([True], 100) == pytest.approx(0.01)
+    assert rolling_success([True, True, False], 10) == pytest.approx(0.2)
+    assert rolling_success([False] * 3, 10) == 0.0
+    # a full window is unchanged: 3 of the last 4
+    assert rolling_success([False, False, True, False, True, True], 4) == pytest.approx(0.75)
+
+
+def test_zeta_safety_patience_starts_once_the_window_is_full():
+    s = R2Schedule(initial_bonus=10.0, patience_updates=3, decay_updates=2)
+    # window filling: the scheduled decay follows zeta (b (1 - 0.1) = 9), but no best is taken yet
+    for k in range(10):
+        assert s.update(k, 0.1, window_full=False) == pytest.approx(9.0)
+    assert s.best_at is None and s.decay_start is None
+    assert s.update(10, 0.1, window_full=True) == pytest.approx(9.0) and s.best_at == 10  # the clock starts here
+    assert s.update(12, 0.1, window_full=True) == pytest.approx(9.0) and s.decay_start is None
+    assert s.update(13, 0.1, window_full=True) == pytest.approx(9.0) and s.decay_start == 13  # 3 updates later
+    assert s.update(14, 0.1, window_full=True) == pytest.approx(4.5)                          # factor 0.5
+
+
+def test_zeta_one_early_success_neither_zeroes_the_bonus_nor_starts_the_safety_clock():
+    from learner.online.config import method_config
+    from learner.online.trainer import OnlineTrainer
+
+    config = method_config("sac-r2", hidden_dims=(8,), batch_size=4, replay_capacity=64, success_window=4,
+                           r2_safety_patience=5, r2_safety_decay_updates=2)
+    trainer = OnlineTrainer(config, obs_dim=2, action_dim=1)
+    obs, actions = np.zeros((4, 2), np.float32), np.zeros((3, 1), np.float32)
+    trainer.add_demo_episode(obs, actions, np.array([0, 0, 100], np.float32), True, True)
+    trainer.add_agent_episode(obs, actions, np.array([0, 0, 100], np.float32), True, True)
+    b = max_bonus(100.0, 0.99, 10)                                  # 9.45829
+    # one success, the window of 4 not full: zeta = 1 / 4 (it was 1 / 1 = 1, which made b_k = 0 at once,
+    # a best nothing could beat, and the safety decay certain `patience` updates later)
+    assert trainer.record_episode(3, True, 0.0).success_rate == pytest.approx(0.25)
+    for _ in range(20):
+        trainer.update()
+        assert trainer.schedule.bonus == pytest.approx(0.75 * b)     # 7.09372 on every update
+    assert trainer.schedule.best_at is None and trainer.schedule.decay_start is None
+    for _ in range(3):                                               # the window fills: 1 of 4
+        trainer.record_episode(3, False, 0.0)
+    trainer.update()                                                 # update 20: the first full window, the best
+    assert trainer.schedule.best_at == 20 and trainer.schedule.bonus == pytest.approx(0.75 * b)
+    for _ in range(5):
+        trainer.update()                                             # updates 21..25: decay starts at 25
+    assert trainer.schedule.decay_start == 25
+    trainer.update()
+    assert trainer.schedule.bonus == pytest.approx(0.75 * b * 0.5)   # update 26: safety factor 1 - 1/2

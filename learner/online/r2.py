@@ -6,10 +6,17 @@ non-final transitions, t in [max(0, T - 1 - L), T - 1), of every demonstration a
 once it has ended, of every successful episode the agent collects.
 
     b_max = R gamma^L / sum_{i<L} gamma^i         the largest b with b sum_{i<L} gamma^i <= R gamma^L (eq. 4.2)
-    b_k   = b (1 - zeta_k)                        scheduled decay, zeta_k = success rate, last 100 episodes (eq. 4.3)
+    b_k   = b (1 - zeta_k)                        scheduled decay (eq. 4.3)
+    zeta_k = successes among the last W episodes / W, W = 100   (Sec. 4.3.3: "the fraction of successful
+                                                  episodes in the last 100-episodes window")
     safety decay: once zeta has not reached a new best for `patience` updates, b falls linearly to 0
     over `decay_updates` updates and stays there; from then on the rewards of non-final transitions
     are ignored when sampled (Algorithm 1: "set r = 0 for all non-final transitions in B").
+
+Until W episodes have been seen, the window's missing episodes count as not (yet) successful: the
+divisor is W, never the episodes seen so far, and the safety decay's patience starts only once the
+window is full. Dividing by the episodes seen made one early chance success zeta = 1.0: b_k = 0 at
+once, a best no later rate could beat, and the safety decay certain `patience` updates later (issue 18).
 
 Bonuses are stored apart from the environment's rewards, so "ignore non-final rewards" is
 `reward = env_reward + bonus_active * bonus`, and the cage's sparse rewards stay untouched.
@@ -71,9 +78,11 @@ def sampled_rewards(env_reward: np.ndarray, bonus: np.ndarray, bonus_active: boo
 
 
 def rolling_success(successes: collections.abc.Sequence[bool], window: int) -> float:
-    """Fraction of successes among the last `window` episodes (0 before any episode)."""
+    """zeta: successes among the last `window` episodes, divided by `window` (eq. 4.3's zeta_k over the
+    thesis's 100-episode window, Sec. 4.3.3). Before `window` episodes the missing ones count as not yet
+    successful: one success of one episode seen is 1 / window, not 1 (0 before any episode)."""
     recent = list(successes)[-window:]
-    return float(np.mean(recent)) if recent else 0.0
+    return sum(bool(s) for s in recent) / window
 
 
 @dataclass
@@ -81,12 +90,16 @@ class R2Schedule:
     """The bonus b_k over training: scheduled decay times the safety decay.
 
         schedule = R2Schedule(initial_bonus=max_bonus(100, 0.99, 10))
-        b = schedule.update(update_index, success_rate)   # once per update, before sampling
+        b = schedule.update(update_index, success_rate, window_full)   # once per update, before sampling
         schedule.active                                   # False once b has reached 0
 
-    The patience clock starts at the first update that sees a non-zero success rate: before the agent
-    has ever succeeded there is no "success stops improving", and erasing the bonus then would remove
-    the only signal the demonstrations give (our reading of "doesn't improve over 5000 iterations")."""
+    `window_full` says whether zeta's window holds `success_window` episodes yet. Bests are taken only
+    from full windows, so the patience clock starts at the first update that sees a full window with a
+    non-zero success rate: while the window fills zeta can only rise, and it is not yet the thesis's
+    rate over 100 episodes (Sec. 4.3.3); before the agent has ever succeeded there is no "success stops
+    improving", and erasing the bonus then would remove the only signal the demonstrations give (our
+    reading of "doesn't improve over 5000 iterations", Sec. 4.4.1). The scheduled decay (eq. 4.3) uses
+    zeta from the first episode on."""
 
     initial_bonus: float
     patience_updates: int = 5000
@@ -100,8 +113,8 @@ class R2Schedule:
     def __post_init__(self) -> None:
         self.bonus = self.initial_bonus
 
-    def update(self, update_index: int, success_rate: float) -> float:
-        if success_rate > self.best_success:
+    def update(self, update_index: int, success_rate: float, window_full: bool = True) -> float:
+        if window_full and success_rate > self.best_success:
             self.best_success, self.best_at = success_rate, update_index
         if self.decay_start is None and self.best_at is not None and update_index - self.best_at >= self.patience_updates:
             self.decay_start = update_index

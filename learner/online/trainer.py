@@ -39,7 +39,8 @@ class EpisodeRecord:
     steps: int
     success: bool
     success_rate: float
-    """Over the last `success_window` agent episodes, this one included."""
+    """Successes among the last `success_window` agent episodes (this one included) / `success_window`:
+    episodes not yet seen count as failures until the window is full (thesis eq. 4.3's zeta)."""
     bonus: float
     wall_s: float
 
@@ -142,8 +143,9 @@ class OnlineTrainer:
         """Set R2's bonus for this update, then draw the batch: (buffer, Sample) parts; with a separate
         demo buffer round(B * demo_fraction) of the B transitions come from it."""
         c = self.config
-        if c.r2:
-            self.schedule.update(self.summary.updates, rolling_success(self.successes, c.success_window))
+        if c.r2:  # zeta over the whole window, the safety clock only once it is full (r2.py, eq. 4.3)
+            self.schedule.update(self.summary.updates, rolling_success(self.successes, c.success_window),
+                                 window_full=len(self.successes) >= c.success_window)
         kwargs = dict(beta=self._beta(), n_step=c.n_step, bonus_active=c.r2 and self.schedule.active)
         if self.demo_buffer is self.agent_buffer or len(self.demo_buffer) == 0:
             return [(self.agent_buffer, self.agent_buffer.sample(c.batch_size, self.rng, **kwargs))]
