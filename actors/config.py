@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from actors.policies.mistakes import Mistakes
 from wire.bus import BusConfig
 from wire.messages import EpisodeType, check_identifier
 
@@ -23,6 +24,8 @@ class ActorConfig:
     """Policy name (see actors.policies.POLICY_NAMES)."""
     exploration_noise: float = 0.0
     """agent:<name> only: sigma of the Gaussian noise added to the agent's actions (0: none)."""
+    mistakes: Mistakes | None = None
+    """Scripted policies only: how they err (actors.policies.mistakes); None: the "paper" profile."""
     episodes: int | None = None
     """Episodes to produce; None runs until stopped."""
     seed: int = 0
@@ -54,6 +57,8 @@ class ActorConfig:
             raise ValueError("exploration_noise must be in [0, 1]")
         if self.exploration_noise and not self.policy.startswith("agent:"):
             raise ValueError(f"exploration_noise is for agent:<name> policies, not {self.policy!r}")
+        if self.mistakes is not None and self.policy not in ("expert", "random_watcher"):
+            raise ValueError(f"mistakes are for the scripted policies (expert, random_watcher), not {self.policy!r}")
         if not 1 <= self.batch_steps <= 1000:
             raise ValueError("batch_steps must be in [1, 1000]")
         unknown = set(self.cameras) - set(ALL_CAMERAS)

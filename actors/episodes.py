@@ -9,7 +9,7 @@ import time
 from dataclasses import asdict, dataclass
 
 from actors.cage import TASKS, CageEnv
-from actors.policies import POLICY_NAMES, make_policy
+from actors.policies import POLICY_NAMES, Mistakes, make_policy, parse_mistakes
 from actors.runner import run_episode
 from actors.sinks import EpisodeSink, McapDirectorySink, MemorySink
 from wire.messages import EpisodeEnd
@@ -41,6 +41,21 @@ def parse_cameras(text: str) -> tuple[str, ...]:
     return cameras
 
 
+def mistakes_arg(text: str):
+    try:
+        return parse_mistakes(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def add_mistakes_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mistakes", type=mistakes_arg, default=None, metavar="PROFILE[,FIELD=VALUE...]",
+                   help="expert / random_watcher only: how the scripted policy errs, a profile (paper: as the "
+                        "experts always were, the default; counterfactual: gripper mistakes, drops and re-grasps, "
+                        "tilted rotations) with fields overridden, e.g. counterfactual,drop=0.3 "
+                        "(actors/policies/mistakes.py); recorded on every episode")
+
+
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("run-episodes", help="run a policy in the cage; print success rate and steps/s")
     p.add_argument("--task", choices=sorted(TASKS), default="lift_green")
@@ -54,16 +69,17 @@ def add_parser(subparsers) -> None:
     p.add_argument("--record", metavar="DIR", help="write each episode as DIR/<episode_id>.mcap")
     p.add_argument("--actor-id", default="actor-0")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object as the last line")
+    add_mistakes_argument(p)
     p.set_defaults(func=main)
 
 
 def run_episodes(task: str, policy_name: str, episodes: int, *, seed: int = 0, condition: str = "train",
                  cameras: tuple[str, ...] = CAMERA_CHOICES["all"], sink: EpisodeSink | None = None,
-                 actor_id: str = "actor-0") -> list[EpisodeSummary]:
+                 actor_id: str = "actor-0", mistakes: Mistakes | None = None) -> list[EpisodeSummary]:
     """Run `episodes` episodes, sending every message to `sink`; one summary per episode."""
     sink = sink or MemorySink()
     env = CageEnv(task=task, cameras=cameras, condition="train" if condition == "train" else "normal")
-    policy = make_policy(policy_name, task, seed)
+    policy = make_policy(policy_name, task, seed, mistakes)
     summaries = []
     try:
         for i in range(episodes):
@@ -102,7 +118,7 @@ def main(args: argparse.Namespace) -> int:
         raise SystemExit("--episodes must be at least 1")
     sink = McapDirectorySink(args.record) if args.record else None
     summaries = run_episodes(args.task, args.policy, args.episodes, seed=args.seed, condition=args.condition,
-                             cameras=args.cameras, sink=sink, actor_id=args.actor_id)
+                             cameras=args.cameras, sink=sink, actor_id=args.actor_id, mistakes=args.mistakes)
     for s in summaries:
         print(f"episode {s.episode_id[:8]} seed={s.seed:<4d} steps={s.steps:<4d} success={int(s.success)} "
               f"reward={s.total_reward:8.2f} end={s.end_reason:<10s} {s.steps_per_s:7.1f} steps/s")

@@ -8,7 +8,7 @@ import sys
 
 from actors.cage import TASKS
 from actors.config import ActorConfig
-from actors.episodes import CONDITIONS, parse_cameras
+from actors.episodes import CONDITIONS, add_mistakes_argument, parse_cameras
 from actors.policies import BUS_PREFIXES, POLICY_NAMES
 from actors.service import ActorService
 from wire.cli import add_bus_arguments, bus_config, stop_event_on_signals
@@ -34,6 +34,7 @@ def add_parser(subparsers) -> None:
                         "(the online learner's SAC/DDPG actor <name>, exploring)")
     p.add_argument("--exploration-noise", type=float, default=0.0, metavar="SIGMA",
                    help="agent:<name> only: add N(0, SIGMA^2) to its actions, clipped (D4PG's exploration; default 0)")
+    add_mistakes_argument(p)
     p.add_argument("--episodes", default="forever", help="number of episodes, or 'forever' (default)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--set", dest="condition", choices=CONDITIONS, default="train")
@@ -51,7 +52,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         config = ActorConfig(
             bus=bus_config(args), actor_id=args.actor_id, task=args.task, policy=args.policy, episodes=episodes,
-            exploration_noise=args.exploration_noise,
+            exploration_noise=args.exploration_noise, mistakes=args.mistakes,
             seed=args.seed, cameras=args.cameras, condition=args.condition, spool_dir=args.spool_dir,
             record_dir=args.record, resend_after_s=args.resend_after_s, drain_timeout_s=args.drain_timeout_s,
         )

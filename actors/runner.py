@@ -167,6 +167,7 @@ def run_episode(
         max_steps=max_steps,
         action_dim=action_dim,
         streams=streams,
+        policy_config_json=policy_settings_json(policy),
     )
     rows, first_step, batch_index, t = _Rows(), 0, 0, 0
     step_type, reward, discount = StepType.FIRST, 0.0, 1.0
@@ -202,6 +203,13 @@ def run_episode(
         total_reward=total_reward,
         end_time_ns=clock_ns(),
     )
+
+
+def policy_settings_json(policy: Policy) -> str:
+    """The policy's `settings()` (how it acts: noise, mistakes, who may take over) as canonical JSON; "{}"
+    for a policy that has none to say."""
+    settings = getattr(policy, "settings", None)
+    return json.dumps(settings() if callable(settings) else {}, sort_keys=True, separators=(",", ":"))
 
 
 def _end_reason(info: dict, terminated: bool) -> EndReason:

@@ -70,7 +70,7 @@ class ActorService:
     def make_policy(self):
         if self.config.policy.startswith(BUS_PREFIXES):  # agent:<name>, online:<name>: weights from the bus
             return bus_policy(self.config.policy, self.session, self.keys, self.config.exploration_noise)
-        return make_policy(self.config.policy, self.config.task, self.config.seed)
+        return make_policy(self.config.policy, self.config.task, self.config.seed, self.config.mistakes)
 
     def episode_messages(self, seed: int, options: dict | None) -> Iterator[Message]:
         """One episode's messages, as they are spooled and published."""

@@ -37,6 +37,7 @@ import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
+from actors.policies.mistakes import parse_mistakes
 from deploy.supervisor import ProcessSpec, StopStage, Supervisor
 from wire.bus import BusConfig, open_session
 from wire.keys import Keys
@@ -56,12 +57,31 @@ STOP_STAGES = (StopStage(None, PRODUCER_GRACE_S), StopStage(frozenset({"storage"
 # configuration
 
 
+SCRIPTED = ("expert", "random_watcher")
+DEFAULT_MISTAKES = "counterfactual"
+"""How the cluster's scripted actors err by default (actors.policies.mistakes): with the gripper's mistakes
+and tilted rotations, data that can teach a critic which actions matter; "paper" is the experts of old."""
+
+
 @dataclass(frozen=True)
 class ActorGroup:
     policy: str
     episodes: int | None = 2  # None: forever (stopped when the finite work is done)
     count: int = 1
     task: str | None = None  # None: the cluster's task
+    mistakes: str | None = None  # scripted policies: `flywheel actor --mistakes` (None: DEFAULT_MISTAKES)
+
+    def __post_init__(self) -> None:
+        if self.mistakes is not None:
+            if self.policy not in SCRIPTED:
+                raise ValueError(f"actors: mistakes are for {', '.join(SCRIPTED)}, not {self.policy!r}")
+            parse_mistakes(self.mistakes)  # a bad profile or field is an error now, not in a child's log
+
+    @property
+    def mistakes_arg(self) -> tuple[str, ...]:
+        if self.policy not in SCRIPTED:
+            return ()
+        return ("--mistakes", self.mistakes or DEFAULT_MISTAKES)
 
 
 @dataclass(frozen=True)
@@ -245,7 +265,8 @@ def plan(config: ClusterConfig, data_dir: Path) -> list[ProcessSpec]:
             specs.append(ProcessSpec(f"actor-{i}", "actor", (
                 "actor", "--actor-id", f"actor-{i}", "--policy", policy, "--task", group.task or config.task,
                 "--episodes", "forever" if group.episodes is None else str(group.episodes), "--seed", str(1000 * i),
-                "--cameras", config.cameras, "--spool-dir", str(data_dir / "spool"), *client), group.episodes is not None))
+                "--cameras", config.cameras, "--spool-dir", str(data_dir / "spool"), *group.mistakes_arg, *client),
+                group.episodes is not None))
             i += 1
     return specs
 

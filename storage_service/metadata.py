@@ -95,6 +95,7 @@ class EpisodeRow:
     file_path: str  # relative to the data directory
     file_bytes: int
     stored_time_ns: int
+    policy_config_json: str = "{}"  # the acting policy's settings, a JSON object (schema v4)
 
     def __post_init__(self) -> None:
         if not isinstance(self.episode_id, str) or not EPISODE_ID_RE.match(self.episode_id):
@@ -131,6 +132,7 @@ class EpisodeRow:
             total_reward=end.total_reward if end else None,
             end_reason=str(end.end_reason) if end else None,
             complete=complete, file_path=str(file_path), file_bytes=int(file_bytes), stored_time_ns=int(stored_time_ns),
+            policy_config_json=start.policy_config_json,
         )
 
 

@@ -138,6 +138,14 @@ WHERE a.version = (SELECT max(m.version) FROM reward_models m WHERE m.task = a.t
 """
 
 
+# The acting policy's settings (noise, mistakes, who may take over) as a JSON object, so that a training
+# set can be sliced by how its episodes were made; rows from before this step, or from policies that
+# record none, hold '{}'.
+_V4_POLICY_CONFIG = """
+ALTER TABLE episodes ADD COLUMN policy_config_json TEXT NOT NULL DEFAULT '{{}}'
+"""
+
+
 def _statements(script: str) -> Callable[[Dialect], list[str]]:
     return lambda d: [s.strip().format(blob=d.blob, autoid=d.autoid) for s in script.split(";") if s.strip()]
 
@@ -177,6 +185,7 @@ MIGRATIONS: tuple[Migration, ...] = (
     Migration(2, "indexes for slicing episodes by task, type, time, success, completeness and tag", _statements(_V2_INDEXES)),
     Migration(3, "annotation summaries (max, final, mean reward) as columns and the reward_latest view",
               _statements(_V3_SUMMARIES), fill_summaries),
+    Migration(4, "the acting policy's settings on every episode (policy_config_json)", _statements(_V4_POLICY_CONFIG)),
 )
 assert [m.version for m in MIGRATIONS] == list(range(1, len(MIGRATIONS) + 1)), "migrations must be numbered 1..N"
 SCHEMA_VERSION = MIGRATIONS[-1].version

@@ -29,10 +29,10 @@ class RunningStorage:
     client_bus: BusConfig
 
     def deliver(self, actor_id: str, episodes: int, *, policy: str = "expert", task: str = "reach",
-                cameras: tuple[str, ...] = (), spool_dir: Path | None = None) -> ActorService:
+                cameras: tuple[str, ...] = (), spool_dir: Path | None = None, mistakes=None) -> ActorService:
         """Run a real actor on the client session until storage acknowledged all its episodes."""
         actor = ActorService(ActorConfig(bus=self.client_bus, actor_id=actor_id, task=task, policy=policy,
-                                         episodes=episodes, cameras=cameras,
+                                         episodes=episodes, cameras=cameras, mistakes=mistakes,
                                          spool_dir=spool_dir or self.config.data_dir.parent / "spool",
                                          drain_timeout_s=30), self.session)
         try:

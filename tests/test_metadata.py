@@ -7,6 +7,7 @@ server answers.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import sqlite3
@@ -19,6 +20,7 @@ import numpy as np
 import pytest
 
 from storage_service.metadata import (
+    EPISODE_COLUMNS,
     MIGRATIONS,
     SCHEMA_VERSION,
     EpisodeRow,
@@ -94,6 +96,15 @@ def row(seed: int = 0, *, complete: bool = True, ended: bool = True, **changes) 
     values = dict(file_path=f"episodes/{eid}.mcap", file_bytes=1000 + seed, complete=complete, stored_time_ns=10 + seed)
     values.update(changes)
     return EpisodeRow.from_messages(start, end, **values)
+
+
+def record_as_before_v4(store, rows) -> None:
+    """Insert episode rows as code older than migration 4 did: without the policy_config_json column."""
+    columns = [c for c in EPISODE_COLUMNS if c != "policy_config_json"]
+    with store._db.transaction() as ex:
+        for r in rows:
+            ex(f"INSERT INTO episodes ({', '.join(columns)}) VALUES ({', '.join('?' * len(columns))})",
+               tuple(getattr(r, c) for c in columns))
 
 
 def count_rows(store, table: str) -> int:
@@ -242,7 +253,7 @@ def test_annotation_summaries_slice_episodes_by_reward(db_url, tmp_path):
     `reward_latest` holds each task's newest model's annotations; read-only queries can filter on them."""
     early, late = np.array([0.1, 0.7, 0.4]), np.array([0.0, 0.2, 0.95, 0.9])
     with open_metadata(db_url, tmp_path, migrations=MIGRATIONS[:2]) as s:
-        s.record_episodes([row(i) for i in range(3)])
+        record_as_before_v4(s, [row(i) for i in range(3)])
         s.add_reward_model("lift_green", 1, 10, {})
         with s._db.transaction() as ex:  # as the code before migration 3 stored them: no summary columns
             for seed, values in ((0, early), (1, late)):
@@ -416,7 +427,7 @@ def index_names(store) -> set[str]:
 def test_migrations_are_idempotent_and_upgrade_step_by_step(db_url, tmp_path):
     with open_metadata(db_url, tmp_path, migrations=MIGRATIONS[:1]) as s:
         assert s.schema_version == 1
-        s.record_episode(row(0))
+        record_as_before_v4(s, [row(0)])
         assert "episodes_task_time" not in index_names(s)
     for _ in range(2):
         with open_metadata(db_url, tmp_path) as s:
@@ -490,3 +501,20 @@ def test_committed_row_survives_sigkill(db_url, tmp_path):
     with open_metadata(db_url, tmp_path) as s:
         assert s.has_complete_episode(samples.episode_id(42))
         assert s.integrity_check()
+
+
+def test_policy_settings_are_recorded_and_slice_episodes(db_url, tmp_path):
+    """Migration 4: episodes stored before it read '{}'; new ones carry the acting policy's settings, and SQL
+    slices by them (SQLite's ->> on the text; PostgreSQL's on a jsonb cast)."""
+    with open_metadata(db_url, tmp_path, migrations=MIGRATIONS[:3]) as s:
+        record_as_before_v4(s, [row(0)])
+    noisy = json.dumps({"profile": "counterfactual", "gripper": {"spurious_toggle": 0.02}}, sort_keys=True)
+    with open_metadata(db_url, tmp_path) as s:
+        assert s.schema_version == SCHEMA_VERSION >= 4
+        s.record_episodes([row(1, start={"policy_config_json": noisy})])
+        assert s.get_episode(samples.episode_id(0)).policy_config_json == "{}"
+        assert s.get_episode(samples.episode_id(1)).policy_config_json == noisy
+        field = "policy_config_json ->> 'profile'" if s.dialect.name == "sqlite" else \
+            "policy_config_json::jsonb ->> 'profile'"
+        assert s.query(f"SELECT episode_id FROM episodes WHERE {field} = 'counterfactual'").rows == [
+            (samples.episode_id(1),)]

@@ -137,6 +137,26 @@ def test_rejects_header_too_long_for_message():
     _rejects(bytes(buf), "header.header_len")
 
 
+def test_rejects_header_nested_deeper_than_the_parser_can_go():
+    """A 2 KB header of nested lists made storage's ingest loop die with RecursionError; now a WireError."""
+    msg = codec.encode(samples.ack())
+    header = b'{"fields":' + b"[" * 60_000 + b"]" * 60_000 + b',"buffers":[]}'
+    forged = bytearray(codec.PREFIX.size + len(header))
+    forged[codec.PREFIX.size:] = header
+    forged += b"\0" * codec._pad(len(forged))
+    magic, version, kind, flags, _, _ = codec.PREFIX.unpack_from(msg, 0)
+    codec.PREFIX.pack_into(forged, 0, magic, version, kind, flags, len(header), len(forged))
+    _rejects(bytes(forged), "header")
+
+
+def test_policy_settings_travel_with_the_start_and_default_to_none():
+    settings = json.dumps({"profile": "counterfactual", "gripper": {"spurious_toggle": 0.02}}, sort_keys=True)
+    start = samples.start(policy_config_json=settings)
+    assert codec.decode(codec.encode(start)).policy_config_json == settings
+    older = _forge(samples.start(), lambda h: h["fields"].pop("policy_config_json"))  # a peer that sends none
+    assert codec.decode(older).policy_config_json == "{}"
+
+
 def test_rejects_header_shape():
     _rejects(_forge(samples.ack(), lambda h: h.pop("buffers")), "header")
     _rejects(_forge(samples.ack(), lambda h: h.update(extra=1)), "header")
@@ -169,6 +189,9 @@ def test_rejects_missing_field(kind, field):
         ("start", "seed", -1),
         ("start", "control_period_s", "fast"),
         ("start", "env_config_json", "{not json"),
+        ("start", "env_config_json", "[" * 30_000 + "]" * 30_000),  # deeper than json's stack: refused, no crash
+        ("start", "policy_config_json", "[1, 2]"),  # must be an object
+        ("start", "policy_config_json", '{"a":' * 5_000 + "1" + "}" * 5_000),
         ("start", "env_config_hash", "abc"),
         ("start", "streams", 5),
         ("start", "streams", [{"name": "x", "kind": "camera", "dtype": "float32", "shape": [4, 4, 3]}]),

@@ -215,6 +215,8 @@ def decode(buf: bytes | bytearray | memoryview, *, max_bytes: int = DEFAULT_MAX_
         header = json.loads(bytes(view[PREFIX.size : PREFIX.size + header_len]).decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise WireError("header", f"is not UTF-8 JSON: {e}") from None
+    except RecursionError:  # nesting deeper than the parser's stack: hostile, never fatal
+        raise WireError("header", "is JSON nested too deeply") from None
     if not isinstance(header, dict) or set(header) != {"fields", "buffers"} or not isinstance(header["fields"], dict):
         raise WireError("header", "must be an object with exactly 'fields' and 'buffers'")
     data_start = PREFIX.size + header_len + _pad(PREFIX.size + header_len)

@@ -74,6 +74,18 @@ class Actor(enum.IntEnum):
 # field checks shared by the message constructors
 
 
+def check_json_text(name: str, value: object, max_chars: int = MAX_CONFIG_CHARS) -> object:
+    """`value` as text of at most `max_chars` that parses as JSON; returns the parsed value. JSON nested too
+    deeply for the parser is refused like any other bad JSON (a sender must not crash the receiver)."""
+    check_text(name, value, max_chars)
+    try:
+        return json.loads(value)
+    except json.JSONDecodeError as e:
+        raise WireError(name, f"is not valid JSON: {e.msg}") from None
+    except RecursionError:
+        raise WireError(name, "is JSON nested too deeply") from None
+
+
 def check_identifier(name: str, value: object) -> str:
     if not isinstance(value, str) or not IDENTIFIER_RE.match(value):
         raise WireError(name, f"must be 1-64 characters of [A-Za-z0-9_.-], got {value!r}")
@@ -217,6 +229,9 @@ class EpisodeStart:
     max_steps: int
     action_dim: int
     streams: tuple[StreamSpec, ...]
+    policy_config_json: str = "{}"
+    """The acting policy's settings as a canonical JSON object (noise, mistakes, who may take over), so that
+    SQL can slice episodes by how they were made; "{}" when the policy has none to record."""
 
     def __post_init__(self) -> None:
         check_episode_id("episode_id", self.episode_id)
@@ -229,11 +244,9 @@ class EpisodeStart:
         check_identifier("env_name", self.env_name)
         if not isinstance(self.env_config_hash, str) or not SHA256_RE.match(self.env_config_hash):
             raise WireError("env_config_hash", "must be 64 lowercase hex characters (sha256)")
-        check_text("env_config_json", self.env_config_json, MAX_CONFIG_CHARS)
-        try:
-            json.loads(self.env_config_json)
-        except json.JSONDecodeError as e:
-            raise WireError("env_config_json", f"is not valid JSON: {e.msg}") from None
+        check_json_text("env_config_json", self.env_config_json)
+        if not isinstance(check_json_text("policy_config_json", self.policy_config_json), dict):
+            raise WireError("policy_config_json", "must be a JSON object")
         check_identifier("condition", self.condition)
         check_int("start_time_ns", self.start_time_ns)
         check_float("control_period_s", self.control_period_s, 1e-6, 3600.0)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from actors.policies.base import Policy
 from actors.policies.experts import EXPERTS, ClothExpert, LiftExpert, ReachExpert, StackExpert
+from actors.policies.mistakes import Mistakes, mistakes_from, parse_mistakes
 from actors.policies.random_watcher import RandomWatcher
 
 POLICY_NAMES = ("random_watcher", "expert")
@@ -36,18 +37,19 @@ def bus_policy(spec: str, session, keys, exploration_noise: float = 0.0) -> Poli
     raise ValueError(f"not a bus policy: {spec!r}; expected one of {BUS_PREFIXES} + <name>")
 
 
-def make_policy(name: str, task: str, seed: int = 0) -> Policy:
-    """A policy by name for `task`; "expert" is the task's scripted expert."""
+def make_policy(name: str, task: str, seed: int = 0, mistakes: Mistakes | None = None) -> Policy:
+    """A policy by name for `task`; "expert" is the task's scripted expert; `mistakes` how it errs
+    (actors.policies.mistakes; default the "paper" profile)."""
     if name == "random_watcher":
-        return RandomWatcher(seed=seed)
+        return RandomWatcher(seed=seed, mistakes=mistakes)
     if name == "expert":
         if task not in EXPERTS:
             raise ValueError(f"no expert for task {task!r}; experts exist for {tuple(EXPERTS)}")
-        return EXPERTS[task](seed=seed)
+        return EXPERTS[task](seed=seed, mistakes=mistakes)
     raise ValueError(f"unknown policy {name!r}; expected one of {POLICY_NAMES}")
 
 
 __all__ = [
-    "AGENT_PREFIX", "BUS_PREFIXES", "EXPERTS", "ONLINE_PREFIX", "bus_policy", "POLICY_NAMES", "ClothExpert", "LiftExpert", "Policy", "RandomWatcher", "ReachExpert",
-    "StackExpert", "make_policy",
+    "AGENT_PREFIX", "BUS_PREFIXES", "EXPERTS", "ONLINE_PREFIX", "bus_policy", "POLICY_NAMES", "ClothExpert", "LiftExpert",
+    "Mistakes", "Policy", "RandomWatcher", "ReachExpert", "StackExpert", "make_policy", "mistakes_from", "parse_mistakes",
 ]

@@ -42,15 +42,20 @@ def servo_action(
     target_yaw: float,
     close: bool,
     gain: float = 0.8,
+    roll_pitch: tuple[float, float] = (0.0, 0.0),
 ) -> np.ndarray:
-    """P-control of the pinch point to `target_pos` with roll = pitch = 0 and yaw = `target_yaw`.
+    """P-control of the pinch point to `target_pos` with roll, pitch = `roll_pitch` (level by default) and
+    yaw = `target_yaw`.
 
     The gain is per control step: 1.0 would ask to cover the whole error in one step (saturating
     at the maximum speed)."""
     step_lin = MAX_LINEAR_SPEED_M_S * CONTROL_PERIOD_S  # m per step at full command
     step_ang = MAX_ANGULAR_SPEED_RAD_S * CONTROL_PERIOD_S
     yaw_limit = ROTATION_LIMITS_RAD[2]
-    target_euler = np.array([0.0, 0.0, float(np.clip(target_yaw, -yaw_limit, yaw_limit))])
+    roll_limit, pitch_limit = ROTATION_LIMITS_RAD[0], ROTATION_LIMITS_RAD[1]
+    target_euler = np.array([float(np.clip(roll_pitch[0], -roll_limit, roll_limit)),
+                             float(np.clip(roll_pitch[1], -pitch_limit, pitch_limit)),
+                             float(np.clip(target_yaw, -yaw_limit, yaw_limit))])
     euler_error = np.array([wrap_angle(t - c) for t, c in zip(target_euler, pinch_euler)])
     action = np.empty(7, dtype=np.float32)
     action[:3] = np.clip(gain * (np.asarray(target_pos) - pinch_pos) / step_lin, -1, 1)

@@ -1,9 +1,11 @@
 """Scripted experts: state machines over proprio + privileged observations, P-control to waypoints.
 
-They stand in for teleoperated demonstrations, so they are deliberately imperfect: Gaussian action
-noise on every step, and with `sloppy_probability` an episode's demonstrator misjudges the object's
-(or target's) position by a few centimetres for the whole attempt. A failed grasp is noticed (the
-fingers close on nothing) and retried, up to `max_attempts` times.
+They stand in for teleoperated demonstrations, so they are deliberately imperfect, as their `Mistakes`
+say (actors.policies.mistakes): Gaussian noise on the velocity commands every step, and with
+`sloppy_probability` an attempt misjudges the object's (or target's) position by a few centimetres;
+the "counterfactual" profile adds the gripper's mistakes (early, late and spurious closes, drops) and
+tilted rotations. A failed grasp is noticed (the fingers close on nothing), as is a drop, and retried,
+up to `max_attempts` times. `settings()` is what the episode records about how it was made.
 """
 
 from __future__ import annotations
@@ -16,11 +18,14 @@ from actors.cage.configs import WORKSPACE_HIGH, WORKSPACE_LOW
 from actors.cage.env import ROTATION_LIMITS_RAD, quat_to_euler, unpack_privileged, unpack_proprio
 from actors.cage.tasks import vertical_half_extent
 from actors.policies.base import servo_action, wrap_angle
+from actors.policies.mistakes import Mistakes
 
 _Z_MIN = WORKSPACE_LOW[2]
 _Z_MAX = WORKSPACE_HIGH[2]
 _EMPTY_GRASP_WIDTH_M = 0.004
 """Finger gap below which the gripper has closed on nothing."""
+_FINGERTIP_BELOW_PINCH_M = 0.012
+"""The fingertips are this far below the pinch point."""
 
 
 def grasp_yaw(object_quat: np.ndarray, half_extents: np.ndarray, current_yaw: float) -> float:
@@ -40,53 +45,75 @@ def grasp_yaw(object_quat: np.ndarray, half_extents: np.ndarray, current_yaw: fl
 
 
 class _Expert:
-    """Shared machinery: per-episode rng, noise, sloppiness, waypoint servoing."""
+    """Shared machinery: per-episode rng, noise, mistakes, waypoint servoing."""
 
     name = "expert"
     task = ""
+    sloppy = (0.3, (0.03, 0.05))
+    """This task's sloppiness (probability, offset range in m) where the mistakes leave it to the task."""
 
-    def __init__(
-        self,
-        seed: int = 0,
-        action_noise: float = 0.15,
-        sloppy_probability: float = 0.3,
-        sloppy_offset_m: tuple[float, float] = (0.03, 0.05),
-        max_attempts: int = 1,
-    ) -> None:
-        self.action_noise = action_noise
-        self.sloppy_probability = sloppy_probability
-        self.sloppy_offset_m = sloppy_offset_m
-        self.max_attempts = max_attempts
+    def __init__(self, seed: int = 0, mistakes: Mistakes | None = None) -> None:
+        self.mistakes = (mistakes or Mistakes()).with_task_defaults(*self.sloppy)
+        self._noise_scale = np.array([self.mistakes.translation_noise] * 3 + [self.mistakes.rotation_noise] * 3)
         self.reset(seed)
+
+    @property
+    def max_attempts(self) -> int:
+        return self.mistakes.max_attempts
+
+    def settings(self) -> dict:
+        """What the episode records about this demonstrator (EpisodeStart.policy_config_json)."""
+        return {"policy": "expert", "task": self.task, "mistakes": self.mistakes.to_json_dict()}
 
     def reset(self, seed: int) -> None:
         self._rng = np.random.default_rng(seed)
         self._phase = "approach"
         self._phase_steps = 0
         self._attempts = 1
+        self._twitch_steps = 0
         self._new_attempt_bias()
 
     def _new_attempt_bias(self) -> None:
-        """A sloppy attempt aims off the object by a fixed horizontal offset."""
+        """A sloppy attempt aims off the object by a fixed horizontal offset; a tilted one not level."""
+        m = self.mistakes
         self._bias = np.zeros(3)
-        if self._rng.random() < self.sloppy_probability:
+        if self._rng.random() < m.sloppy_probability:
             angle = self._rng.uniform(0, 2 * math.pi)
-            r = self._rng.uniform(*self.sloppy_offset_m)
+            r = self._rng.uniform(*m.sloppy_offset_m)
             self._bias[:2] = r * math.cos(angle), r * math.sin(angle)
+        # every draw below only where its mistake is on: the "paper" profile's episodes stay as they were
+        self._tilt = tuple(self._rng.uniform(-m.tilt_rad, m.tilt_rad, 2)) if m.tilt_rad > 0 else (0.0, 0.0)
 
     def _goto(self, phase: str) -> None:
         self._phase, self._phase_steps = phase, 0
 
     def _servo(self, p: dict, target: np.ndarray, yaw: float, close: bool, gain: float = 0.8) -> np.ndarray:
         target = np.clip(target, WORKSPACE_LOW, WORKSPACE_HIGH)
-        action = servo_action(p["pinch_pos"], p["pinch_euler"], target, yaw, close, gain)
-        action[:6] += self._rng.normal(0.0, self.action_noise, 6).astype(np.float32)
+        action = servo_action(p["pinch_pos"], p["pinch_euler"], target, yaw, close, gain, self._tilt)
+        action[:6] += (self._rng.normal(0.0, 1.0, 6) * self._noise_scale).astype(np.float32)
         return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+    def _gripper_mistakes(self, action: np.ndarray) -> np.ndarray:
+        """Twitches (the command flips for 1-3 steps) and a varied magnitude; open/close is the sign."""
+        m = self.mistakes
+        if m.spurious_toggle > 0:
+            if self._twitch_steps == 0 and self._rng.random() < m.spurious_toggle:
+                self._twitch_steps = int(self._rng.integers(1, 4))
+            if self._twitch_steps > 0:
+                self._twitch_steps -= 1
+                action[6] = -action[6]
+        low, high = m.gripper_magnitude
+        if low < 1.0:
+            action[6] = np.float32(np.sign(action[6]) * self._rng.uniform(low, high))
+        return action
 
     def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         p = unpack_proprio(observation["proprio"])
         s = unpack_privileged(observation["privileged"])
         self._phase_steps += 1
+        return self._gripper_mistakes(self._step(p, s))
+
+    def _step(self, p: dict, s: dict) -> np.ndarray:
         return self._act(p, s)
 
     def _act(self, p: dict, s: dict) -> np.ndarray:  # pragma: no cover - abstract
@@ -99,6 +126,44 @@ class _PickExpert(_Expert):
     obj = "green"
     hover_m = 0.05
     lift_z = _Z_MAX
+    held_phases = ("lift", "carry", "lower")
+    """Phases in which the object should be in the fingers (where a drop can happen)."""
+
+    def _new_attempt_bias(self) -> None:
+        """Besides the aim: this attempt's gripper mistakes (each drawn only where it is switched on)."""
+        super()._new_attempt_bias()
+        m = self.mistakes
+        early = m.early_close > 0 and self._rng.random() < m.early_close
+        self._early_close_m = float(self._rng.uniform(0.005, 0.03)) if early else None
+        low, high = m.late_close_steps
+        self._late_close_steps = int(self._rng.integers(low, high + 1)) if high > 0 else 0
+        drop = m.drop > 0 and self._rng.random() < m.drop
+        self._drop_after = int(self._rng.integers(1, 16)) if drop else None
+        self._held_steps = 0
+        self._close_at: np.ndarray | None = None
+
+    def _step(self, p: dict, s: dict) -> np.ndarray:
+        """A planned drop: open for 3 steps where the object is held, then a new attempt (if one is left)."""
+        pos = p["pinch_pos"].astype(np.float64)
+        if self._phase == "drop":
+            if self._phase_steps > 3:
+                if self._attempts < self.max_attempts:
+                    self._attempts += 1
+                    self._new_attempt_bias()
+                    self._goto("approach")
+                else:
+                    self._goto("dropped")
+            return self._servo(p, pos, self._yaw_target, close=False)
+        if self._phase == "dropped":  # no attempt left: rise with open fingers
+            return self._servo(p, np.array([*pos[:2], _Z_MAX]), self._yaw_target, close=False)
+        if self._drop_after is not None and self._phase in self.held_phases:
+            self._held_steps += 1
+            if self._held_steps >= self._drop_after:
+                self._drop_after = None
+                self._goto("drop")
+                self._phase_steps = 1
+                return self._servo(p, pos, self._yaw_target, close=False)
+        return self._act(p, s)
 
     def _grasp_point(self, s: dict) -> np.ndarray:
         pos = s[f"{self.obj}_pos"].astype(np.float64)
@@ -121,13 +186,21 @@ class _PickExpert(_Expert):
                 self._goto("descend")
             return self._servo(p, hover, self._yaw_target, close=False)
         if self._phase == "descend":
-            if abs(pos[2] - grasp[2]) < 0.006 or self._phase_steps > 25:
+            # fingertips 12 mm below the pinch point, then early_close_m of air above the object's top
+            early = self._early_close_m is not None and pos[2] - top < _FINGERTIP_BELOW_PINCH_M + self._early_close_m
+            if early:  # stop and close right here, in the air above it
                 self._goto("close")
-            return self._servo(p, grasp, self._yaw_target, close=False)
-        if self._phase == "close":
-            if self._phase_steps > 5:
+                self._close_at, self._phase_steps = np.array(pos, np.float64), 1
+            else:
+                if abs(pos[2] - grasp[2]) < 0.006 or self._phase_steps > 25:
+                    self._goto("close")
+                return self._servo(p, grasp, self._yaw_target, close=False)
+        if self._phase == "close":  # a late close holds the fingers open for its first steps
+            closing = self._phase_steps > self._late_close_steps
+            if self._phase_steps > 5 + self._late_close_steps:
                 self._goto("lift")
-            return self._servo(p, grasp, self._yaw_target, close=True)
+            at = grasp if self._close_at is None else self._close_at
+            return self._servo(p, at, self._yaw_target, close=closing)
         if self._phase == "lift":
             if p["finger_width"][0] < _EMPTY_GRASP_WIDTH_M and self._attempts < self.max_attempts:
                 self._attempts += 1
@@ -211,11 +284,7 @@ class ReachExpert(_Expert):
     line of approach, so its straight path passes outside the success radius."""
 
     task = "reach"
-
-    def __init__(self, seed: int = 0, **kwargs) -> None:
-        kwargs.setdefault("sloppy_offset_m", (0.05, 0.08))
-        kwargs.setdefault("sloppy_probability", 0.2)
-        super().__init__(seed, **kwargs)
+    sloppy = (0.2, (0.05, 0.08))
 
     def reset(self, seed: int) -> None:
         super().reset(seed)
@@ -238,13 +307,9 @@ class PushButtonExpert(_Expert):
     demonstrator misjudges the button's position sideways and presses beside the cap."""
 
     task = "push_button"
+    sloppy = (0.2, (0.035, 0.06))
     hover_m = 0.035
     """Height of the fingertips above the cap's top while lining up."""
-
-    def __init__(self, seed: int = 0, **kwargs) -> None:
-        kwargs.setdefault("sloppy_offset_m", (0.035, 0.06))
-        kwargs.setdefault("sloppy_probability", 0.2)
-        super().__init__(seed, **kwargs)
 
     def _act(self, p: dict, s: dict) -> np.ndarray:
         cap_top = s["target"].astype(np.float64) + self._bias

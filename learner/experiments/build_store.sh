@@ -10,7 +10,9 @@
 #      stack_green_on_red  2 expert actors x 50 + 1 random_watcher x 50   = 150
 #      lift_cloth          1 expert x 20                                  =  20
 #      reach               1 expert x 50 + 1 random_watcher x 50          = 100 of <= 100 steps
-#    TASKS (default all four) picks which groups run, e.g. to resume an interrupted build.
+#    TASKS (default all four) picks which groups run, e.g. to resume an interrupted build. The scripted actors
+#    err as MISTAKES says (default counterfactual: gripper mistakes, drops and re-grasps, tilted rotations;
+#    MISTAKES=paper gives the stores built before it; actors/policies/mistakes.py), recorded per episode.
 # 2. a storage service on the store; `flywheel oracle-sketch` sketches the first SKETCHES (120) episodes of
 #    lift_green and of stack_green_on_red (2 simulated annotators each); `flywheel reward` trains one state
 #    reward model per task from them and annotates every stored episode (all tasks) with each; the script
@@ -20,6 +22,7 @@ DIR=${1:-runs/store}
 PORT=${PORT:-7461}
 NS=${NS:-results}
 SKETCHES=${SKETCHES:-120}
+MISTAKES=${MISTAKES:-counterfactual}
 FW=${FW:-.venv/bin/flywheel}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 BUS=(--namespace "$NS" --connect "tcp/127.0.0.1:$PORT")
@@ -36,7 +39,8 @@ actors() {  # task, episodes per actor, then one policy per actor
   shift 2
   for policy in "$@"; do
     nice -n 10 "$FW" --log-level WARNING actor --actor-id "actor-$i" --policy "$policy" --task "$task" \
-      --episodes "$episodes" --seed $((1000 * i)) --cameras none --spool-dir "$DIR/spool" "${BUS[@]}" \
+      --episodes "$episodes" --seed $((1000 * i)) --cameras none --spool-dir "$DIR/spool" --mistakes "$MISTAKES" \
+      "${BUS[@]}" \
       >>"$DIR/logs/actor-$task-$i.log" 2>&1 &
     pids+=($!)
     i=$((i + 1))
