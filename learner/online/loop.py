@@ -12,6 +12,11 @@ replay ratio asks (batch 64 / ratio 32: one update per 2 collected transitions).
 join whenever they fall below `demo_fraction` of the stored transitions. Each update first sets R2's
 bonus from the success rate of the last `success_window` episodes (scheduled and safety decays).
 
+Run for run reproducible: everything random is seeded by `config.seed` (the networks and the torch
+generator SAC samples from, reseeded when `run` starts; `self.rng` for sampling, random actions,
+DDPG's noise and resets to demos; the env's and experts' per-episode seeds), so the same config gives
+the same run at the same torch thread count (tests/test_online_reproducibility.py, docs/ONLINE.md).
+
 The loop knows nothing of the cage: the environment, the feature vector, the expert and the reset to
 a demonstration's state are injected (the cage's are `learner.online.cage.cage_task`), so the loop
 imports only torch and numpy.

@@ -43,6 +43,10 @@ class EpisodeRecord:
     episodes not yet seen count as failures until the window is full (thesis eq. 4.3's zeta)."""
     bonus: float
     wall_s: float
+    critic_loss: float | None = None
+    """The critic loss of the last update before this episode was recorded (None before any update)."""
+    actor_loss: float | None = None
+    """The actor loss of that update (SAC's or DDPG's term, without BC and L2, as `OnlineLearner.update` reports it)."""
 
 
 @dataclass
@@ -79,6 +83,8 @@ class OnlineTrainer:
                                    config.r2_safety_decay_updates, config.r2_scheduled_decay)
         self.successes: collections.deque[bool] = collections.deque(maxlen=config.success_window)
         self.summary = RunSummary()
+        self.last_losses: tuple[float, float] | None = None
+        """(critic, actor) loss of the latest update, for the history."""
 
     # --- data -----------------------------------------------------------------------------------
 
@@ -118,7 +124,8 @@ class OnlineTrainer:
         record = EpisodeRecord(
             episode=len(self.summary.history), updates=self.summary.updates, env_steps=self.summary.env_steps,
             steps=steps, success=success, success_rate=rolling_success(self.successes, self.config.success_window),
-            bonus=float(self.schedule.bonus), wall_s=wall_s)
+            bonus=float(self.schedule.bonus), wall_s=wall_s,
+            **(dict(zip(("critic_loss", "actor_loss"), self.last_losses)) if self.last_losses else {}))
         self.summary.history.append(record)
         return record
 
@@ -165,4 +172,5 @@ class OnlineTrainer:
                                      demo_bonus=c.demo_priority_bonus)
             start += n
         self.summary.updates += 1
+        self.last_losses = (metrics["critic_loss"], metrics["actor_loss"])
         return metrics
