@@ -23,9 +23,10 @@ class ActorConfig:
     policy: str = "random_watcher"
     """Policy name (see actors.policies.POLICY_NAMES)."""
     exploration_noise: float = 0.0
-    """agent:<name> only: sigma of the Gaussian noise added to the agent's actions (0: none)."""
+    """agent:<name> and intervene:<name>: sigma of the Gaussian noise added to the agent's actions (0: none)."""
     mistakes: Mistakes | None = None
-    """Scripted policies only: how they err (actors.policies.mistakes); None: the "paper" profile."""
+    """Scripted policies, and the expert of intervene:<name>: how they err (actors.policies.mistakes); None:
+    the "paper" profile."""
     episodes: int | None = None
     """Episodes to produce; None runs until stopped."""
     seed: int = 0
@@ -55,10 +56,12 @@ class ActorConfig:
             raise ValueError("episodes must be >= 0 or None (forever)")
         if not 0.0 <= self.exploration_noise <= 1.0:
             raise ValueError("exploration_noise must be in [0, 1]")
-        if self.exploration_noise and not self.policy.startswith("agent:"):
-            raise ValueError(f"exploration_noise is for agent:<name> policies, not {self.policy!r}")
-        if self.mistakes is not None and self.policy not in ("expert", "random_watcher"):
-            raise ValueError(f"mistakes are for the scripted policies (expert, random_watcher), not {self.policy!r}")
+        if self.exploration_noise and not self.policy.startswith(("agent:", "intervene:")):
+            raise ValueError(f"exploration_noise is for agent:<name> and intervene:<name> policies, not {self.policy!r}")
+        if self.mistakes is not None and self.policy not in ("expert", "random_watcher") \
+                and not self.policy.startswith("intervene:"):
+            raise ValueError(f"mistakes are for the scripted policies (expert, random_watcher) and the expert of "
+                             f"intervene:<name>, not {self.policy!r}")
         if not 1 <= self.batch_steps <= 1000:
             raise ValueError("batch_steps must be in [1, 1000]")
         unknown = set(self.cameras) - set(ALL_CAMERAS)

@@ -22,7 +22,8 @@ def policy_name(text: str) -> str:
     prefix, _, name = text.partition(":")
     if text in POLICY_NAMES or (prefix + ":" in BUS_PREFIXES and IDENTIFIER_RE.match(name)):
         return text
-    raise argparse.ArgumentTypeError(f"{text!r}: choose {', '.join(POLICY_NAMES)}, agent:<name> or online:<name>")
+    raise argparse.ArgumentTypeError(f"{text!r}: choose {', '.join(POLICY_NAMES)}, agent:<name>, online:<name> "
+                                     "or intervene:<name>")
 
 
 def add_parser(subparsers) -> None:
@@ -31,9 +32,12 @@ def add_parser(subparsers) -> None:
     p.add_argument("--task", choices=sorted(TASKS), default="lift_green")
     p.add_argument("--policy", type=policy_name, default="random_watcher",
                    help=f"{' | '.join(POLICY_NAMES)} | agent:<name> (the learner's policy <name>) | online:<name> "
-                        "(the online learner's SAC/DDPG actor <name>, exploring)")
+                        "(the online learner's SAC/DDPG actor <name>, exploring) | intervene:<name> (agent:<name> "
+                        "drives, the task's scripted expert takes over when it stalls or loses progress, and at "
+                        "random moments, then hands back: the simulated intervener)")
     p.add_argument("--exploration-noise", type=float, default=0.0, metavar="SIGMA",
-                   help="agent:<name> only: add N(0, SIGMA^2) to its actions, clipped (D4PG's exploration; default 0)")
+                   help="agent:<name> and intervene:<name>: add N(0, SIGMA^2) to the agent's actions, clipped "
+                        "(D4PG's exploration; default 0)")
     add_mistakes_argument(p)
     p.add_argument("--episodes", default="forever", help="number of episodes, or 'forever' (default)")
     p.add_argument("--seed", type=int, default=0)

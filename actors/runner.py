@@ -17,7 +17,7 @@ import logging
 import re
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 
 import gymnasium as gym
@@ -203,6 +203,18 @@ def run_episode(
         total_reward=total_reward,
         end_time_ns=clock_ns(),
     )
+
+
+# Types that already say a person drove; an episode of any other type in which a person acted becomes INTERVENTION.
+HUMAN_TYPES = (EpisodeType.TELEOPERATION, EpisodeType.INTERVENTION)
+
+
+def type_by_who_acted(start: EpisodeStart, batches: Sequence[StepBatch]) -> EpisodeStart:
+    """`start` typed `intervention` if a person acted on any step of `batches` and its type does not say so already."""
+    human = any(bool(np.any(b.acted_by == Actor.HUMAN)) for b in batches)
+    if human and start.episode_type not in HUMAN_TYPES:
+        return dataclasses.replace(start, episode_type=EpisodeType.INTERVENTION)
+    return start
 
 
 def policy_settings_json(policy: Policy) -> str:

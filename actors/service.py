@@ -22,8 +22,8 @@ import zenoh
 
 from actors.cage import CageEnv
 from actors.config import ActorConfig
-from actors.policies import BUS_PREFIXES, bus_policy, make_policy
-from actors.runner import run_episode
+from actors.policies import BUS_PREFIXES, INTERVENE_PREFIX, bus_policy, make_policy
+from actors.runner import run_episode, type_by_who_acted
 from actors.sinks import McapDirectorySink
 from actors.spool import Spool
 from wire import codec
@@ -68,15 +68,22 @@ class ActorService:
         return CageEnv(task=self.config.task, cameras=self.config.cameras, condition=self.config.condition)
 
     def make_policy(self):
-        if self.config.policy.startswith(BUS_PREFIXES):  # agent:<name>, online:<name>: weights from the bus
-            return bus_policy(self.config.policy, self.session, self.keys, self.config.exploration_noise)
+        if self.config.policy.startswith(BUS_PREFIXES):  # agent:, online:, intervene:<name>: weights from the bus
+            return bus_policy(self.config.policy, self.session, self.keys, self.config.exploration_noise,
+                              env=self._env, task=self.config.task, mistakes=self.config.mistakes)
         return make_policy(self.config.policy, self.config.task, self.config.seed, self.config.mistakes)
 
     def episode_messages(self, seed: int, options: dict | None) -> Iterator[Message]:
-        """One episode's messages, as they are spooled and published."""
-        return run_episode(self._env, self._policy, actor_id=self.config.actor_id, seed=seed,
-                           condition=self.config.condition, reset_options=options,
-                           episode_type=self.config.episode_type, batch_steps=self.config.batch_steps)
+        """One episode's messages, as they are spooled and published. A policy that may hand over (the
+        simulated intervener) has its episode held to its end, then typed by who acted."""
+        messages = run_episode(self._env, self._policy, actor_id=self.config.actor_id, seed=seed,
+                               condition=self.config.condition, reset_options=options,
+                               episode_type=self.config.episode_type, batch_steps=self.config.batch_steps)
+        if not self.config.policy.startswith(INTERVENE_PREFIX):
+            return messages
+        held = list(messages)
+        held[0] = type_by_who_acted(held[0], [m for m in held if isinstance(m, StepBatch)])
+        return iter(held)
 
     @property
     def policy_version(self) -> int:

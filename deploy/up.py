@@ -73,15 +73,16 @@ class ActorGroup:
 
     def __post_init__(self) -> None:
         if self.mistakes is not None:
-            if self.policy not in SCRIPTED:
-                raise ValueError(f"actors: mistakes are for {', '.join(SCRIPTED)}, not {self.policy!r}")
+            if self.policy not in SCRIPTED and self.policy.partition(":")[0] != "intervene":
+                raise ValueError(f"actors: mistakes are for {', '.join(SCRIPTED)} and intervene, not {self.policy!r}")
             parse_mistakes(self.mistakes)  # a bad profile or field is an error now, not in a child's log
 
     @property
     def mistakes_arg(self) -> tuple[str, ...]:
-        if self.policy not in SCRIPTED:
-            return ()
-        return ("--mistakes", self.mistakes or DEFAULT_MISTAKES)
+        """Scripted actors err as DEFAULT_MISTAKES unless told; an intervener's expert as the paper's unless told."""
+        if self.policy in SCRIPTED:
+            return ("--mistakes", self.mistakes or DEFAULT_MISTAKES)
+        return ("--mistakes", self.mistakes) if self.mistakes else ()
 
 
 @dataclass(frozen=True)
@@ -100,8 +101,9 @@ class SketcherSettings:
 
 
 LEARNER_KINDS = ("d4pg", "online")
-LEARNED_POLICIES = ("agent", "online")
-"""Actor policies that follow a learner's weights: `agent[:<name>]` (batch RL), `online[:<name>]`."""
+LEARNED_POLICIES = ("agent", "online", "intervene")
+"""Actor policies that follow a learner's weights: `agent[:<name>]` (batch RL), `online[:<name>]`, and
+`intervene[:<name>]` (the batch-RL agent with the simulated intervener taking over when it goes wrong)."""
 
 
 def learned(policy: str) -> bool:
@@ -156,8 +158,8 @@ class ClusterConfig:
         online = self.learner.enabled and self.learner.kind == "online"
         if online and self.task not in ONLINE_TASKS:
             raise ValueError(f"the online learner runs {', '.join(ONLINE_TASKS)}, not {self.task!r}")
-        if online and any(g.policy == "agent" for g in self.actors):
-            raise ValueError("with [learner] kind = 'online' the learned actors are 'online', not 'agent'")
+        if online and any(g.policy in ("agent", "intervene") for g in self.actors):
+            raise ValueError("with [learner] kind = 'online' the learned actors are 'online', not 'agent' or 'intervene'")
         if not online and any(g.policy == "online" for g in self.actors):
             raise ValueError("'online' actors need [learner] kind = 'online'")
 

@@ -89,11 +89,14 @@ def test_the_iterate_script_runs_one_turn_of_the_loop(tmp_path):
     assert re.search(r"iteration 1: normal \d+%, hard \d+%, unseen \d+% \| mean Q of data [\d.]+", done.stdout)
     settings = json.loads((tmp_path / "loop" / "iter-1" / "metrics.json").read_text())["settings"]
     assert settings["task_filter"] == env["TASK_FILTER"] and settings["bc_task_rows"]  # one SQL word, not split
-    rows = c.rows("SELECT policy_name, policy_version, count(*) FROM episodes WHERE episode_type = 'agent' GROUP BY 1, 2")
-    assert rows == [("loop-1", 3, 2)]  # served at the run's 3 updates
-    sketched = c.rows("SELECT e.episode_type, count(*) FROM reward_sketches s JOIN episodes e USING (episode_id) "
-                      "GROUP BY 1 ORDER BY 1")
-    assert sketched == [("agent", 4), ("scripted", 6)]
+    rows = c.rows("SELECT policy_name, policy_version, count(*) FROM episodes WHERE episode_type IN "
+                  "('agent', 'intervention') GROUP BY 1, 2")
+    assert rows == [("loop-1", 3, 2)]  # served at the run's 3 updates, deployed with the simulated intervener
+    settings = c.rows("SELECT DISTINCT policy_config_json FROM episodes WHERE policy_name = 'loop-1'")
+    assert [json.loads(s)["intervener"] for (s,) in settings] == ["simulated"]
+    sketched = c.rows("SELECT e.episode_type = 'scripted', count(*) FROM reward_sketches s JOIN episodes e "
+                      "USING (episode_id) GROUP BY 1 ORDER BY 1")
+    assert sketched == [(False, 4), (True, 6)]
     assert c.rows("SELECT max(version), max(num_sketches) FROM reward_models") == [(2, 10)]  # retrained on them
     assert c.rows("SELECT count(*) FROM reward_annotations WHERE version = 2") == [(5,)]  # every episode, anew
     # the newest model's ratings: the summary columns the storage service wrote are those of the stored values

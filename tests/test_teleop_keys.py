@@ -14,7 +14,7 @@ from actors.teleop.joystick import (
     GAMEPAD, JS_EVENT, JS_EVENT_AXIS, JS_EVENT_BUTTON, JS_EVENT_INIT, SPACEMOUSE, JoystickInput, device_map_for,
 )
 from actors.teleop.keys import KEYMAP, KeyDecoder, TerminalInput
-from actors.teleop.service import type_by_who_acted
+from actors.runner import type_by_who_acted
 from tests import samples
 from wire.messages import Actor, EpisodeType
 

@@ -125,3 +125,18 @@ def test_up_stops_every_producer_before_storage(tmp_path):
     assert [m.spec.name for m in storage] == ["storage"] and storage_grace == up.STORAGE_GRACE_S
     assert {m.spec.name for m in producers} == {"sketcher", "reward", "learner", "actor-0", "actor-1", "actor-2"}
     assert producer_grace == up.PRODUCER_GRACE_S
+
+
+def test_scripted_actors_err_counterfactually_and_intervene_actors_follow_the_learner(tmp_path):
+    args = args_of("--actors", "expert,random_watcher,intervene", "--data-dir", str(tmp_path))
+    specs = {s.name: s.argv for s in plan(up.config_from_args(args), tmp_path)}
+    flag = lambda argv, name: argv[argv.index(name) + 1] if name in argv else None  # noqa: E731
+    assert flag(specs["actor-0"], "--mistakes") == flag(specs["actor-1"], "--mistakes") == "counterfactual"
+    assert flag(specs["actor-2"], "--policy") == "intervene:lift_green" and "--mistakes" not in specs["actor-2"]
+    assert flag(specs["actor-2"], "--episodes") == "forever"  # a learned policy runs until the finite work is done
+    paper = config_from_toml("[[actors]]\npolicy = 'expert'\nmistakes = 'paper,drop=0.1'")
+    assert flag(plan(paper, tmp_path)[-1].argv, "--mistakes") == "paper,drop=0.1"
+    with pytest.raises(ValueError, match="mistakes are for"):
+        config_from_toml("[[actors]]\npolicy = 'agent'\nmistakes = 'paper'")
+    with pytest.raises(ValueError, match="unknown mistakes profile"):
+        config_from_toml("[[actors]]\npolicy = 'expert'\nmistakes = 'careless'")

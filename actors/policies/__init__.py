@@ -15,14 +15,30 @@ AGENT_PREFIX = "agent:"
 """`agent:<name>` runs the learner's policy <name>, received over the bus (actors.policies.agent)."""
 ONLINE_PREFIX = "online:"
 """`online:<name>` runs the online learner's SAC / DDPG actor <name>, exploring (actors.policies.online)."""
-BUS_PREFIXES = (AGENT_PREFIX, ONLINE_PREFIX)
+INTERVENE_PREFIX = "intervene:"
+"""`intervene:<name>`: `agent:<name>` drives, the task's scripted expert takes over when it goes wrong and
+hands back (actors.policies.intervener, the simulated intervener)."""
+BUS_PREFIXES = (AGENT_PREFIX, ONLINE_PREFIX, INTERVENE_PREFIX)
 
 
-def bus_policy(spec: str, session, keys, exploration_noise: float = 0.0) -> Policy:
-    """The policy that `agent:<name>` or `online:<name>` names, following <name>'s weights on the bus.
+def bus_policy(spec: str, session, keys, exploration_noise: float = 0.0, *, env=None, task: str | None = None,
+               mistakes: Mistakes | None = None) -> Policy:
+    """The policy that `agent:<name>`, `online:<name>` or `intervene:<name>` names, following <name>'s weights
+    on the bus.
 
-    exploration_noise > 0 (agent: only): Gaussian noise of that sigma on the agent's actions."""
+    exploration_noise > 0 (agent: and intervene: only): Gaussian noise of that sigma on the agent's actions.
+    intervene: needs the cage `env` (for its progress) and the `task` whose expert (erring as `mistakes`
+    say; default the "paper" profile) takes over."""
     prefix, _, name = spec.partition(":")
+    if prefix + ":" == INTERVENE_PREFIX:
+        from actors.policies.intervener import SimulatedIntervener
+
+        if env is None or task is None:
+            raise ValueError("intervene:<name> needs the cage env and the task")
+        cage = env.unwrapped
+        agent = bus_policy(AGENT_PREFIX + name, session, keys, exploration_noise)
+        return SimulatedIntervener(agent, lambda seed: make_policy("expert", task, seed, mistakes),
+                                   progress=lambda: cage.task.progress(cage.state()))
     if prefix + ":" == ONLINE_PREFIX:
         from actors.policies.online import OnlinePolicy  # torch: only for learned policies
 
@@ -50,6 +66,6 @@ def make_policy(name: str, task: str, seed: int = 0, mistakes: Mistakes | None =
 
 
 __all__ = [
-    "AGENT_PREFIX", "BUS_PREFIXES", "EXPERTS", "ONLINE_PREFIX", "bus_policy", "POLICY_NAMES", "ClothExpert", "LiftExpert",
+    "AGENT_PREFIX", "BUS_PREFIXES", "EXPERTS", "INTERVENE_PREFIX", "ONLINE_PREFIX", "bus_policy", "POLICY_NAMES", "ClothExpert", "LiftExpert",
     "Mistakes", "Policy", "RandomWatcher", "ReachExpert", "StackExpert", "make_policy", "mistakes_from", "parse_mistakes",
 ]

@@ -16,33 +16,21 @@ episode is held in memory until it ends and then handed to the spool and the bus
 
 from __future__ import annotations
 
-import dataclasses
 import threading
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 from typing import TextIO
 
 import numpy as np
 import zenoh
 
+from actors.runner import type_by_who_acted
 from actors.service import ActorService
 from actors.teleop.config import TeleopConfig
 from actors.teleop.control import TeleopPolicy
 from actors.teleop.display import StatusLine, WatchedEnv, open_camera_view
 from actors.teleop.joystick import open_joysticks
 from actors.teleop.keys import HELP, TerminalInput
-from wire.messages import Actor, EpisodeEnd, EpisodeStart, EpisodeType, Message, StepBatch
-
-# Types that already say a person drove; an episode of any other type in which a person acted becomes INTERVENTION.
-HUMAN_TYPES = (EpisodeType.TELEOPERATION, EpisodeType.INTERVENTION)
-
-
-def type_by_who_acted(start: EpisodeStart, batches: Sequence[StepBatch]) -> EpisodeStart:
-    """`start` typed `intervention` if a person acted on any step of `batches` and its type does not say so already."""
-    human = any(bool(np.any(b.acted_by == Actor.HUMAN)) for b in batches)
-    if human and start.episode_type not in HUMAN_TYPES:
-        return dataclasses.replace(start, episode_type=EpisodeType.INTERVENTION)
-    return start
-
+from wire.messages import Actor, EpisodeEnd, EpisodeStart, Message, StepBatch
 
 class _LoopStop:
     """The stop the actor loop sees: the session's stop, held back while an episode's messages are handed on."""

@@ -8,12 +8,14 @@
 #    Training reads the store only (no cage interaction); its evaluation runs the normal / hard / unseen sets.
 # 2. deploy: one `flywheel storage` on the store; `flywheel learner --linger` resumed from a copy of that
 #    run's checkpoint serves its weights as policy `loop-k` without training further; once NES records them,
-#    ACTORS `flywheel actor --policy agent:loop-k --exploration-noise NOISE` processes each store
+#    ACTORS `flywheel actor --policy DEPLOY:loop-k --exploration-noise NOISE` processes each store
 #    EPISODES / ACTORS episodes of TASK on the train conditions (seeds 100000 * k + 1000 * i + episode), state only.
-# 3. sketch and annotate: `flywheel oracle-sketch` sketches SKETCH of this iteration's agent episodes (2 simulated
+#    DEPLOY is `intervene` (default: the simulated intervener, the task's scripted expert taking over when the
+#    agent stalls or loses progress and handing back; such episodes are typed 'intervention') or `agent`.
+# 3. sketch and annotate: `flywheel oracle-sketch` sketches SKETCH of this iteration's episodes (2 simulated
 #    annotators each), `flywheel reward` retrains TASK's reward model once RETRAIN new sketches are in and
 #    annotates every stored episode with the newest model; the phase ends when no episode lacks it.
-# The store then holds the agent's episodes (episode_type 'agent', policy version = the run's updates),
+# The store then holds the agent's episodes (episode_type 'agent' or 'intervention', policy version = the run's updates),
 # and iteration k + 1 trains on all of it. TRAIN_FLAGS are passed to every training run, and TASK_FILTER (an SQL
 # condition, e.g. "task = 'lift_green' AND complete AND episode_type <> 'random_watcher'") as its --task-filter.
 # To clone only what the newest reward model rates a success, add e.g. "AND EXISTS (SELECT 1 FROM reward_latest r
@@ -27,6 +29,7 @@ TASK=${TASK:-lift_green}
 EPISODES=${EPISODES:-100}
 ACTORS=${ACTORS:-4}
 NOISE=${NOISE:-0.3}
+DEPLOY=${DEPLOY:-intervene}
 SKETCH=${SKETCH:-30}
 RETRAIN=${RETRAIN:-50}
 STEPS=${STEPS:-6000}
@@ -78,7 +81,7 @@ for k in $(seq "$FIRST" "$ITERATIONS"); do
   done
   ACTOR_PIDS=()
   for i in $(seq 0 $((ACTORS - 1))); do
-    nice -n 10 "$FW" --log-level WARNING actor --actor-id "loop-$k-$i" --policy "agent:loop-$k" --task "$TASK" \
+    nice -n 10 "$FW" --log-level WARNING actor --actor-id "loop-$k-$i" --policy "$DEPLOY:loop-$k" --task "$TASK" \
       --exploration-noise "$NOISE" --episodes $((EPISODES / ACTORS)) --seed $((100000 * k + 1000 * i)) \
       --cameras none --spool-dir "$STORE/spool" "${BUS[@]}" >>"$STORE/logs/loop-actor-$k-$i.log" 2>&1 &
     ACTOR_PIDS+=($!)
@@ -87,9 +90,8 @@ for k in $(seq "$FIRST" "$ITERATIONS"); do
     wait "$pid" || { echo "actor $pid failed; see $STORE/logs/loop-actor-$k-*.log"; exit 1; }
   done
   ACTOR_PIDS=()
-  if [ "$SKETCH" -gt 0 ]; then  # this iteration's agent episodes only
-    "$FW" oracle-sketch --task "$TASK" --annotators 2 --limit "$SKETCH" --episode-type agent \
-      --policy-name "loop-$k" "${BUS[@]}"
+  if [ "$SKETCH" -gt 0 ]; then  # this iteration's episodes only (agent or intervention: the policy name says)
+    "$FW" oracle-sketch --task "$TASK" --annotators 2 --limit "$SKETCH" --policy-name "loop-$k" "${BUS[@]}"
   fi
   sketches=$(query "SELECT count(*) FROM reward_sketches WHERE task = '$TASK'")
   # the reward model retrains once RETRAIN new sketches are in; then every episode gets its annotation
@@ -98,8 +100,9 @@ for k in $(seq "$FIRST" "$ITERATIONS"); do
     alive; sleep 5
   done
   cleanup; wait || true; PIDS=()
-  query "SELECT 'iteration $k agent episodes: ' || count(*) || ', env success ' || round(avg(env_success), 2)
-    FROM episodes WHERE episode_type = 'agent' AND policy_name LIKE '%loop-$k'"
+  query "SELECT 'iteration $k agent episodes: ' || count(*) || ' (' || sum(episode_type = 'intervention') ||
+    ' with interventions), env success ' || round(avg(env_success), 2)
+    FROM episodes WHERE episode_type IN ('agent', 'intervention') AND policy_name LIKE '%loop-$k'"
 done
 for k in $(seq "$FIRST" "$ITERATIONS"); do  # one line per iteration: its training run's final success and mean Q
   "$PY" -c "import json, sys; m = json.load(open(sys.argv[1])); f = m['final']
