@@ -5,14 +5,17 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 import time
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 from actors.cage import TASKS, CageEnv
-from actors.policies import POLICY_NAMES, Mistakes, make_policy, parse_mistakes
+from actors.policies import FILE_PREFIX, POLICY_NAMES, Mistakes, make_policy, parse_mistakes
 from actors.runner import run_episode
 from actors.sinks import EpisodeSink, McapDirectorySink, MemorySink
 from wire.messages import EpisodeEnd
+from wire.policy_weights import WeightsError
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +51,13 @@ def mistakes_arg(text: str):
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
+def local_policy(text: str) -> str:
+    """A policy that runs in this process: a scripted one, or `file:<path>`."""
+    if text in POLICY_NAMES or (text.startswith(FILE_PREFIX) and Path(text[len(FILE_PREFIX):]).is_file()):
+        return text
+    raise argparse.ArgumentTypeError(f"{text!r}: choose {', '.join(POLICY_NAMES)} or file:<path> of an existing file")
+
+
 def add_mistakes_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mistakes", type=mistakes_arg, default=None, metavar="PROFILE[,FIELD=VALUE...]",
                    help="expert / random_watcher only: how the scripted policy errs, a profile (paper: as the "
@@ -59,7 +69,8 @@ def add_mistakes_argument(p: argparse.ArgumentParser) -> None:
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("run-episodes", help="run a policy in the cage; print success rate and steps/s")
     p.add_argument("--task", choices=sorted(TASKS), default="lift_green")
-    p.add_argument("--policy", choices=POLICY_NAMES, default="expert")
+    p.add_argument("--policy", type=local_policy, default="expert",
+                   help=f"{' | '.join(POLICY_NAMES)} | file:<path> (a D4PG policy file, e.g. docs/policies/*.safetensors)")
     p.add_argument("--episodes", type=int, default=5, help="number of episodes (default 5)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode; episode i uses seed + i")
     p.add_argument("--set", dest="condition", choices=CONDITIONS, default="train",
@@ -117,8 +128,12 @@ def main(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         raise SystemExit("--episodes must be at least 1")
     sink = McapDirectorySink(args.record) if args.record else None
-    summaries = run_episodes(args.task, args.policy, args.episodes, seed=args.seed, condition=args.condition,
-                             cameras=args.cameras, sink=sink, actor_id=args.actor_id, mistakes=args.mistakes)
+    try:
+        summaries = run_episodes(args.task, args.policy, args.episodes, seed=args.seed, condition=args.condition,
+                                 cameras=args.cameras, sink=sink, actor_id=args.actor_id, mistakes=args.mistakes)
+    except (WeightsError, OSError, ValueError) as e:  # a policy file that is not one, unreadable, mismatched
+        print(f"flywheel run-episodes: {args.policy}: {e}", file=sys.stderr)
+        return 2
     for s in summaries:
         print(f"episode {s.episode_id[:8]} seed={s.seed:<4d} steps={s.steps:<4d} success={int(s.success)} "
               f"reward={s.total_reward:8.2f} end={s.end_reason:<10s} {s.steps_per_s:7.1f} steps/s")

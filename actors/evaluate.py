@@ -10,13 +10,16 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 
 from actors.cage import TASKS
 from actors.config import ActorConfig
 from actors.main import policy_name
+from actors.policies import FILE_PREFIX, make_policy
 from actors.service import ActorService
 from wire.cli import add_bus_arguments, bus_config, stop_event_on_signals
 from wire.bus import open_session
+from wire.policy_weights import WeightsError
 from wire.telemetry import Telemetry
 
 log = logging.getLogger(__name__)
@@ -26,7 +29,7 @@ SETS = ("normal", "hard", "unseen")
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("eval", help="run a policy on the normal / hard / unseen sets; print the success table")
-    p.add_argument("--policy", type=policy_name, required=True, help="expert | random_watcher | agent:<name>")
+    p.add_argument("--policy", type=policy_name, required=True, help="expert | random_watcher | agent:<name> | file:<path> (a D4PG policy file)")
     p.add_argument("--task", choices=sorted(TASKS), default="lift_green")
     p.add_argument("--sets", default=",".join(SETS), help="comma-separated evaluation sets (default all three)")
     p.add_argument("--repeats", type=int, default=1, help="runs of each of a set's 10 conditions (default 1)")
@@ -42,6 +45,12 @@ def main(args: argparse.Namespace) -> int:
     unknown = set(sets) - set(SETS)
     if unknown:
         raise SystemExit(f"unknown evaluation sets {sorted(unknown)}; choose from {SETS}")
+    if args.policy.startswith(FILE_PREFIX):  # refused here, before any bus or episode, if it is not a policy
+        try:
+            make_policy(args.policy, args.task)
+        except (WeightsError, OSError, ValueError) as e:
+            print(f"flywheel eval: {args.policy}: {e}", file=sys.stderr)
+            return 2
     bus = bus_config(args)
     stop = stop_event_on_signals()
     rates, versions, left = {}, set(), 0
@@ -64,7 +73,7 @@ def main(args: argparse.Namespace) -> int:
     print(f"{'policy':<24}" + "".join(f"{s:>10}" for s in rates))
     print(f"{args.policy:<24}" + "".join(f"{rates[s]:>10.0%}" for s in rates))
     print(f"task {args.task}; {10 * args.repeats} episodes per set, stored in NES as 'evaluation' episodes"
-          + (f"; policy versions {sorted(versions)}" if args.policy.startswith("agent:") else "")
+          + (f"; policy versions {sorted(versions)}" if args.policy.startswith(("agent:", FILE_PREFIX)) else "")
           + (f"; {left} not yet acknowledged (kept in the spool)" if left else ""))
     if args.json:
         print(json.dumps({"policy": args.policy, "task": args.task, "success": rates, "versions": sorted(versions)}))

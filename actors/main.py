@@ -5,11 +5,12 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from pathlib import Path
 
 from actors.cage import TASKS
 from actors.config import ActorConfig
 from actors.episodes import CONDITIONS, add_mistakes_argument, parse_cameras
-from actors.policies import BUS_PREFIXES, POLICY_NAMES
+from actors.policies import BUS_PREFIXES, FILE_PREFIX, POLICY_NAMES
 from actors.service import ActorService
 from wire.cli import add_bus_arguments, bus_config, stop_event_on_signals
 from wire.bus import open_session
@@ -22,8 +23,12 @@ def policy_name(text: str) -> str:
     prefix, _, name = text.partition(":")
     if text in POLICY_NAMES or (prefix + ":" in BUS_PREFIXES and IDENTIFIER_RE.match(name)):
         return text
-    raise argparse.ArgumentTypeError(f"{text!r}: choose {', '.join(POLICY_NAMES)}, agent:<name>, online:<name> "
-                                     "or intervene:<name>")
+    if prefix + ":" == FILE_PREFIX and name:
+        if not Path(name).is_file():
+            raise argparse.ArgumentTypeError(f"{text!r}: no such policy file")
+        return text
+    raise argparse.ArgumentTypeError(f"{text!r}: choose {', '.join(POLICY_NAMES)}, agent:<name>, online:<name>, "
+                                     "intervene:<name> or file:<path>")
 
 
 def add_parser(subparsers) -> None:

@@ -19,6 +19,8 @@ INTERVENE_PREFIX = "intervene:"
 """`intervene:<name>`: `agent:<name>` drives, the task's scripted expert takes over when it goes wrong and
 hands back (actors.policies.intervener, the simulated intervener)."""
 BUS_PREFIXES = (AGENT_PREFIX, ONLINE_PREFIX, INTERVENE_PREFIX)
+FILE_PREFIX = "file:"
+"""`file:<path>`: a D4PG policy file (safetensors as the learner exports it), validated, run without a bus."""
 
 
 def bus_policy(spec: str, session, keys, exploration_noise: float = 0.0, *, env=None, task: str | None = None,
@@ -55,7 +57,14 @@ def bus_policy(spec: str, session, keys, exploration_noise: float = 0.0, *, env=
 
 def make_policy(name: str, task: str, seed: int = 0, mistakes: Mistakes | None = None) -> Policy:
     """A policy by name for `task`; "expert" is the task's scripted expert; `mistakes` how it errs
-    (actors.policies.mistakes; default the "paper" profile)."""
+    (actors.policies.mistakes; default the "paper" profile); `file:<path>` a policy file (WeightsError or
+    OSError if it cannot be read or is not one)."""
+    if name.startswith(FILE_PREFIX):
+        from actors.policies.agent import AgentPolicy  # torch: only for learned policies
+
+        if mistakes is not None:
+            raise ValueError("mistakes are for the scripted policies, not a policy file")
+        return AgentPolicy.from_file(name[len(FILE_PREFIX):])
     if name == "random_watcher":
         return RandomWatcher(seed=seed, mistakes=mistakes)
     if name == "expert":
@@ -66,6 +75,6 @@ def make_policy(name: str, task: str, seed: int = 0, mistakes: Mistakes | None =
 
 
 __all__ = [
-    "AGENT_PREFIX", "BUS_PREFIXES", "EXPERTS", "INTERVENE_PREFIX", "ONLINE_PREFIX", "bus_policy", "POLICY_NAMES", "ClothExpert", "LiftExpert",
+    "AGENT_PREFIX", "BUS_PREFIXES", "EXPERTS", "FILE_PREFIX", "INTERVENE_PREFIX", "ONLINE_PREFIX", "bus_policy", "POLICY_NAMES", "ClothExpert", "LiftExpert",
     "Mistakes", "Policy", "RandomWatcher", "ReachExpert", "StackExpert", "make_policy", "mistakes_from", "parse_mistakes",
 ]

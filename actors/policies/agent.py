@@ -17,8 +17,12 @@ exactly as the learner's policy, as `flywheel eval` needs.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
+import re
 import threading
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -30,7 +34,7 @@ from learner.d4pg.weights import policy_from_safetensors
 from wire.errors import WireError
 from wire.keys import Keys
 from wire.messages import PolicyWeights
-from wire.policy_weights import WeightsError
+from wire.policy_weights import WeightsError, read_header
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +81,32 @@ class AgentPolicy:
         agent.exploration_noise = checked_noise(exploration_noise)
         agent._net, agent.version = agent._build(weights), weights.version
         return agent
+
+    @classmethod
+    def from_file(cls, path: str, max_bytes: int = MAX_WEIGHTS_BYTES) -> AgentPolicy:
+        """A policy file as the learner exports it (safetensors: `learner.d4pg.weights`), validated like
+        broadcast weights; named after the file, its version the metadata's learner step (else 0), and its
+        provenance (path, sha256, the metadata's config) in `settings()`."""
+        file = Path(path)
+        size = file.stat().st_size
+        if size > max_bytes:
+            raise WeightsError(f"{file}: {size} bytes exceed the limit of {max_bytes}")
+        data = file.read_bytes()
+        net = policy_from_safetensors(data, max_bytes)
+        metadata = read_header(data).get("__metadata__") or {}
+        agent = cls(re.sub(r"[^A-Za-z0-9_.-]", "_", file.stem)[:64] or "file", None, None)
+        agent._net = net
+        step = str(metadata.get("learner_step", metadata.get("policy_version", "0"))).rpartition("@")[2]
+        agent.version = int(step) if step.isdigit() else 0
+        agent._settings = {"policy": "file", "path": str(file), "sha256": hashlib.sha256(data).hexdigest(),
+                           "metadata": {k: v for k, v in metadata.items() if k != "config"},
+                           "config": json.loads(metadata["config"])}
+        return agent
+
+    def settings(self) -> dict:
+        """What the episode records about this policy: a file's provenance, the bus policy's exploration."""
+        return getattr(self, "_settings", None) or {"policy": "agent", "name": self.name,
+                                                     "exploration_noise": self.exploration_noise}
 
     def _build(self, weights: PolicyWeights):
         """The network that validated `weights` describe (raises WeightsError); subclasses run other networks."""
