@@ -38,7 +38,7 @@ def bus_policy(spec: str, session, keys, exploration_noise: float = 0.0, *, env=
         if env is None or task is None:
             raise ValueError("intervene:<name> needs the cage env and the task")
         cage = env.unwrapped
-        agent = bus_policy(AGENT_PREFIX + name, session, keys, exploration_noise)
+        agent = bus_policy(AGENT_PREFIX + name, session, keys, exploration_noise, env=env)
         return SimulatedIntervener(agent, lambda seed: make_policy("expert", task, seed, mistakes),
                                    progress=lambda: cage.task.progress(cage.state()))
     if prefix + ":" == ONLINE_PREFIX:
@@ -47,12 +47,19 @@ def bus_policy(spec: str, session, keys, exploration_noise: float = 0.0, *, env=
         if exploration_noise:
             raise ValueError("online:<name> actors explore as their learner's method does; "
                              "exploration noise is for agent:<name>")
-        return OnlinePolicy(name, session, keys)
+        return OnlinePolicy(name, session, keys, env_spec=_env_spec(env))
     if prefix + ":" == AGENT_PREFIX:
         from actors.policies.agent import AgentPolicy
 
-        return AgentPolicy(name, session, keys, exploration_noise=exploration_noise)
+        return AgentPolicy(name, session, keys, exploration_noise=exploration_noise, env_spec=_env_spec(env))
     raise ValueError(f"not a bus policy: {spec!r}; expected one of {BUS_PREFIXES} + <name>")
+
+
+def _env_spec(env):
+    """What received networks must fit (None without an env: not checked)."""
+    from actors.policies.agent import EnvSpec
+
+    return None if env is None else EnvSpec.of(env)
 
 
 def make_policy(name: str, task: str, seed: int = 0, mistakes: Mistakes | None = None) -> Policy:

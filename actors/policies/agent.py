@@ -22,6 +22,7 @@ import json
 import logging
 import re
 import threading
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -53,11 +54,30 @@ def checked_noise(sigma: float) -> float:
     return float(sigma)
 
 
+@dataclass(frozen=True)
+class EnvSpec:
+    """What the actor's env takes and gives: received networks must fit it."""
+
+    observations: dict[str, tuple[int, ...]]
+    """Stream name -> per-step shape."""
+    action_dim: int
+
+    @classmethod
+    def of(cls, env) -> EnvSpec:
+        space = env.observation_space
+        return cls({k: tuple(s.shape) for k, s in space.spaces.items()}, int(np.prod(env.action_space.shape)))
+
+
 class AgentPolicy:
     def __init__(self, policy_name: str, session: zenoh.Session | None, keys: Keys | None, *,
-                 fetch_timeout_s: float = 3.0, exploration_noise: float = 0.0) -> None:
-        """Follow `policy_name`'s broadcasts on the bus (session None: no bus, see `from_weights`)."""
+                 fetch_timeout_s: float = 3.0, exploration_noise: float = 0.0,
+                 env_spec: EnvSpec | None = None) -> None:
+        """Follow `policy_name`'s broadcasts on the bus (session None: no bus, see `from_weights`). With
+        `env_spec` (the actor's env), weights whose network does not fit it are refused."""
         self.name = policy_name
+        self.env_spec = env_spec
+        self.bad_actions = 0
+        """Steps whose network output was not a finite action of the env's width (a zero action instead)."""
         self.exploration_noise = checked_noise(exploration_noise)
         self._noise = np.random.default_rng(0)
         self.version = 0
@@ -109,8 +129,37 @@ class AgentPolicy:
                                                      "exploration_noise": self.exploration_noise}
 
     def _build(self, weights: PolicyWeights):
-        """The network that validated `weights` describe (raises WeightsError); subclasses run other networks."""
+        """The network that validated `weights` describe, checked against the env (raises WeightsError)."""
+        net = self._network(weights)
+        if self.env_spec is not None:
+            self._check_fits(net, self.env_spec)
+        return net
+
+    def _network(self, weights: PolicyWeights):
+        """The network that validated `weights` describe; subclasses run other networks."""
         return policy_from_weights(weights)
+
+    def _check_fits(self, net, spec: EnvSpec) -> None:
+        """The D4PG policy's inputs and action width are the env's (a sender's config is its own word)."""
+        c = net.config
+        problems = [] if c.action_dim == spec.action_dim else [f"action_dim {c.action_dim} != the env's {spec.action_dim}"]
+        for key, width in (("proprio", c.proprio_dim), ("privileged", c.privileged_dim)):
+            if key in c.input_keys and spec.observations.get(key) != (width,):
+                problems.append(f"{key} of {width} values != the env's {spec.observations.get(key)}")
+        problems += [f"no camera {k!r} in the env" for k in c.input_keys if k not in spec.observations]
+        if problems:
+            raise WeightsError("policy does not fit this actor's env: " + "; ".join(problems))
+
+    def _checked(self, action: np.ndarray) -> np.ndarray:
+        """The network's action if it is finite and of the env's width; else a zero action (counted, logged)."""
+        width = self.env_spec.action_dim if self.env_spec is not None else action.shape[-1]
+        if action.shape == (width,) and np.isfinite(action).all():
+            return action
+        self.bad_actions += 1
+        if self.bad_actions == 1 or self.bad_actions % 1000 == 0:
+            log.error("policy %s v%d: output %s is not a finite action of %d values; holding still (%d steps)",
+                      self.name, self.version, action.shape, width, self.bad_actions)
+        return np.zeros(width, np.float32)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         self._offer(sample.payload.to_bytes())
@@ -154,7 +203,7 @@ class AgentPolicy:
         with torch.no_grad():
             obs = {k: torch.from_numpy(np.array(observation[k])).unsqueeze(0) for k in self._net.config.input_keys}
             action, self._state = self._net.step(obs, self._state)
-        action = action[0].numpy().astype(np.float32)
+        action = self._checked(action[0].numpy().astype(np.float32))
         if self.exploration_noise:
             noise = self._noise.normal(0.0, self.exploration_noise, action.shape) * self._net.keep.numpy()
             action = np.clip(action + noise, -1.0, 1.0).astype(np.float32)

@@ -16,9 +16,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from actors.policies.agent import MAX_WEIGHTS_BYTES, AgentPolicy
-from wire.messages import PolicyWeights
+from actors.policies.agent import MAX_WEIGHTS_BYTES, AgentPolicy, EnvSpec
 from learner.online.networks import OnlineActorNet, actor_from_safetensors
+from wire.messages import PolicyWeights
+from wire.policy_weights import WeightsError
 
 ACTION_DIM = 7
 
@@ -27,12 +28,25 @@ class OnlinePolicy(AgentPolicy):
     explore = True
     """Sample exploring actions (False: SAC's mean action tanh(mu), DDPG without noise)."""
 
-    def __init__(self, policy_name: str, session, keys, *, fetch_timeout_s: float = 3.0) -> None:
+    def __init__(self, policy_name: str, session, keys, *, fetch_timeout_s: float = 3.0,
+                 env_spec: EnvSpec | None = None) -> None:
         self._rng = np.random.default_rng(0)
-        super().__init__(policy_name, session, keys, fetch_timeout_s=fetch_timeout_s)
+        super().__init__(policy_name, session, keys, fetch_timeout_s=fetch_timeout_s, env_spec=env_spec)
 
-    def _build(self, weights: PolicyWeights) -> OnlineActorNet:
+    def _network(self, weights: PolicyWeights) -> OnlineActorNet:
         return actor_from_safetensors(weights.safetensors, MAX_WEIGHTS_BYTES)
+
+    def _check_fits(self, net: OnlineActorNet, spec: EnvSpec) -> None:
+        """The feature indices lie inside the env's proprio / privileged and the action width is the env's."""
+        c, problems = net.config, []
+        if c.action_dim != spec.action_dim:
+            problems.append(f"action_dim {c.action_dim} != the env's {spec.action_dim}")
+        for key, indices in (("proprio", c.features.proprio_indices), ("privileged", c.features.privileged_indices)):
+            shape = spec.observations.get(key)
+            if indices and (shape is None or len(shape) != 1 or max(indices) >= shape[0]):
+                problems.append(f"{key} indices up to {max(indices)} do not fit the env's {shape}")
+        if problems:
+            raise WeightsError("policy does not fit this actor's env: " + "; ".join(problems))
 
     def reset(self, seed: int) -> None:
         super().reset(seed)
@@ -41,4 +55,4 @@ class OnlinePolicy(AgentPolicy):
     def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         if self._net is None:
             return self._rng.uniform(-1.0, 1.0, ACTION_DIM).astype(np.float32)
-        return self._net.act(self._net.config.features(observation), explore=self.explore, rng=self._rng)
+        return self._checked(self._net.act(self._net.config.features(observation), explore=self.explore, rng=self._rng))

@@ -14,10 +14,11 @@ import json
 from typing import TYPE_CHECKING
 
 import safetensors.torch
+import torch
 
 from learner.d4pg.config import AgentConfig
 from learner.d4pg.networks import Policy
-from learner.weights import load_policy_safetensors, state_spec
+from learner.weights import check_spec_size, load_policy_safetensors, state_spec
 from wire.policy_weights import Spec, WeightsError, read_header
 
 if TYPE_CHECKING:  # the actor side needs only the networks, not the learner
@@ -27,8 +28,11 @@ FORMAT = "flywheel-policy/1"
 
 
 def policy_spec(config: AgentConfig) -> Spec:
-    """Names, shapes and dtype codes of the tensors of the `Policy` that `config` builds."""
-    return state_spec(Policy(config))
+    """Names, shapes and dtype codes of the tensors of the `Policy` that `config` builds. Built on torch's
+    meta device: no memory is allocated, so a sender's config of absurd widths costs nothing to read."""
+    with torch.device("meta"):
+        return state_spec(Policy(config))
+
 
 
 def policy_to_safetensors(learner: D4PGLearner) -> bytes:
@@ -48,7 +52,8 @@ def policy_from_safetensors(data: bytes, max_bytes: int) -> Policy:
         config = AgentConfig.from_json_dict(json.loads(metadata["config"]))
     except (KeyError, TypeError, ValueError) as e:
         raise WeightsError(f"weights carry no valid agent config: {e}") from None
-    tensors = load_policy_safetensors(data, policy_spec(config), max_bytes)
+    spec = check_spec_size(policy_spec(config), max_bytes)  # before the real network is built
+    tensors = load_policy_safetensors(data, spec, max_bytes)
     policy = Policy(config)
     policy.load_state_dict(tensors, strict=True)
     return policy.eval()

@@ -24,7 +24,7 @@ import safetensors.torch
 import torch
 from torch import nn
 
-from learner.weights import load_policy_safetensors, state_spec
+from learner.weights import check_spec_size, load_policy_safetensors, state_spec
 from wire.policy_weights import Spec, WeightsError, read_header
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
@@ -169,8 +169,10 @@ class OnlineActorNet(nn.Module):
 
 
 def actor_spec(config: OnlineActorConfig) -> Spec:
-    """Names, shapes and dtype codes of the tensors of the `OnlineActorNet` that `config` builds."""
-    return state_spec(OnlineActorNet(config))
+    """Names, shapes and dtype codes of the tensors of the `OnlineActorNet` that `config` builds (on the meta
+    device: nothing is allocated for a config of absurd sizes)."""
+    with torch.device("meta"):
+        return state_spec(OnlineActorNet(config))
 
 
 def actor_to_safetensors(config: OnlineActorConfig, tensors: dict[str, torch.Tensor]) -> bytes:
@@ -189,6 +191,7 @@ def actor_from_safetensors(data: bytes, max_bytes: int) -> OnlineActorNet:
         config = OnlineActorConfig.from_json_dict(json.loads(metadata["config"]))
     except (KeyError, TypeError, ValueError) as e:
         raise WeightsError(f"weights carry no valid online-actor config: {e}") from None
+    spec = check_spec_size(actor_spec(config), max_bytes)  # before the real network is built
     net = OnlineActorNet(config)
-    net.load_state_dict(load_policy_safetensors(data, actor_spec(config), max_bytes), strict=True)
+    net.load_state_dict(load_policy_safetensors(data, spec, max_bytes), strict=True)
     return net.eval()
