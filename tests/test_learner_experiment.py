@@ -282,3 +282,31 @@ def test_learner_command_line_reaches_the_offline_switches():
     assert (defaults.state_inputs, defaults.bc_alpha, defaults.bc_q_filter, defaults.cql_alpha) == ("raw", 0.0, False, 0.0)
     with pytest.raises(ValueError, match="cql_alpha"):
         agent_config(build_parser().parse_args(["learner", "--cql-alpha", "-1"]))
+
+
+def test_learner_command_line_reaches_the_stabilisers_and_refuses_bad_values(capsys):
+    from deploy.cli import build_parser
+    from learner.d4pg.main import agent_config, main
+
+    args = build_parser().parse_args(["learner", "--dqda-clip", "1", "--layer-norm-torso",
+                                      "--policy-head-init-scale", "1e-3"])
+    config = agent_config(args)
+    assert (config.dqda_clip, config.layer_norm_torso, config.policy_head_init_scale) == (1.0, True, 1e-3)
+    defaults = agent_config(build_parser().parse_args(["learner"]))
+    assert (defaults.dqda_clip, defaults.layer_norm_torso, defaults.policy_head_init_scale) == (0.0, False, 0.0)
+    for flag, value in (("--dqda-clip", "-1"), ("--dqda-clip", "nan"), ("--policy-head-init-scale", "-0.1"),
+                        ("--policy-head-init-scale", "inf")):
+        assert main(build_parser().parse_args(["learner", flag, value])) == 2  # before any bus or store
+        err = capsys.readouterr().err
+        assert err.startswith("flywheel learner: bad settings: ") and err.count("\n") == 1, err
+        assert flag[2:].replace("-", "_") in err
+
+
+def test_experiment_flags_reach_the_stabilisers():
+    args = experiment.parse_args(["train", "--data-dir", "d", "--out", "o", "--dqda-clip", "0.5", "--layer-norm-torso",
+                                  "--policy-head-init-scale", "1e-3"])
+    settings = RunSettings(**{f: getattr(args, f) for f in ("dqda_clip", "layer_norm_torso", "policy_head_init_scale")})
+    config = agent_config_for(settings)
+    assert (config.dqda_clip, config.layer_norm_torso, config.policy_head_init_scale) == (0.5, True, 1e-3)
+    plain = agent_config_for(RunSettings())
+    assert (plain.dqda_clip, plain.layer_norm_torso, plain.policy_head_init_scale) == (0.0, False, 0.0)

@@ -487,3 +487,118 @@ def test_policy_weights_validation_rejects_bad_payloads():
     rejected(data, "exceeds the limit", max_bytes=len(data) - 1)
     rejected(data[: len(data) - 4], "byte range")
     rejected(b"abc", "too short")
+
+
+# --- Acme's D4PG stabilisers (AgentConfig.dqda_clip, layer_norm_torso, policy_head_init_scale) ----------
+
+
+def test_policy_head_init_scale_starts_near_zero_actions():
+    config = tiny_config(recurrent=False, policy_head_init_scale=1e-3)
+    policy = D4PGLearner(config, seed=0).policy
+    assert policy.head.weight.abs().max() <= 1e-3 and (policy.head.bias == 0).all()
+    assert policy.head.weight.abs().max() > 1e-4  # drawn from U(-s, s), not zero
+    obs = random_batch(config)["observation"]
+    with torch.no_grad():
+        core = policy.core(policy.torso(policy.encoder(obs)))  # (B, T, core_dim), the head's input
+        actions = policy(obs)
+    # |tanh(W x)| <= |W x| <= s * sum_j |x_j|: within 1e-3 of 0 for these 16-wide core outputs
+    assert (actions.abs() <= 1e-3 * core.abs().sum(-1, keepdim=True) + 1e-7).all()
+    assert actions.abs().max() < 1e-3
+    default = D4PGLearner(tiny_config(recurrent=False), seed=0).policy
+    assert default.head.weight.abs().max() > 1e-2  # off by default: PyTorch's initialisation
+
+
+def _policy_output_grads(learner: D4PGLearner) -> list[torch.Tensor]:
+    """The gradients that reach the online policy's actions (B, T, A), in order; the last is the actor loss's."""
+    grads: list[torch.Tensor] = []
+
+    def record(module, inputs, output):
+        if output.requires_grad:
+            output.register_hook(lambda g: grads.append(g.detach().clone()))
+
+    learner.policy.register_forward_hook(record)
+    return grads
+
+
+def test_dqda_clip_bounds_the_gradient_reaching_the_policy():
+    batch = random_batch(tiny_config(), b=4, t=6)
+    n_real = float(batch["mask"].sum())
+    clip = 1e-4
+    clipped = D4PGLearner(tiny_config(recurrent=False, dqda_clip=clip), seed=0)
+    plain = D4PGLearner(tiny_config(recurrent=False), seed=0)
+    grads_clipped, grads_plain = _policy_output_grads(clipped), _policy_output_grads(plain)
+    m_clipped, m_plain = clipped.step(batch), plain.step(batch)
+    # -mean Q's gradient at a_i is -dQ_i/da_i / n: clipped, at most clip / n in every element
+    assert grads_clipped[-1].abs().max() <= clip / n_real * (1 + 1e-5)
+    assert grads_plain[-1].abs().max() > 10 * clip / n_real  # without the clip the critic's slopes are steeper
+    # the loss's value and every metric but the policy's gradient norm are those of the plain learner
+    for key in m_plain:
+        if key != "actor_grad_norm":
+            assert m_clipped[key] == pytest.approx(m_plain[key], rel=1e-5, abs=1e-7), key
+    assert m_clipped["actor_grad_norm"] < m_plain["actor_grad_norm"]
+
+
+@pytest.mark.parametrize("recurrent", [False, True])
+def test_dqda_clip_beyond_every_slope_changes_nothing(recurrent):
+    batch = random_batch(tiny_config())
+    wide = D4PGLearner(tiny_config(recurrent=recurrent, dqda_clip=1e6, bc_alpha=1.0), seed=0)
+    plain = D4PGLearner(tiny_config(recurrent=recurrent, bc_alpha=1.0), seed=0)
+    for _ in range(3):
+        m_wide, m_plain = wide.step(batch), plain.step(batch)
+        assert m_wide == pytest.approx(m_plain, rel=1e-5, abs=1e-7)
+    for a, b in zip(wide.policy.parameters(), plain.policy.parameters()):
+        torch.testing.assert_close(a, b)
+
+
+@pytest.mark.parametrize("recurrent", [False, True])
+def test_layer_norm_torso_has_layer_norms_and_round_trips_a_checkpoint(tmp_path, recurrent):
+    config = tiny_config(recurrent=recurrent, layer_norm_torso=True)
+    learner = D4PGLearner(config, seed=0)
+    for net in (learner.policy, learner.critic):
+        assert [type(m) for m in net.torso] == [torch.nn.Linear, torch.nn.LayerNorm, torch.nn.Tanh]
+    assert [type(m) for m in D4PGLearner(tiny_config(), seed=0).policy.torso] == [torch.nn.Linear, torch.nn.ReLU]
+    batch = random_batch(config)
+    learner.step(batch)
+    assert not torch.equal(learner.policy.torso[1].weight, torch.ones(config.torso_dim))  # trained
+    checkpoint.save_checkpoint(tmp_path, learner)
+    resumed = checkpoint.load_latest_checkpoint(tmp_path)
+    assert resumed.config == config
+    _assert_same_learner(learner, resumed)
+    assert resumed.step(batch) == learner.step(batch)
+
+
+def test_an_agent_actor_loads_a_policy_built_with_the_stabilisers():
+    from actors.policies.agent import AgentPolicy
+    from wire.messages import PolicyWeights
+
+    config = tiny_config(recurrent=True, dqda_clip=0.5, layer_norm_torso=True, policy_head_init_scale=1e-3)
+    learner = D4PGLearner(config, seed=0)
+    learner.step(random_batch(config))
+    data = policy_to_safetensors(learner)
+    agent = AgentPolicy.from_weights(PolicyWeights.from_bytes("stabilised", 1, 1, data))
+    assert agent._net.config == config  # the config travels in the weights' metadata
+    obs = random_batch(config, b=1, t=3)["observation"]
+    agent.reset(0)
+    got = torch.stack([torch.as_tensor(agent.act({k: v[0, t].numpy() for k, v in obs.items()})) for t in range(3)])
+    with torch.no_grad():
+        want = learner.policy.eval()(obs)[0]
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    # a payload without the torso's layer norm does not pass as this config's policy
+    plain = D4PGLearner(tiny_config(recurrent=True), seed=0)
+    with pytest.raises(WeightsError):
+        load_policy_safetensors(policy_to_safetensors(plain), policy_spec(config), max_bytes=len(data) * 2)
+
+
+def test_the_benchmarks_bare_update_moves_the_online_networks_only():
+    from learner.d4pg.bench import _bare_inputs, _bare_update, _thread_counts
+
+    config = tiny_config(recurrent=False)
+    nets = D4PGLearner(config, seed=0)
+    before = {name: {k: v.clone() for k, v in net.state_dict().items()} for name, net in nets.modules().items()}
+    obs, action, width = _bare_inputs(random_batch(config, b=2, t=5), config.n_step)
+    assert width == 5 - config.n_step
+    _bare_update(nets, obs, action, width)
+    for name, net in nets.modules().items():
+        changed = any(not torch.equal(before[name][k], v) for k, v in net.state_dict().items())
+        assert changed == (name in ("policy", "critic")), name
+    assert _thread_counts()[0] == 1 and _thread_counts() == list(range(1, len(_thread_counts()) + 1))

@@ -260,3 +260,37 @@ def test_cql_alpha_lowers_q_of_actions_the_data_never_took():
         gaps[alpha] = float(q_data - q_off)
         assert ("cql_penalty" in metrics) == (alpha > 0)
     assert gaps[5.0] > gaps[0.0] + 1.0, gaps
+
+
+def test_dqda_clipped_q_keeps_the_value_and_clips_the_action_gradient_by_hand():
+    # Q(a) = 3 a_0 + a_1^2, so dQ/da = (3, 2 a_1). Rows a = (2, -0.1) and (-0.5, 1):
+    # Q = (6.01, -0.5); dQ/da = (3, -0.2) and (3, 2), clipped to [-1, 1]: (1, -0.2) and (1, 1).
+    actions = torch.tensor([[2.0, -0.1], [-0.5, 1.0]], requires_grad=True)
+    weight = torch.tensor(3.0, requires_grad=True)  # stands in for a critic parameter
+    q = weight * actions[:, 0] + actions[:, 1] ** 2
+    out = losses.dqda_clipped_q(q, actions, clip=1.0)
+    torch.testing.assert_close(out, torch.tensor([6.01, -0.5]))
+    out.sum().backward()
+    torch.testing.assert_close(actions.grad, torch.tensor([[1.0, -0.2], [1.0, 1.0]]))
+    assert weight.grad is None  # nothing reaches the critic's parameters
+    # with a clip beyond every slope it is plain Q's gradient
+    actions = torch.tensor([[2.0, -0.1]], requires_grad=True)
+    losses.dqda_clipped_q(3 * actions[:, 0] + actions[:, 1] ** 2, actions, clip=10.0).sum().backward()
+    torch.testing.assert_close(actions.grad, torch.tensor([[3.0, -0.2]]))
+
+
+def test_stabiliser_settings_are_off_by_default_and_checked():
+    config = AgentConfig()
+    assert (config.dqda_clip, config.layer_norm_torso, config.policy_head_init_scale) == (0.0, False, 0.0)
+    assert (config.actor_lr, config.critic_lr) == (1e-4, 1e-4)  # Acme's D4PG learning rate already
+    # a config saved before these fields existed loads with them off
+    old = {k: v for k, v in config.to_json_dict().items()
+           if k not in ("dqda_clip", "layer_norm_torso", "policy_head_init_scale")}
+    assert AgentConfig.from_json_dict(old) == config
+    on = AgentConfig(dqda_clip=1.0, layer_norm_torso=True, policy_head_init_scale=1e-3)
+    assert AgentConfig.from_json_dict(on.to_json_dict()) == on
+    for bad in (dict(dqda_clip=-1.0), dict(dqda_clip=math.inf), dict(dqda_clip=math.nan), dict(dqda_clip="1"),
+                dict(policy_head_init_scale=-1e-3), dict(policy_head_init_scale=math.inf),
+                dict(layer_norm_torso="yes"), dict(layer_norm_torso=1)):
+        with pytest.raises(ValueError):
+            AgentConfig(**bad)

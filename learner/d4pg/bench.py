@@ -1,17 +1,23 @@
-"""`flywheel bench learner`: updates/s with batches streamed from a storage process, vs a preloaded batch.
+"""`flywheel bench learner`: updates/s with batches streamed from a storage process, vs a preloaded batch,
+vs the networks' bare passes.
 
 A real `flywheel storage` is filled by real `flywheel actor` processes (state-only lift_green: scripted
 expert and random_watcher episodes). Then, interleaved in rounds with the same D4PG learner:
-  - preloaded: `learner.step` on one batch already in memory, over and over (the bare update loop);
+  - preloaded: `learner.step` on one batch already in memory, over and over (the whole update);
   - streamed: `learner.step` on batches from a `BatchStream` (fixed-ratio sampling in storage, Zenoh,
-    decode, the TrainingBatch -> learner adapter), prefetching 4.
-ratio = streamed updates/s / preloaded updates/s: 1.0 means the learner never waits on data.
+    decode, the TrainingBatch -> learner adapter), prefetching 4;
+  - baseline: a second copy of the same networks and optimisers doing only the passes of an update on
+    the preloaded batch's tensors (`_bare_update`): the compute floor of `learner.step`.
+ratio = streamed / preloaded updates/s: 1.0 means the learner never waits on data.
+compute_ratio = preloaded / baseline updates/s: 1.0 means the update spends nothing beyond the passes.
+Every mode runs at the torch thread count that makes the baseline fastest, found by trying 1 .. cores.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -21,20 +27,27 @@ from pathlib import Path
 from wire.bus import free_port
 
 FLYWHEEL = [sys.executable, "-m", "deploy.cli"]
-
+TRIAL_UPDATES = 8
+"""Baseline updates per timed trial of a thread count (two trials each, the faster counts)."""
 
 
 def add_parser(bench_subparsers) -> None:
-    p = bench_subparsers.add_parser("learner", help="learner updates/s, batches streamed from storage vs preloaded")
-    p.add_argument("--updates", type=int, default=40, help="updates per round and mode (default 40)")
-    p.add_argument("--rounds", type=int, default=3)
+    p = bench_subparsers.add_parser("learner", help="learner updates/s, batches streamed from storage vs preloaded vs "
+                                                      "the networks' bare passes")
+    p.add_argument("--updates", type=int, default=20, help="updates per round and mode (default 20)")
+    p.add_argument("--rounds", type=int, default=6, help="rounds, each mode once per round, the order rotating (default 6)")
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--sequence-length", type=int, default=20)
     p.add_argument("--recurrent", action="store_true", help="the LSTM agent (default: feed-forward)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads for every mode (default: whichever of 1 .. cores makes the baseline fastest)")
     p.set_defaults(func=bench_learner)
 
 
 def bench_learner(args: argparse.Namespace) -> int:
+    if args.threads is not None and args.threads < 1:
+        print(f"flywheel bench learner: --threads must be >= 1, got {args.threads}", file=sys.stderr)
+        return 2
     with tempfile.TemporaryDirectory(prefix="flywheel-bench-learner-") as tmp:
         work = Path(tmp)
         endpoint, namespace = f"tcp/127.0.0.1:{free_port()}", "bench-learner"
@@ -55,7 +68,9 @@ def bench_learner(args: argparse.Namespace) -> int:
             storage.wait(timeout=30)
     print(f"learner ({'recurrent' if args.recurrent else 'feed-forward'}, batch {args.batch_size} x "
           f"{args.sequence_length}): preloaded {result['bare_updates_per_s']} updates/s, streamed from storage "
-          f"{result['updates_per_s']} updates/s, ratio {result['ratio']}")
+          f"{result['updates_per_s']} updates/s, ratio {result['ratio']}; bare passes "
+          f"{result['baseline_updates_per_s']} updates/s, compute_ratio {result['compute_ratio']}; "
+          f"{result['threads']} torch thread(s) (baseline updates/s by thread count: {result['thread_trials']})")
     print(json.dumps(result))
     return 0
 
@@ -70,27 +85,87 @@ def _measure(args: argparse.Namespace, endpoint: str, namespace: str) -> dict:
     from wire.bus import BusConfig, open_session
     from wire.keys import Keys
 
-    torch.set_num_threads(1)
     config = AgentConfig(recurrent=args.recurrent, batch_size=args.batch_size, sequence_length=args.sequence_length)
     learner = D4PGLearner(config, seed=0)
+    nets = D4PGLearner(config, seed=0)  # the baseline's own networks and optimisers, so as not to move the learner's
     sampler = {"task_filter": "task = 'lift_green' AND complete", "batch_size": args.batch_size,
                "sequence_length": args.sequence_length, "streams": list(config.input_keys), "seed": 0}
     with open_session(BusConfig(namespace=namespace, connect=(endpoint,))) as session:
         with BatchStream(session, Keys(namespace), sampler, prefetch=4, timeout_s=30) as stream:
             preloaded = to_learner_batch(stream.next())
+            bare = _bare_inputs(preloaded, config.n_step)
             learner.step(preloaded)  # warm-up
+            _bare_update(nets, *bare)
+            trials = _thread_trials(nets, bare, [args.threads] if args.threads else _thread_counts())
+            threads = max(trials, key=trials.get)
+            torch.set_num_threads(threads)
             stream.wait_ready(timeout_s=30)
-            bare_s = streamed_s = 0.0
-            for _ in range(args.rounds):
-                began = time.perf_counter()
-                for _ in range(args.updates):
-                    learner.step(preloaded)
-                bare_s += time.perf_counter() - began
-                began = time.perf_counter()
-                for _ in range(args.updates):
-                    learner.step(to_learner_batch(stream.next()))
-                streamed_s += time.perf_counter() - began
+            modes = {"preloaded": lambda: learner.step(preloaded), "baseline": lambda: _bare_update(nets, *bare),
+                     "streamed": lambda: learner.step(to_learner_batch(stream.next()))}
+            seconds = dict.fromkeys(modes, 0.0)
+            for r in range(args.rounds):  # short rounds, rotating: a neighbour's burst of load hits every mode
+                for name in [*modes][r % 3:] + [*modes][: r % 3]:
+                    seconds[name] += _timed(args.updates, modes[name])
     n = args.updates * args.rounds
     return {"name": "learner", "updates": n, "batch_size": args.batch_size, "sequence_length": args.sequence_length,
-            "recurrent": args.recurrent, "bare_updates_per_s": round(n / bare_s, 2),
-            "updates_per_s": round(n / streamed_s, 2), "ratio": round(bare_s / streamed_s, 3)}
+            "recurrent": args.recurrent, "bare_updates_per_s": round(n / seconds["preloaded"], 2),
+            "updates_per_s": round(n / seconds["streamed"], 2), "ratio": round(seconds["preloaded"] / seconds["streamed"], 3),
+            "baseline_updates_per_s": round(n / seconds["baseline"], 2),
+            "compute_ratio": round(seconds["baseline"] / seconds["preloaded"], 3),
+            "threads": threads, "thread_trials": {str(k): round(v, 2) for k, v in trials.items()}}
+
+
+def _timed(count: int, update) -> float:
+    """Seconds that `count` calls of update() take."""
+    began = time.perf_counter()
+    for _ in range(count):
+        update()
+    return time.perf_counter() - began
+
+
+def _thread_counts() -> list[int]:
+    """The torch thread counts to try: 1 .. the cores this process may use (at most 8)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return list(range(1, min(max(cores, 1), 8) + 1))
+
+
+def _thread_trials(nets, bare: tuple, counts: list[int]) -> dict[int, float]:
+    """Baseline updates/s at each torch thread count: the faster of two trials, the counts alternating
+    (so that a neighbour's burst of load does not decide alone)."""
+    import torch
+
+    best = {n: 0.0 for n in counts}
+    for _ in range(2):
+        for n in counts:
+            torch.set_num_threads(n)
+            _bare_update(nets, *bare)  # the new count's thread pool up before timing
+            best[n] = max(best[n], TRIAL_UPDATES / _timed(TRIAL_UPDATES, lambda: _bare_update(nets, *bare)))
+    return best
+
+
+def _bare_inputs(batch: dict, n_step: int) -> tuple:
+    """The batch's tensors for `_bare_update`: obs (B, T, ...), action (B, T, A), and the critic's width T - n."""
+    import torch
+
+    obs = {k: torch.as_tensor(v) for k, v in batch["observation"].items()}
+    action = torch.as_tensor(batch["action"], dtype=torch.float32)
+    return obs, action, action.shape[1] - n_step
+
+
+def _bare_update(nets, obs: dict, action, width: int) -> None:
+    """The passes of one `D4PGLearner.step` and nothing else, on the same shapes: the target policy and
+    critic forwards; the critic's forward on the T - n steps with a target, backward, Adam step; the
+    policy's forward, the critic's at its actions, backward into the policy's parameters, Adam step.
+    The losses are plain means (no projection, masks, clipping or metrics)."""
+    import torch
+
+    with torch.no_grad():
+        nets.target_critic(obs, action, eval_actions=nets.target_policy(obs))  # (B, T, K)
+    out = nets.critic({k: v[:, :width] for k, v in obs.items()}, action[:, :width])  # (B, T - n, K)
+    nets.critic_optimizer.zero_grad(set_to_none=True)
+    out.mean().backward()
+    nets.critic_optimizer.step()
+    q = nets.critic(obs, action, eval_actions=nets.policy(obs))  # (B, T, K)
+    nets.policy_optimizer.zero_grad(set_to_none=True)
+    q.mean().backward(inputs=nets.policy_params)
+    nets.policy_optimizer.step()

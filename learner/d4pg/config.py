@@ -65,9 +65,9 @@ class AgentConfig:
     n_step: int = 5
     """Steps n of the n-step return before bootstrapping from the target networks."""
     actor_lr: float = 1e-4
-    """Adam learning rate of the policy."""
+    """Adam learning rate of the policy (1e-4: also Acme's D4PG default)."""
     critic_lr: float = 1e-4
-    """Adam learning rate of the critic."""
+    """Adam learning rate of the critic (1e-4: also Acme's D4PG default)."""
     target_update_period: int = 100
     """Learner steps between copies of the online weights into the target networks."""
     max_grad_norm: float = 40.0
@@ -131,6 +131,17 @@ class AgentConfig:
     held_actions: tuple[int, ...] = ()
     """Action indices the policy always outputs as 0, e.g. (3, 4) (roll and pitch rates) when the training
     data never varies them beyond noise, so that the critic cannot rank them (docs/LEARNER.md, Results)."""
+    dqda_clip: float = 0.0
+    """0: the paper's DPG actor. > 0: dQ/da is clipped elementwise to [-dqda_clip, dqda_clip] before it
+    flows into the policy (Acme D4PG's `dqda_clipping`; learner.d4pg.losses.clipped_dqda): one action
+    the critic rates steeply cannot dominate the policy's step."""
+    layer_norm_torso: bool = False
+    """False: the paper's torsos, linear -> ReLU. True: the actor's and the critic's torso layer is
+    linear -> layer norm -> tanh (Acme D4PG's `LayerNormMLP` first layer), bounding what reaches the core."""
+    policy_head_init_scale: float = 0.0
+    """0: PyTorch's default initialisation of the policy's last linear layer. > 0: its weights drawn
+    from U(-s, s) and its bias 0, so that the first actions are near 0 (Acme D4PG's near-zero policy
+    head): |a_i| <= s * sum_j |x_j| of the core's output x."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "cameras", tuple(self.cameras))
@@ -177,6 +188,12 @@ class AgentConfig:
             raise ValueError("bc_q_filter and bc_return_filter filter the BC term: they need bc_alpha > 0")
         if self.bc_task_rows and self.bc_alpha == 0:
             raise ValueError("bc_task_rows limits the BC term to the task rows: it needs bc_alpha > 0")
+        for name in ("dqda_clip", "policy_head_init_scale"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be finite and >= 0 (0: off), got {value!r}")
+        if not isinstance(self.layer_norm_torso, bool):
+            raise ValueError(f"layer_norm_torso must be true or false, got {self.layer_norm_torso!r}")
         if not 0.0 <= self.logit_noise < 10.0:
             raise ValueError(f"logit_noise must be in [0, 10), got {self.logit_noise}")
 

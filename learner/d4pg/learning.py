@@ -76,8 +76,12 @@ class D4PGLearner:
         self.target_critic = copy.deepcopy(self.critic)
         for net in (self.target_policy, self.target_critic):
             net.requires_grad_(False)
-        self.policy_optimizer = torch.optim.Adam(self.policy.parameters(), lr=config.actor_lr)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr)
+        # fused: Adam's update in one kernel per parameter list, not a dozen small ops per tensor (the same
+        # update; 0.6 ms instead of 3.5 ms per critic step on one core)
+        self.policy_optimizer = torch.optim.Adam(self.policy.parameters(), lr=config.actor_lr, fused=True)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr, fused=True)
+        self.policy_params = list(self.policy.parameters())
+        """The online policy's parameters, in order: what the actor loss differentiates."""
         self.atoms = torch.linspace(config.v_min, config.v_max, config.num_atoms)
         self.steps = 0
         """Learner steps taken (restored from checkpoints)."""
@@ -121,8 +125,9 @@ class D4PGLearner:
             target_all = self.target_critic(obs, action, eval_actions=next_action)  # (B, T, K | 1): Q'(x_t, pi'(x_t))
             target_out = target_all[:, n:]  # (B, T - n, K | 1)
 
-        # critic
-        online_out = self.critic(obs, action)[:, :width]  # (B, T - n, K | 1)
+        # critic, on the T - n steps with a target only: its output at t depends on x_<=t and a_<=t alone
+        # (recurrent or not), so leaving the last n steps out of its inputs gives the same numbers for less work
+        online_out = self.critic({k: v[:, :width] for k, v in obs.items()}, action[:, :width])  # (B, T - n, K | 1)
         if cfg.distributional:
             k = cfg.num_atoms
             target_probs = losses.categorical_projection(
@@ -146,6 +151,9 @@ class D4PGLearner:
         # actor: ascend Q(x_t, h_t, pi(x_t)) of the updated critic on every real step
         policy_action = self.policy(obs)  # (B, T, A)
         q_policy = self._q(self.critic(obs, action, eval_actions=policy_action))  # (B, T)
+        q_actor = q_policy  # what the actor loss differentiates: the same values
+        if cfg.dqda_clip > 0:  # dQ/da clipped elementwise on its way into the policy (Acme's dqda_clipping)
+            q_actor = losses.dqda_clipped_q(q_policy, policy_action, cfg.dqda_clip)
         weights, judged = None, mask  # BC filter weights (B * T,) and the rows a filter can judge (B, T)
         if cfg.bc_alpha > 0:  # TD3+BC's regulariser (off by default: the paper's actor is plain DPG)
             a_dim = action.shape[-1]
@@ -161,37 +169,41 @@ class D4PGLearner:
             bc_weights = weights  # the filter's, then restricted to the task rows
             if rows is not None:
                 bc_weights = rows if weights is None else weights * rows
-            actor_loss = losses.bc_regularised_actor_loss(q_policy.reshape(-1), policy_action.reshape(-1, a_dim),
+            actor_loss = losses.bc_regularised_actor_loss(q_actor.reshape(-1), policy_action.reshape(-1, a_dim),
                                                           action.reshape(-1, a_dim), cfg.bc_alpha, mask.reshape(-1),
                                                           bc_weights)
         else:
-            actor_loss = losses.dpg_actor_loss(q_policy.reshape(-1), mask.reshape(-1))
+            actor_loss = losses.dpg_actor_loss(q_actor.reshape(-1), mask.reshape(-1))
         self.policy_optimizer.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        actor_grad_norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.max_grad_norm)
+        # gradients for the policy's parameters only: autograd then skips the critic's weight gradients,
+        # which only the actor loss would give and nothing uses (a tenth of a feed-forward update's work)
+        actor_loss.backward(inputs=self.policy_params)
+        actor_grad_norm = torch.nn.utils.clip_grad_norm_(self.policy_params, cfg.max_grad_norm)
         self.policy_optimizer.step()
-        self.critic_optimizer.zero_grad(set_to_none=True)  # the actor loss also reached the critic's last step
+        self.critic_optimizer.zero_grad(set_to_none=True)  # leave no gradients behind
 
         self.steps += 1
         if self.steps % cfg.target_update_period == 0:
             self.update_targets()
 
-        q_data = self._q(online_out.detach())
-        extra = {} if cql is None else {"cql_penalty": cql.item()}
-        if weights is not None:  # the share of the rows the filter judged that it cloned (all rows, task or not)
-            extra["bc_kept"] = float(losses.masked_mean(weights.reshape(mask.shape), judged))
-        return {
-            **extra,
-            "critic_loss": critic_loss.item(),
-            "actor_loss": actor_loss.item(),
-            "q_mean": float(losses.masked_mean(q_data, valid)),
-            "q_policy_mean": float(losses.masked_mean(q_policy.detach(), mask)),
-            "target_mean": float(losses.masked_mean(returns, valid)),
-            "critic_grad_norm": float(critic_grad_norm),
-            "actor_grad_norm": float(actor_grad_norm),
-            "valid_fraction": float(valid.mean()),
-            "steps": float(self.steps),
-        }
+        with torch.no_grad():  # every metric in one tensor, read out once
+            metrics = {}
+            if cql is not None:
+                metrics["cql_penalty"] = cql
+            if weights is not None:  # the share of the rows the filter judged that it cloned (all rows, task or not)
+                metrics["bc_kept"] = losses.masked_mean(weights.reshape(mask.shape), judged)
+            metrics |= {
+                "critic_loss": critic_loss,
+                "actor_loss": actor_loss,
+                "q_mean": losses.masked_mean(self._q(online_out), valid),
+                "q_policy_mean": losses.masked_mean(q_policy, mask),
+                "target_mean": losses.masked_mean(returns, valid),
+                "critic_grad_norm": critic_grad_norm,
+                "actor_grad_norm": actor_grad_norm,
+                "valid_fraction": valid.mean(),
+            }
+            values = torch.stack([v.reshape(()).to(torch.float32) for v in metrics.values()]).tolist()
+        return {**dict(zip(metrics, values)), "steps": float(self.steps)}
 
     def _conservative_penalty(self, obs, action: torch.Tensor, online_out: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         """CQL(H) on the critic's targets' steps: Q of cql_actions uniform actions and of the policy's (no grad)."""

@@ -35,12 +35,21 @@ def categorical_projection(
     nearest atoms in proportion to closeness: atom j receives p_i * max(0, 1 - |Tz_i - z_j| / dz).
     Returns (B, K) probabilities. discount 0 collapses to a point mass at r (split between neighbours).
     """
+    k = atoms.shape[0]
     v_min, v_max = atoms[0], atoms[-1]
     delta = atoms[1] - atoms[0]
     shifted = (rewards[:, None] + discounts[:, None] * atoms[None, :]).clamp(v_min, v_max)  # (B, K) Tz_i
-    distance = (shifted[:, :, None] - atoms[None, None, :]).abs()  # (B, K_i, K_j)
-    weight = (1.0 - distance / delta).clamp(min=0.0)  # hat function: mass of Tz_i sent to z_j
-    return torch.einsum("bi,bij->bj", next_probs, weight)
+    # Tz_i sits at fractional index position_i in [0, K - 1], between atoms lower_i and lower_i + 1; the
+    # hat function gives them 1 - frac and frac. Scattering those two shares is O(B K) instead of the
+    # O(B K^2) dense hat matrix (the same numbers: the other atoms' hat weights are 0).
+    position = ((shifted - v_min) / delta).clamp(0.0, k - 1)  # (B, K)
+    lower = position.floor().clamp(max=k - 2)  # so that lower + 1 is an atom; position K - 1 gives frac 1
+    frac = position - lower  # (B, K) in [0, 1]
+    index = lower.long()
+    projected = torch.zeros_like(next_probs)
+    projected.scatter_add_(1, index, next_probs * (1.0 - frac))
+    projected.scatter_add_(1, index + 1, next_probs * frac)
+    return projected
 
 
 def n_step_returns(
@@ -116,6 +125,18 @@ def dpg_actor_loss(q_values: torch.Tensor, mask: torch.Tensor | None = None) -> 
     only the actor's optimiser should step on it.
     """
     return -masked_mean(q_values, mask)
+
+
+def dqda_clipped_q(q_values: torch.Tensor, actions: torch.Tensor, clip: float) -> torch.Tensor:
+    """Q whose action gradient is clipped (Acme D4PG's `dqda_clipping`): q_values (...), actions (..., A) -> (...).
+
+    The value is q_values'; the gradient with respect to actions is dQ/da clipped elementwise to
+    [-clip, clip], and no gradient reaches anything else (the critic's weights). Each q_values[i] must
+    depend on actions[i] alone, as the critic's Q at substituted actions does; its graph is used up.
+    Put in place of Q in `dpg_actor_loss` or `bc_regularised_actor_loss`: their values do not change.
+    """
+    dqda = torch.autograd.grad(q_values.sum(), actions)[0].clamp(-clip, clip)  # (..., A), per row dQ_i/da_i
+    return q_values.detach() + ((actions - actions.detach()) * dqda).sum(dim=-1)  # + 0, gradient dqda
 
 
 def bc_regularised_actor_loss(q_values: torch.Tensor, policy_actions: torch.Tensor, data_actions: torch.Tensor,

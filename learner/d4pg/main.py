@@ -32,6 +32,13 @@ def add_parser(subparsers) -> None:
     p.add_argument("--bc-task-rows", action="store_true",
                    help="with --bc-alpha: clone only the batch's task-subset rows (the critic still sees all)")
     p.add_argument("--cql-alpha", type=float, default=0.0, help="> 0: CQL(H)'s conservative critic penalty (not the paper's)")
+    p.add_argument("--dqda-clip", type=float, default=0.0, metavar="C",
+                   help="> 0: clip dQ/da elementwise to [-C, C] before it reaches the policy (Acme's D4PG; default off)")
+    p.add_argument("--layer-norm-torso", action="store_true",
+                   help="torsos linear -> layer norm -> tanh instead of linear -> ReLU (Acme's D4PG)")
+    p.add_argument("--policy-head-init-scale", type=float, default=0.0, metavar="S",
+                   help="> 0: the policy's last layer starts at U(-S, S) weights, zero bias: near-zero first "
+                        "actions (Acme's D4PG; default PyTorch's initialisation)")
     p.add_argument("--linger", action="store_true",
                    help="after --steps, keep serving the last weights to actors until stopped (collecting agent data)")
     p.add_argument("--seed", type=int, default=0)
@@ -52,7 +59,8 @@ def agent_config(args: argparse.Namespace):
                        batch_size=args.batch_size, sequence_length=args.sequence_length,
                        state_inputs=args.state_inputs, bc_alpha=args.bc_alpha, bc_q_filter=args.bc_q_filter,
                        bc_return_filter=args.bc_return_filter, bc_task_rows=args.bc_task_rows,
-                       cql_alpha=args.cql_alpha)
+                       cql_alpha=args.cql_alpha, dqda_clip=args.dqda_clip, layer_norm_torso=args.layer_norm_torso,
+                       policy_head_init_scale=args.policy_head_init_scale)
 
 
 def main(args: argparse.Namespace) -> int:

@@ -5,9 +5,13 @@ through linear -> layer norm -> tanh. Pixel variant (paper): every camera throug
 network and a spatial-softmax keypoint layer (64 (x, y) keypoints, U[-0.1, 0.1] noise on the logits in
 training mode only), concatenated with the proprio embedding (linear -> layer norm -> tanh).
 
-Actor: features -> linear + ReLU -> core -> linear -> tanh, 7 actions in [-1, 1].
-Critic: linear(features) and linear(action) concatenated -> linear + ReLU -> core -> K logits
+Actor: features -> torso (linear + ReLU) -> core -> linear -> tanh, 7 actions in [-1, 1].
+Critic: linear(features) and linear(action) concatenated -> torso (linear + ReLU) -> core -> K logits
 (distributional) or 1 value (scalar).
+
+Acme's D4PG stabilisers, off by default (AgentConfig): `layer_norm_torso` makes each torso linear ->
+layer norm -> tanh; `policy_head_init_scale` s > 0 draws the policy head's weights from U(-s, s) with a
+zero bias, so that the first actions are near 0.
 
 Core. Recurrent: two layer-normalised LSTMs (`LayerNormLSTMCell`, written here: layer norm over the
 four gate pre-activations and over the cell before its tanh), unrolled over (B, T) from a zero state,
@@ -154,6 +158,16 @@ class RecurrentCore(nn.Module):
         return out.reshape(b, t, -1)
 
 
+def torso_layer(input_dim: int, output_dim: int, layer_norm: bool) -> nn.Sequential:
+    """linear -> ReLU (the paper's), or linear -> layer norm -> tanh (AgentConfig.layer_norm_torso).
+
+    Either way the linear is `0.*`, so the default's parameter names are those of every earlier checkpoint.
+    """
+    if layer_norm:
+        return nn.Sequential(nn.Linear(input_dim, output_dim), nn.LayerNorm(output_dim), nn.Tanh())
+    return nn.Sequential(nn.Linear(input_dim, output_dim), nn.ReLU())
+
+
 def feedforward_core(input_dim: int, hidden_dim: int) -> nn.Sequential:
     """The feed-forward stand-in for the LSTMs: two linear + ReLU layers."""
     return nn.Sequential(nn.Linear(input_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim), nn.ReLU())
@@ -166,12 +180,15 @@ class Policy(nn.Module):
         super().__init__()
         self.config = config
         self.encoder = ObservationEncoder(config)
-        self.torso = nn.Sequential(nn.Linear(self.encoder.feature_dim, config.torso_dim), nn.ReLU())
+        self.torso = torso_layer(self.encoder.feature_dim, config.torso_dim, config.layer_norm_torso)
         if config.recurrent:
             self.core: nn.Module = RecurrentCore(config.torso_dim, config.core_dim)
         else:
             self.core = feedforward_core(config.torso_dim, config.core_dim)
         self.head = nn.Linear(config.core_dim, config.action_dim)
+        if config.policy_head_init_scale > 0:  # near-zero first actions: |a_i| <= s * sum_j |core output_j|
+            nn.init.uniform_(self.head.weight, -config.policy_head_init_scale, config.policy_head_init_scale)
+            nn.init.zeros_(self.head.bias)
         keep = torch.ones(config.action_dim)
         keep[list(config.held_actions)] = 0.0
         self.register_buffer("keep", keep, persistent=False)  # (A,): 0 at held actions; not in the weights
@@ -204,7 +221,7 @@ class Critic(nn.Module):
         self.encoder = ObservationEncoder(config)
         self.feature_proj = nn.Linear(self.encoder.feature_dim, config.torso_dim)
         self.action_proj = nn.Linear(config.action_dim, config.torso_dim)
-        self.torso = nn.Sequential(nn.Linear(2 * config.torso_dim, config.torso_dim), nn.ReLU())
+        self.torso = torso_layer(2 * config.torso_dim, config.torso_dim, config.layer_norm_torso)
         if config.recurrent:
             self.core: nn.Module = RecurrentCore(config.torso_dim, config.core_dim)
         else:

@@ -105,6 +105,12 @@ class RunSettings:
     """"raw" or "relative" (AgentConfig.state_inputs): object positions relative to the pinch, no wrist wrench."""
     held_actions: str = ""
     """Comma-separated action indices the policy holds at 0 (AgentConfig.held_actions), e.g. "3,4"."""
+    dqda_clip: float = 0.0
+    """0: off; > 0: dQ/da clipped elementwise to [-C, C] on its way into the policy (AgentConfig.dqda_clip, Acme's)."""
+    layer_norm_torso: bool = False
+    """Torsos linear -> layer norm -> tanh (AgentConfig.layer_norm_torso, Acme's); False: linear -> ReLU."""
+    policy_head_init_scale: float = 0.0
+    """0: PyTorch's init; > 0: the policy head's weights U(-s, s), bias 0 (AgentConfig.policy_head_init_scale, Acme's)."""
     task_share: float = 0.25
     all_filter: str = ""
     """SQL condition of the "all" subset instead of the ablation's ("": the ablation's); for data studies."""
@@ -149,7 +155,8 @@ def agent_config_for(s: RunSettings) -> AgentConfig:
                        target_update_period=s.target_update_period, v_min=s.v_min, v_max=s.v_max,
                        torso_dim=s.torso_dim, core_dim=s.core_dim, bc_alpha=s.bc_alpha, bc_q_filter=s.bc_q_filter,
                        bc_return_filter=s.bc_return_filter, bc_task_rows=s.bc_task_rows, cql_alpha=s.cql_alpha,
-                       normalise_inputs=s.normalise_inputs,
+                       normalise_inputs=s.normalise_inputs, dqda_clip=s.dqda_clip, layer_norm_torso=s.layer_norm_torso,
+                       policy_head_init_scale=s.policy_head_init_scale,
                        state_inputs=s.state_inputs, held_actions=tuple(int(i) for i in s.held_actions.split(",") if i.strip()))
 
 
