@@ -23,6 +23,9 @@ UNSKETCHED_SQL = (
 
 
 def add_parsers(subparsers) -> None:
+    from reward_service import report
+
+    report.add_parser(subparsers)
     p = subparsers.add_parser("reward", help="run the reward service: train reward models from sketches, "
                                              "annotate every stored episode")
     p.add_argument("--tasks", default="lift_green,stack_green_on_red", help="comma-separated tasks")

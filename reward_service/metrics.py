@@ -5,6 +5,9 @@
   are left out; their number is reported).
 - The same Spearman over only the steps without env success (the approach and grasp before a lift,
   all of a failed episode), for episodes with at least `MIN_STEPS` of them.
+- The same Spearman over the steps before success (up to and including the first step with env
+  success; all of a failed episode): how well the reward orders the way to the goal, without the long
+  plateau after it where progress stays at 1 and any ordering is noise.
 - Pair accuracy: over the pairs of steps of one episode whose true progress differs by more than
   `min_gap` (0.1), the fraction the reward orders the same way (ties count half), mean over episodes.
   Spearman weighs every pair alike, so long stretches of near-constant progress (a held lift, an idle
@@ -69,6 +72,13 @@ def pair_accuracy(reward: np.ndarray, progress: np.ndarray, min_gap: float = 0.1
     return float(((dr > 0) + 0.5 * (dr == 0))[clear].sum() / n)
 
 
+def steps_before_success(success: np.ndarray) -> int:
+    """How many leading steps come before success: up to and including the first successful one (all of a
+    failed episode)."""
+    hits = np.flatnonzero(np.asarray(success).astype(bool))
+    return int(hits[0]) + 1 if len(hits) else len(success)
+
+
 def precision_recall(predicted: np.ndarray, actual: np.ndarray) -> tuple[float, float]:
     """(precision, recall) of boolean predictions; NaN where the denominator is 0."""
     predicted, actual = np.asarray(predicted, bool), np.asarray(actual, bool)
@@ -84,6 +94,8 @@ class RewardMetrics:
     spearman_episodes: int  # episodes with a defined correlation
     spearman_unsuccessful_mean: float  # the same over each episode's steps without env success
     spearman_unsuccessful_episodes: int
+    spearman_before_success_mean: float  # the same over each episode's steps up to its first success
+    spearman_before_success_episodes: int
     pair_accuracy_mean: float  # mean per-episode pair accuracy (progress gap > pair_gap)
     pair_episodes: int  # episodes with at least one such pair
     pair_gap: float
@@ -113,6 +125,9 @@ def metrics_from_predictions(
     failed = [spearman(r[~s.astype(bool)], p[~s.astype(bool)]) for r, p, s in zip(rewards, progress, success)
               if (~s.astype(bool)).sum() >= MIN_STEPS]
     failed = [x for x in failed if math.isfinite(x)]
+    before = [spearman(r[:n], p[:n]) for r, p, s in zip(rewards, progress, success)
+              if (n := steps_before_success(s)) >= MIN_STEPS]
+    before = [x for x in before if math.isfinite(x)]
     accs = [pair_accuracy(r, p, pair_gap) for r, p in zip(rewards, progress)]
     accs = [x for x in accs if math.isfinite(x)]
     all_r = np.concatenate(rewards) if rewards else np.zeros(0)
@@ -125,6 +140,8 @@ def metrics_from_predictions(
         spearman_episodes=len(rhos),
         spearman_unsuccessful_mean=float(np.mean(failed)) if failed else float("nan"),
         spearman_unsuccessful_episodes=len(failed),
+        spearman_before_success_mean=float(np.mean(before)) if before else float("nan"),
+        spearman_before_success_episodes=len(before),
         pair_accuracy_mean=float(np.mean(accs)) if accs else float("nan"),
         pair_episodes=len(accs),
         pair_gap=pair_gap,
