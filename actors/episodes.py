@@ -90,7 +90,7 @@ def run_episodes(task: str, policy_name: str, episodes: int, *, seed: int = 0, c
     """Run `episodes` episodes, sending every message to `sink`; one summary per episode."""
     sink = sink or MemorySink()
     env = CageEnv(task=task, cameras=cameras, condition="train" if condition == "train" else "normal")
-    policy = make_policy(policy_name, task, seed, mistakes)
+    policy = make_policy(policy_name, task, seed, mistakes, env=env)
     summaries = []
     try:
         for i in range(episodes):

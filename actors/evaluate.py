@@ -12,7 +12,7 @@ import json
 import logging
 import sys
 
-from actors.cage import TASKS
+from actors.cage import TASKS, CageEnv
 from actors.config import ActorConfig
 from actors.main import policy_name
 from actors.policies import FILE_PREFIX, make_policy
@@ -47,7 +47,7 @@ def main(args: argparse.Namespace) -> int:
         raise SystemExit(f"unknown evaluation sets {sorted(unknown)}; choose from {SETS}")
     if args.policy.startswith(FILE_PREFIX):  # refused here, before any bus or episode, if it is not a policy
         try:
-            make_policy(args.policy, args.task)
+            make_policy(args.policy, args.task, env=CageEnv(task=args.task, cameras=()))
         except (WeightsError, OSError, ValueError) as e:
             print(f"flywheel eval: {args.policy}: {e}", file=sys.stderr)
             return 2

@@ -10,11 +10,13 @@ from pathlib import Path
 from actors.cage import TASKS
 from actors.config import ActorConfig
 from actors.episodes import CONDITIONS, add_mistakes_argument, parse_cameras
-from actors.policies import BUS_PREFIXES, FILE_PREFIX, POLICY_NAMES
+from actors.cage import CageEnv
+from actors.policies import BUS_PREFIXES, FILE_PREFIX, POLICY_NAMES, make_policy
 from actors.service import ActorService
 from wire.cli import add_bus_arguments, bus_config, stop_event_on_signals
 from wire.bus import open_session
 from wire.messages import IDENTIFIER_RE
+from wire.policy_weights import WeightsError
 
 log = logging.getLogger(__name__)
 
@@ -68,6 +70,12 @@ def main(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"flywheel actor: bad settings: {e}", file=sys.stderr)
         return 2
+    if config.policy.startswith(FILE_PREFIX):  # refused before the bus is opened if it is not a policy for this env
+        try:
+            make_policy(config.policy, config.task, env=CageEnv(task=config.task, cameras=config.cameras))
+        except (WeightsError, OSError, ValueError) as e:
+            print(f"flywheel actor: {config.policy}: {e}", file=sys.stderr)
+            return 2
     stop = stop_event_on_signals()
     with open_session(config.bus, stop=stop) as session:
         service = ActorService(config, session)

@@ -71,7 +71,7 @@ class ActorService:
         if self.config.policy.startswith(BUS_PREFIXES):  # agent:, online:, intervene:<name>: weights from the bus
             return bus_policy(self.config.policy, self.session, self.keys, self.config.exploration_noise,
                               env=self._env, task=self.config.task, mistakes=self.config.mistakes)
-        return make_policy(self.config.policy, self.config.task, self.config.seed, self.config.mistakes)
+        return make_policy(self.config.policy, self.config.task, self.config.seed, self.config.mistakes, env=self._env)
 
     def episode_messages(self, seed: int, options: dict | None) -> Iterator[Message]:
         """One episode's messages, as they are spooled and published. A policy that may hand over (the

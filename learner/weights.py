@@ -12,6 +12,8 @@ then deserialises them into tensors, and refuses NaN or infinite values. Never p
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import safetensors.torch
 import torch
@@ -30,6 +32,18 @@ DTYPE_CODES = {
 def state_spec(module: nn.Module) -> Spec:
     """Names, shapes and dtype codes of `module`'s state dict: what its weights must look like on the wire."""
     return {k: (tuple(v.shape), DTYPE_CODES[v.dtype]) for k, v in module.state_dict().items()}
+
+
+@contextmanager
+def sender_config(config: object) -> Iterator[None]:
+    """Build from a peer's config: whatever it breaks (a width that is not an integer, a layer torch refuses)
+    is a WeightsError, never another exception that would stop the receiver."""
+    try:
+        yield
+    except WeightsError:
+        raise
+    except Exception as exc:
+        raise WeightsError(f"weights' config cannot be built ({type(exc).__name__}: {exc})"[:500]) from None
 
 
 def check_spec_size(spec: Spec, max_bytes: int) -> Spec:

@@ -30,14 +30,16 @@ TARGETS = {"pair_accuracy_mean": 0.95, "spearman_before_success_mean": 0.85, "su
            "success_recall": 0.95}
 """What a reward model must reach on held-out episodes of every type (higher is better)."""
 
-HELD_OUT_SQL = (
-    "SELECT e.episode_id, e.episode_type FROM episodes e WHERE e.task = ? AND e.complete AND e.file_path <> '' "
-    "AND NOT EXISTS (SELECT 1 FROM reward_sketches s WHERE s.episode_id = e.episode_id AND s.task = ?) "
-    "{where} ORDER BY e.start_time_ns LIMIT ?")
+HELD_OUT_SQL = (  # the newest `limit` held-out episodes of each type: a loop's latest generation is never cut
+    "SELECT episode_id, episode_type FROM (SELECT e.episode_id, e.episode_type, row_number() OVER "
+    "(PARTITION BY e.episode_type ORDER BY e.start_time_ns DESC) AS newest FROM episodes e "
+    "WHERE e.task = ? AND e.complete AND e.file_path <> '' "
+    "AND NOT EXISTS (SELECT 1 FROM reward_sketches s WHERE s.episode_id = e.episode_id AND s.task = ?) {where}) "
+    "AS held_out WHERE newest <= ? ORDER BY episode_type, episode_id")
 
 
 def held_out_report(nes: NesReader, model_dir: Path, task: str, version: int | None = None, where: str = "",
-                    limit: int = 2000) -> dict:
+                    limit: int = 1000) -> dict:
     """{"task", "version", "by_type": {type: metrics dict}, "all": metrics dict, "targets", "met"}."""
     if version is None:
         rows = nes.query("SELECT max(version) FROM reward_models WHERE task = ?", [task]).rows
@@ -82,7 +84,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--task", required=True)
     p.add_argument("--version", type=int, default=None, help="model version (default: the newest in NES)")
     p.add_argument("--where", default="", help="an extra SQL condition on episodes e, e.g. \"e.condition = 'train'\"")
-    p.add_argument("--limit", type=int, default=2000, help="held-out episodes at most")
+    p.add_argument("--limit", type=int, default=1000, help="held-out episodes per type at most, the newest")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object as the last line")
     p.set_defaults(func=main)
 

@@ -63,9 +63,47 @@ def test_a_config_asking_for_absurd_sizes_is_refused_before_anything_is_built():
     payload = learner.actor_safetensors(state_features)
     tensors = safetensors.torch.load(payload)
     config = actor_from_safetensors(payload, MAX).config.to_json_dict()
-    huge = {"format": "flywheel-online-actor/1", "config": json.dumps({**config, "hidden_dims": [4096] * 500})}
+    huge = {"format": "flywheel-online-actor/1", "config": json.dumps({**config, "hidden_dims": [4096] * 16})}
     with pytest.raises(WeightsError, match="over the limit"):
         actor_from_safetensors(safetensors.torch.save(tensors, metadata=huge), MAX)
+    deep = {"format": "flywheel-online-actor/1", "config": json.dumps({**config, "hidden_dims": [1] * 20_000})}
+    began = time.monotonic()
+    with pytest.raises(WeightsError, match="at most 16"):
+        actor_from_safetensors(safetensors.torch.save(tensors, metadata=deep), MAX)
+    assert time.monotonic() - began < 1  # refused by the config's bounds, not after building 20,000 layers
+
+
+def _rewrite_header(data: bytes, change) -> bytes:
+    """`data` with its JSON header replaced by `change(header)` (a dict, or the raw text when it returns bytes)."""
+    length = int.from_bytes(data[:8], "little")
+    header = json.loads(data[8:8 + length])
+    new = change(header)
+    raw = new if isinstance(new, bytes) else json.dumps(new).encode()
+    return len(raw).to_bytes(8, "little") + raw + data[8 + length:]
+
+
+def _first(header: dict) -> str:
+    return sorted(k for k in header if k != "__metadata__")[0]
+
+
+@pytest.mark.parametrize("change", [
+    lambda h: {**h, _first(h): {**h[_first(h)], "shape": 2}},
+    lambda h: {**h, _first(h): {**h[_first(h)], "shape": None}},
+    lambda h: {**h, _first(h): {**h[_first(h)], "data_offsets": {"a": 1}}},
+    lambda h: {**h, _first(h): {**h[_first(h)], "data_offsets": ["0", "4"]}},
+    lambda h: b"{" + b'"a":[' * 5000 + b"]" * 5000 + b"}",
+    lambda h: {**h, "__metadata__": {**h["__metadata__"], "config": "[" * 5000 + "]" * 5000}},
+    lambda h: {**h, "__metadata__": {**h["__metadata__"], "config": json.dumps({**TINY.to_json_dict(), "torso_dim": 16.5})}},
+    lambda h: {**h, "__metadata__": {**h["__metadata__"], "config": json.dumps({**TINY.to_json_dict(), "keypoints": 2.0})}},
+])
+def test_malformed_headers_and_configs_are_weights_errors_and_the_actor_keeps_its_policy(change):
+    bad = _rewrite_header(_d4pg(), change)
+    with pytest.raises(WeightsError):
+        policy_from_safetensors(bad, MAX)
+    agent = AgentPolicy("p", None, None, env_spec=SPEC)
+    _offer(agent, _d4pg(), 1)
+    _offer(agent, bad, 2)  # refused, logged, counted: never an exception out of reset
+    assert agent.version == 1 and agent.rejected == 1
 
 
 def _offer(policy: AgentPolicy, data: bytes, version: int) -> None:

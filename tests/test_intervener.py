@@ -117,6 +117,7 @@ def test_in_the_cage_the_expert_rescues_a_policy_that_holds_still():
     assert start.episode_type == EpisodeType.INTERVENTION and start.policy_version == 7
     settings = json.loads(start.policy_config_json)
     assert settings["intervener"] == "simulated" and settings["expert"]["policy"] == "expert"
+    assert settings["driver"] == {"policy": "agent-under-test"}
     assert settings["rules"]["hold_steps"] == [60, 60]
 
 
@@ -125,9 +126,12 @@ def test_an_intervene_actor_stores_intervention_episodes_with_who_acted(tmp_path
     with running_storage(tmp_path / "nes", port, "intervene") as storage:
         storage.deliver("a0", 1, policy="intervene:lift_green", task="lift_green")
         rows = storage.metadata.query(
-            "SELECT episode_type, policy_name, policy_config_json ->> '$.intervener', num_steps FROM episodes").rows
+            "SELECT episode_type, policy_name, policy_config_json ->> '$.intervener', num_steps, "
+            "policy_config_json ->> '$.driver.policy', policy_config_json ->> '$.driver.exploration_noise' "
+            "FROM episodes").rows
         with NesReader(storage.config.data_dir) as nes:
             [episode] = nes.episodes("SELECT episode_id FROM episodes")
             steps = episode.data().steps
-    assert rows == [("intervention", "lift_green", "simulated", 201)]
+    # the driver's own settings (its exploration noise) are recorded with the intervener's
+    assert rows == [("intervention", "lift_green", "simulated", 201, "agent", 0.0)]
     assert set(np.unique(steps.acted_by)) == {int(Actor.POLICY), int(Actor.HUMAN)}

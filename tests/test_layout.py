@@ -65,11 +65,17 @@ def test_no_service_package_imports_deploy():
 def test_nothing_in_the_library_imports_an_experiment_driver():
     library = [p for p in sources(*OURS) if "experiments" not in p.parts]
     drivers = ("learner.experiments", "reward_service.experiment")
-    # `flywheel online` builds its run/report subcommands from the experiment, inside add_parser only
-    allowed = {("learner/online/main.py", "learner.experiments.online.add_run_parsers")}
+    # `flywheel online run|report` import the experiment when they run, in learner/online/main.py's _experiment
+    allowed = {("learner/online/main.py", "learner.experiments.online")}
     bad = [f"{p.relative_to(REPO)}:{line} imports {m}" for p in library for line, m in imports_of(p)
            if m.startswith(drivers) and (str(p.relative_to(REPO)), m) not in allowed]
     assert bad == []
+
+
+def test_building_the_flywheel_command_line_imports_no_experiment():
+    """Every service process starts through deploy.cli: building its parser must not load a driver."""
+    modules = _modules_after("import deploy.cli; deploy.cli.build_parser()")
+    assert not any(m.startswith(("learner.experiments", "reward_service.experiment")) for m in modules)
 
 
 def _modules_after(code: str) -> set[str]:

@@ -101,3 +101,17 @@ def test_an_actor_streams_a_policy_file_s_episodes_into_nes(tmp_path, port, poli
                                       "episode_type FROM episodes").rows
     digest = hashlib.sha256(path.read_bytes()).hexdigest()
     assert rows == [("lift-d4pg", 42, digest, "agent")] * 2
+
+
+def test_a_policy_file_that_does_not_fit_the_env_is_refused_by_every_command(tmp_path, capsys):
+    learner = D4PGLearner(AgentConfig(recurrent=False, torso_dim=32, core_dim=32, embed_dim=16, privileged_dim=10))
+    misfit = tmp_path / "misfit.safetensors"
+    misfit.write_bytes(policy_to_safetensors(learner))
+    from actors import main as actor_main
+    for command, module in (("run-episodes", episodes), ("eval", evaluate), ("actor", actor_main)):
+        extra = ["--episodes", "1"] if command != "eval" else []
+        args = build_parser().parse_args([command, "--task", "lift_green", "--policy", f"file:{misfit}", *extra,
+                                          *(["--cameras", "none"] if command != "eval" else [])])
+        assert module.main(args) == 2, command
+        err = capsys.readouterr().err.strip()
+        assert "does not fit" in err and "privileged" in err and len(err.splitlines()) == 1

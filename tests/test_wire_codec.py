@@ -191,6 +191,7 @@ def test_rejects_missing_field(kind, field):
         ("start", "env_config_json", "{not json"),
         ("start", "env_config_json", "[" * 30_000 + "]" * 30_000),  # deeper than json's stack: refused, no crash
         ("start", "policy_config_json", "[1, 2]"),  # must be an object
+        ("start", "policy_config_json", '{"noise": NaN}'),  # Python reads it; SQL's JSON functions do not
         ("start", "policy_config_json", '{"a":' * 5_000 + "1" + "}" * 5_000),
         ("start", "env_config_hash", "abc"),
         ("start", "streams", 5),

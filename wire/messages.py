@@ -75,15 +75,22 @@ class Actor(enum.IntEnum):
 
 
 def check_json_text(name: str, value: object, max_chars: int = MAX_CONFIG_CHARS) -> object:
-    """`value` as text of at most `max_chars` that parses as JSON; returns the parsed value. JSON nested too
-    deeply for the parser is refused like any other bad JSON (a sender must not crash the receiver)."""
+    """`value` as text of at most `max_chars` that parses as strict JSON; returns the parsed value. JSON
+    nested too deeply for the parser, and NaN / Infinity, are refused like any other bad JSON (a sender
+    must not crash the receiver, nor leave a row SQL's JSON functions choke on)."""
     check_text(name, value, max_chars)
     try:
-        return json.loads(value)
+        return json.loads(value, parse_constant=_refuse_constant)
     except json.JSONDecodeError as e:
         raise WireError(name, f"is not valid JSON: {e.msg}") from None
     except RecursionError:
         raise WireError(name, "is JSON nested too deeply") from None
+    except ValueError as e:  # NaN, Infinity: Python's parser takes them, SQL's JSON functions do not
+        raise WireError(name, str(e)) from None
+
+
+def _refuse_constant(name: str) -> object:
+    raise ValueError(f"is not valid JSON: {name} is not a JSON value")
 
 
 def check_identifier(name: str, value: object) -> str:

@@ -29,6 +29,15 @@ class WeightsError(ValueError):
     """Received policy weights are not the safetensors payload the actor expects."""
 
 
+def _natural(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def _some(names: list[str], most: int = 10) -> str:
+    """The first `most` names, and how many more (a hostile payload may name thousands)."""
+    return str(names[:most]) + (f" and {len(names) - most} more" if len(names) > most else "")
+
+
 def read_header(data: bytes) -> dict:
     if len(data) < _HEADER_BYTES:
         raise WeightsError(f"payload of {len(data)} bytes is too short for a safetensors header")
@@ -44,6 +53,8 @@ def read_header(data: bytes) -> dict:
         header = json.loads(raw)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise WeightsError(f"not safetensors: unreadable header ({exc})") from None
+    except RecursionError:
+        raise WeightsError("not safetensors: the header is JSON nested too deeply") from None
     if not isinstance(header, dict):
         raise WeightsError("not safetensors: the header is not a JSON object")
     return header
@@ -67,9 +78,9 @@ def check_policy_safetensors(data: bytes, expected: Spec, max_bytes: int) -> Non
     missing = sorted(set(expected) - set(header))
     unexpected = sorted(set(header) - set(expected))
     if missing:
-        problems.append(f"missing tensors {missing}")
+        problems.append(f"missing tensors {_some(missing)}")
     if unexpected:
-        problems.append(f"unexpected tensors {unexpected}")
+        problems.append(f"unexpected tensors {_some(unexpected)}")
     for name in sorted(set(expected) & set(header)):
         shape, dtype = expected[name]
         entry = header[name]
@@ -77,7 +88,11 @@ def check_policy_safetensors(data: bytes, expected: Spec, max_bytes: int) -> Non
             problems.append(f"{name}: malformed header entry")
             continue
         got_dtype = entry.get("dtype")
-        got_shape = tuple(entry.get("shape", ()))
+        raw_shape = entry.get("shape")
+        if not isinstance(raw_shape, list) or not all(_natural(s) for s in raw_shape):
+            problems.append(f"{name}: shape {raw_shape!r} is not a list of non-negative integers")
+            continue
+        got_shape = tuple(raw_shape)
         if got_dtype != dtype:
             problems.append(f"{name}: dtype {entry.get('dtype')} != expected {dtype}")
         if got_shape != tuple(shape):
@@ -85,7 +100,9 @@ def check_policy_safetensors(data: bytes, expected: Spec, max_bytes: int) -> Non
         offsets = entry.get("data_offsets", ())
         if got_dtype == dtype and dtype in DTYPE_BYTES and got_shape == tuple(shape):
             size = math.prod(shape) * DTYPE_BYTES[dtype]
-            if len(offsets) != 2 or not 0 <= offsets[0] <= offsets[1] <= body or offsets[1] - offsets[0] != size:
+            if not isinstance(offsets, list) or len(offsets) != 2 or not all(_natural(o) for o in offsets) \
+                    or not offsets[0] <= offsets[1] <= body or offsets[1] - offsets[0] != size:
                 problems.append(f"{name}: byte range {offsets} does not hold {size} bytes inside the payload")
     if problems:
-        raise WeightsError("policy weights rejected: " + "; ".join(problems))
+        raise WeightsError("policy weights rejected: " + "; ".join(problems[:10])
+                           + (f"; and {len(problems) - 10} more" if len(problems) > 10 else ""))

@@ -62,16 +62,16 @@ def _env_spec(env):
     return None if env is None else EnvSpec.of(env)
 
 
-def make_policy(name: str, task: str, seed: int = 0, mistakes: Mistakes | None = None) -> Policy:
+def make_policy(name: str, task: str, seed: int = 0, mistakes: Mistakes | None = None, env=None) -> Policy:
     """A policy by name for `task`; "expert" is the task's scripted expert; `mistakes` how it errs
     (actors.policies.mistakes; default the "paper" profile); `file:<path>` a policy file (WeightsError or
-    OSError if it cannot be read or is not one)."""
+    OSError if it cannot be read, is not one, or does not fit `env` when given)."""
     if name.startswith(FILE_PREFIX):
         from actors.policies.agent import AgentPolicy  # torch: only for learned policies
 
         if mistakes is not None:
             raise ValueError("mistakes are for the scripted policies, not a policy file")
-        return AgentPolicy.from_file(name[len(FILE_PREFIX):])
+        return AgentPolicy.from_file(name[len(FILE_PREFIX):], env_spec=_env_spec(env))
     if name == "random_watcher":
         return RandomWatcher(seed=seed, mistakes=mistakes)
     if name == "expert":

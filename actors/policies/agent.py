@@ -18,7 +18,6 @@ exactly as the learner's policy, as `flywheel eval` needs.
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import re
 import threading
@@ -103,24 +102,24 @@ class AgentPolicy:
         return agent
 
     @classmethod
-    def from_file(cls, path: str, max_bytes: int = MAX_WEIGHTS_BYTES) -> AgentPolicy:
+    def from_file(cls, path: str, max_bytes: int = MAX_WEIGHTS_BYTES, env_spec: EnvSpec | None = None) -> AgentPolicy:
         """A policy file as the learner exports it (safetensors: `learner.d4pg.weights`), validated like
-        broadcast weights; named after the file, its version the metadata's learner step (else 0), and its
-        provenance (path, sha256, the metadata's config) in `settings()`."""
+        broadcast weights (and against `env_spec`); named after the file, its version the learner step in its
+        metadata (else 0), its provenance (path, sha256, format, config) in `settings()`."""
         file = Path(path)
         size = file.stat().st_size
         if size > max_bytes:
             raise WeightsError(f"{file}: {size} bytes exceed the limit of {max_bytes}")
         data = file.read_bytes()
-        net = policy_from_safetensors(data, max_bytes)
+        agent = cls(re.sub(r"[^A-Za-z0-9_.-]", "_", file.stem)[:64] or "file", None, None, env_spec=env_spec)
+        agent._net = agent._build_checked(policy_from_safetensors(data, max_bytes))
         metadata = read_header(data).get("__metadata__") or {}
-        agent = cls(re.sub(r"[^A-Za-z0-9_.-]", "_", file.stem)[:64] or "file", None, None)
-        agent._net = net
-        step = str(metadata.get("learner_step", metadata.get("policy_version", "0"))).rpartition("@")[2]
-        agent.version = int(step) if step.isdigit() else 0
-        agent._settings = {"policy": "file", "path": str(file), "sha256": hashlib.sha256(data).hexdigest(),
-                           "metadata": {k: v for k, v in metadata.items() if k != "config"},
-                           "config": json.loads(metadata["config"])}
+        step = str(metadata.get("policy_version", "0"))[:64].rpartition("@")[2]
+        agent.version = int(step) if step.isdigit() and int(step) < 2**63 else 0
+        agent._settings = {"policy": "file", "path": str(file)[:1024], "sha256": hashlib.sha256(data).hexdigest(),
+                           "format": str(metadata.get("format", ""))[:64],
+                           "policy_version": str(metadata.get("policy_version", ""))[:64],
+                           "config": agent._net.config.to_json_dict()}
         return agent
 
     def settings(self) -> dict:
@@ -130,7 +129,9 @@ class AgentPolicy:
 
     def _build(self, weights: PolicyWeights):
         """The network that validated `weights` describe, checked against the env (raises WeightsError)."""
-        net = self._network(weights)
+        return self._build_checked(self._network(weights))
+
+    def _build_checked(self, net):
         if self.env_spec is not None:
             self._check_fits(net, self.env_spec)
         return net

@@ -96,7 +96,8 @@ class SimulatedIntervener:
     def settings(self) -> dict:
         expert = self.make_expert(0)
         own = expert.settings() if callable(getattr(expert, "settings", None)) else {"policy": expert.name}
-        return {"policy": "intervene", "driver": self.base.name, "intervener": "simulated", "expert": own,
+        driver = self.base.settings() if callable(getattr(self.base, "settings", None)) else {"policy": self.base.name}
+        return {"policy": "intervene", "driver": driver, "intervener": "simulated", "expert": own,
                 "rules": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self.rules).items()}}
 
     def reset(self, seed: int) -> None:

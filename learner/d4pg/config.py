@@ -145,6 +145,8 @@ class AgentConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "cameras", tuple(self.cameras))
+        if not isinstance(self.resnet_channels, (list, tuple)) or len(self.resnet_channels) > 8:
+            raise ValueError(f"resnet_channels must be at most 8 stages, got {self.resnet_channels!r}"[:200])
         object.__setattr__(self, "resnet_channels", tuple(int(c) for c in self.resnet_channels))
         object.__setattr__(self, "held_actions", tuple(self.held_actions))
         if any(isinstance(i, bool) or not isinstance(i, int) or not 0 <= i < self.action_dim for i in self.held_actions) \
@@ -173,9 +175,10 @@ class AgentConfig:
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be positive and finite, got {value}")
         for name in ("target_update_period", "batch_size", "action_dim", "proprio_dim", "privileged_dim",
-                     "embed_dim", "torso_dim", "core_dim", "keypoints"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+                     "embed_dim", "torso_dim", "core_dim", "keypoints", "num_atoms", "n_step", "sequence_length"):
+            value = getattr(self, name)  # whole numbers: a config also arrives from peers, in weights
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
         if not (math.isfinite(self.cql_alpha) and self.cql_alpha >= 0):
             raise ValueError(f"cql_alpha must be finite and >= 0, got {self.cql_alpha}")
         if self.cql_actions < 1 or not (math.isfinite(self.cql_temperature) and self.cql_temperature > 0):

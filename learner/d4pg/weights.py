@@ -18,7 +18,7 @@ import torch
 
 from learner.d4pg.config import AgentConfig
 from learner.d4pg.networks import Policy
-from learner.weights import check_spec_size, load_policy_safetensors, state_spec
+from learner.weights import check_spec_size, load_policy_safetensors, sender_config, state_spec
 from wire.policy_weights import Spec, WeightsError, read_header
 
 if TYPE_CHECKING:  # the actor side needs only the networks, not the learner
@@ -50,10 +50,11 @@ def policy_from_safetensors(data: bytes, max_bytes: int) -> Policy:
     metadata = read_header(data).get("__metadata__") or {}
     try:
         config = AgentConfig.from_json_dict(json.loads(metadata["config"]))
-    except (KeyError, TypeError, ValueError) as e:
+    except (KeyError, TypeError, ValueError, RecursionError) as e:
         raise WeightsError(f"weights carry no valid agent config: {e}") from None
-    spec = check_spec_size(policy_spec(config), max_bytes)  # before the real network is built
-    tensors = load_policy_safetensors(data, spec, max_bytes)
-    policy = Policy(config)
-    policy.load_state_dict(tensors, strict=True)
+    with sender_config(config):
+        spec = check_spec_size(policy_spec(config), max_bytes)  # before the real network is built
+        tensors = load_policy_safetensors(data, spec, max_bytes)
+        policy = Policy(config)
+        policy.load_state_dict(tensors, strict=True)
     return policy.eval()

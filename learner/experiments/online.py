@@ -31,10 +31,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from learner.online.cage import TASKS, cage_task
-from learner.online.config import METHODS, config_override
+from learner.online.cage import cage_task
 from learner.online.loop import OnlineLoop
-from learner.online.main import method_config_from_args
+from learner.online.main import add_run_parsers, method_config_from_args
 from reward_service.experiment import draw_panel, new_canvas, write_png
 
 log = logging.getLogger(__name__)
@@ -273,30 +272,6 @@ def report(args: argparse.Namespace) -> dict:
             print(f"  {method:22s} {e['final_success_rate_mean']:.2f} / {to90:12s} seeds {len(e['seeds'])} "
                   f"(reached 90%: {e['seeds_reaching_90']})  thesis {thesis}")
     return results
-
-
-def add_run_parsers(sub) -> None:
-    """`run` and `report`, under `flywheel online` (learner.online.main) and this script's own command line."""
-    run = sub.add_parser("run", help="one online run in one process")
-    run.add_argument("--task", choices=TASKS, default="reach")
-    run.add_argument("--method", choices=METHODS, default="sac-stir2")
-    run.add_argument("--seed", type=int, default=0)
-    run.add_argument("--updates", type=int, default=20_000, help="total updates, pre-training included")
-    run.add_argument("--hidden", default="", help="hidden widths, e.g. 256,256 (default: the config's)")
-    run.add_argument("--pretrain-updates", type=int, default=None)
-    run.add_argument("--no-demos", action="store_true", help="no demonstrations (R2 relabels successes only)")
-    run.add_argument("--log-every", type=int, default=20, help="log a line every N episodes")
-    run.add_argument("--set", type=config_override, action="append", metavar="FIELD=VALUE",
-                     help="override an OnlineConfig field, e.g. --set bc_weight=10 (repeatable)")
-    run.add_argument("--out", default="runs/online")
-    run.set_defaults(func=lambda a: run_one(a) and 0)
-    rep = sub.add_parser("report", help="table, results.json and learning curves from the runs in --out")
-    rep.add_argument("--out", default="runs/online")
-    rep.add_argument("--min-episodes", type=int, default=100, help="episodes before 90%% may count (default 100)")
-    rep.add_argument("--include", action="append", metavar="RESULTS_JSON",
-                     help="also take the seeds of an earlier report's results.json (repeatable; a task, method "
-                          "and seed run in --out wins; seeds without a stored curve are left out of the PNGs)")
-    rep.set_defaults(func=lambda a: report(a) and 0)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

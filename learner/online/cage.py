@@ -20,8 +20,6 @@ from actors.policies.experts import EXPERTS
 from learner.online.loop import OnlineTask
 from learner.online.networks import StateFeatures
 
-TASKS = ("reach", "push_button", "lift_green")
-"""Cage tasks with a sparse-reward form for the online learners."""
 SPARSE_LIFT_REWARD = 100.0
 """lift_green made sparse (issue 6, item 4): +100 on the first step the object is lifted, a true terminal."""
 

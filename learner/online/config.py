@@ -20,6 +20,8 @@ import json
 import math
 from dataclasses import dataclass
 
+TASKS = ("reach", "push_button", "lift_green")
+"""Cage tasks the online learners run (their sparse-reward forms: learner.online.cage)."""
 ALGORITHMS = ("sac", "ddpg")
 DEMO_BUFFERS = ("shared", "separate")
 

@@ -1,6 +1,7 @@
 """`flywheel online`: `serve` runs the distributed online learner (`learner.online.service`) on the bus;
 `run` and `report` are the in-process experiment (`learner.experiments.online`), imported only when
-the command line is built, so importing the online learner never imports it.
+one of them runs, so neither importing the online learner nor building the `flywheel` command line
+imports it.
 """
 
 from __future__ import annotations
@@ -9,7 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from learner.online.config import METHODS, config_override, method_config
+from learner.online.config import METHODS, TASKS, config_override, method_config
 from wire.cli import add_bus_arguments, bus_config, stop_event_on_signals
 
 SERVE_TASKS = ("reach", "push_button")
@@ -83,10 +84,39 @@ def serve_main(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_run_parsers(sub) -> None:
+    """`run` and `report`, under `flywheel online` and the experiment's own command line. The experiment
+    (`learner.experiments.online`: the cage, plots) is imported only when one of them runs."""
+    run = sub.add_parser("run", help="one online run in one process")
+    run.add_argument("--task", choices=TASKS, default="reach")
+    run.add_argument("--method", choices=METHODS, default="sac-stir2")
+    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--updates", type=int, default=20_000, help="total updates, pre-training included")
+    run.add_argument("--hidden", default="", help="hidden widths, e.g. 256,256 (default: the config's)")
+    run.add_argument("--pretrain-updates", type=int, default=None)
+    run.add_argument("--no-demos", action="store_true", help="no demonstrations (R2 relabels successes only)")
+    run.add_argument("--log-every", type=int, default=20, help="log a line every N episodes")
+    run.add_argument("--set", type=config_override, action="append", metavar="FIELD=VALUE",
+                     help="override an OnlineConfig field, e.g. --set bc_weight=10 (repeatable)")
+    run.add_argument("--out", default="runs/online")
+    run.set_defaults(func=lambda a: _experiment().run_one(a) and 0)
+    rep = sub.add_parser("report", help="table, results.json and learning curves from the runs in --out")
+    rep.add_argument("--out", default="runs/online")
+    rep.add_argument("--min-episodes", type=int, default=100, help="episodes before 90%% may count (default 100)")
+    rep.add_argument("--include", action="append", metavar="RESULTS_JSON",
+                     help="also take the seeds of an earlier report's results.json (repeatable; a task, method "
+                          "and seed run in --out wins; seeds without a stored curve are left out of the PNGs)")
+    rep.set_defaults(func=lambda a: _experiment().report(a) and 0)
+
+
+def _experiment():
+    from learner.experiments import online
+
+    return online
+
+
 def add_parser(subparsers) -> None:
     """`flywheel online run|serve|report`."""
-    from learner.experiments.online import add_run_parsers
-
     p = subparsers.add_parser("online", help="online SAC/DDPG from demonstrations (R2, STIR2): in one process "
                                              "(run, report) or as the cluster's learner (serve)")
     sub = p.add_subparsers(dest="online_command", required=True)

@@ -24,10 +24,13 @@ import safetensors.torch
 import torch
 from torch import nn
 
-from learner.weights import check_spec_size, load_policy_safetensors, state_spec
+from learner.weights import check_spec_size, load_policy_safetensors, sender_config, state_spec
 from wire.policy_weights import Spec, WeightsError, read_header
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+MAX_HIDDEN_LAYERS = 16
+"""A sender's config may ask for any depth; building even the meta network of thousands of layers takes
+seconds, so deeper configs are refused outright."""
 FORMAT = "flywheel-online-actor/1"
 ALGORITHMS = ("sac", "ddpg")
 
@@ -123,6 +126,9 @@ class OnlineActorConfig:
     def __post_init__(self) -> None:
         if self.algorithm not in ALGORITHMS:
             raise ValueError(f"algorithm must be one of {ALGORITHMS}, got {self.algorithm!r}")
+        if not isinstance(self.hidden_dims, (list, tuple)) or len(self.hidden_dims) > MAX_HIDDEN_LAYERS \
+                or not all(isinstance(h, int) and not isinstance(h, bool) for h in self.hidden_dims):
+            raise ValueError(f"hidden_dims must be at most {MAX_HIDDEN_LAYERS} integers, got {self.hidden_dims!r}"[:200])
         object.__setattr__(self, "hidden_dims", tuple(int(h) for h in self.hidden_dims))
         if not 1 <= self.action_dim <= 64 or not self.hidden_dims or not all(1 <= h <= 4096 for h in self.hidden_dims):
             raise ValueError(f"bad sizes: action_dim {self.action_dim}, hidden_dims {self.hidden_dims}")
@@ -189,9 +195,10 @@ def actor_from_safetensors(data: bytes, max_bytes: int) -> OnlineActorNet:
         raise WeightsError(f"not online-actor weights: format {metadata.get('format')!r}, expected {FORMAT!r}")
     try:
         config = OnlineActorConfig.from_json_dict(json.loads(metadata["config"]))
-    except (KeyError, TypeError, ValueError) as e:
+    except (KeyError, TypeError, ValueError, RecursionError) as e:
         raise WeightsError(f"weights carry no valid online-actor config: {e}") from None
-    spec = check_spec_size(actor_spec(config), max_bytes)  # before the real network is built
-    net = OnlineActorNet(config)
-    net.load_state_dict(load_policy_safetensors(data, spec, max_bytes), strict=True)
+    with sender_config(config):
+        spec = check_spec_size(actor_spec(config), max_bytes)  # before the real network is built
+        net = OnlineActorNet(config)
+        net.load_state_dict(load_policy_safetensors(data, spec, max_bytes), strict=True)
     return net.eval()
