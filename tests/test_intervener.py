@@ -14,7 +14,7 @@ from actors.policies.intervener import InterventionRules, SimulatedIntervener
 from actors.runner import run_episode, type_by_who_acted
 from storage_service.client import NesReader
 from tests.inprocess import running_storage
-from wire.messages import Actor, EpisodeStart, EpisodeType, StepBatch
+from wire.messages import Actor, EpisodeType, StepBatch
 
 OBS = {"proprio": np.zeros(24, np.float32), "privileged": np.zeros(60, np.float32)}
 

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from actors.cage import CageEnv
+from actors.cage import PRIVILEGED_LAYOUT, PROPRIO_LAYOUT
 from actors.cage.env import unpack_privileged, unpack_proprio
 from actors.policies import make_policy
 from actors.policies.experts import LiftExpert
@@ -33,6 +34,43 @@ def rollout(task: str, policy, seed: int, steps: int = 200) -> list[tuple[dict, 
             break
     env.close()
     return out
+
+
+def synthetic(t: int) -> dict[str, np.ndarray]:
+    """Observation t of a made-up approach (no physics, so the digests below do not move with MuJoCo)."""
+    proprio = np.zeros(24, np.float32); priv = np.zeros(60, np.float32)
+    def put(arr, layout, key, value):
+        s = layout[key]; arr[s] = value
+    put(proprio, PROPRIO_LAYOUT, "pinch_pos", [0.1 - 0.001 * t, -0.05 + 0.0005 * t, 0.16 - 0.0012 * t])
+    put(proprio, PROPRIO_LAYOUT, "pinch_quat", [1, 0, 0, 0])
+    put(proprio, PROPRIO_LAYOUT, "finger_width", [0.03 if t < 60 else 0.002])
+    for i, obj in enumerate(("red", "green", "blue")):
+        put(priv, PRIVILEGED_LAYOUT, f"{obj}_pos", [0.02 * i, 0.01 * i, 0.02 + 0.0003 * max(0, t - 70)])
+        put(priv, PRIVILEGED_LAYOUT, f"{obj}_quat", [np.cos(0.1 * i), 0, 0, np.sin(0.1 * i)])
+        put(priv, PRIVILEGED_LAYOUT, f"{obj}_half_extents", [0.02, 0.015 + 0.005 * i, 0.02])
+    put(priv, PRIVILEGED_LAYOUT, "target", [0.05, 0.03, 0.06])
+    return {"proprio": proprio, "privileged": priv}
+
+
+# sha256[:16] of the float32 actions, seeds 0-2 x 120 synthetic steps, computed with the experts as they were
+# before mistakes existed (commit 252118e); they also depend on numpy's Generator streams.
+BEFORE_MISTAKES = {"lift_green": "dea3038de1e843b0", "stack_green_on_red": "dea3038de1e843b0",
+                   "reach": "67031b0a1680f521", "push_button": "1b264ed840e84cac", "lift_cloth": "4d94b512b4123718"}
+WATCHER_BEFORE_MISTAKES = "3ac228ab96e77d13"
+
+
+@pytest.mark.parametrize("task", sorted(BEFORE_MISTAKES))
+def test_the_paper_profile_acts_exactly_as_the_experts_did_before_mistakes(task):
+    import hashlib
+
+    for name, expected in (("expert", BEFORE_MISTAKES[task]), ("random_watcher", WATCHER_BEFORE_MISTAKES)):
+        h = hashlib.sha256()
+        for seed in range(3):
+            policy = make_policy(name, task, seed, mistakes_from("paper"))
+            policy.reset(seed)
+            for t in range(120):
+                h.update(np.asarray(policy.act(synthetic(t)), np.float32).tobytes())
+        assert h.hexdigest()[:16] == expected, f"{task} {name}"
 
 
 def test_the_paper_profile_is_the_default_and_keeps_the_gripper_exact_and_level():
