@@ -16,6 +16,7 @@ def build_parser() -> argparse.ArgumentParser:
     from learner.d4pg import bench as bench_learner
     from learner.d4pg import bench_broadcast
     from learner.d4pg import main as learner_main
+    from learner.online import bench as bench_online
     from learner.online import main as online_main
     from storage_service import bench_ingest, bench_query, query_cli
     from reward_service import bench_annotate
@@ -46,6 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench_annotate.add_parser(which)
     bench_learner.add_parser(which)
     bench_broadcast.add_parser(which)
+    bench_online.add_parser(which)
     bench_telemetry.add_parser(which)
     return parser
 

@@ -82,7 +82,7 @@ def rolling_success(successes: collections.abc.Sequence[bool], window: int) -> f
     thesis's 100-episode window, Sec. 4.3.3). Before `window` episodes the missing ones count as not yet
     successful: one success of one episode seen is 1 / window, not 1 (0 before any episode)."""
     recent = list(successes)[-window:]
-    return sum(bool(s) for s in recent) / window
+    return sum(map(bool, recent)) / window
 
 
 @dataclass

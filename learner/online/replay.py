@@ -46,22 +46,31 @@ class SumTree:
         return self._tree[self._size + np.asarray(indices)]
 
     def set(self, indices: np.ndarray, values: np.ndarray) -> None:
-        for i, v in zip(np.asarray(indices).reshape(-1), np.asarray(values, np.float64).reshape(-1)):
-            node = self._size + int(i)
-            delta = v - self._tree[node]
-            while node >= 1:
-                self._tree[node] += delta
-                node //= 2
+        """Leaf i <- value (the last one given where an index repeats), then every ancestor re-summed
+        from its two children, one level at a time: a batch's ~20 levels as array operations rather
+        than a Python walk per leaf, and internal nodes that are exact sums (no drift from deltas)."""
+        nodes = self._size + np.asarray(indices, np.int64).reshape(-1)
+        values = np.broadcast_to(np.asarray(values, np.float64).reshape(-1), nodes.shape)
+        if nodes.size == 0:
+            return
+        nodes, last = np.unique(nodes[::-1], return_index=True)  # the last write of a repeated index wins
+        self._tree[nodes] = values[::-1][last]
+        pairs = self._tree.reshape(-1, 2)  # row k: the children 2k, 2k + 1 of node k
+        while nodes[0] > 1:  # every leaf is at the same depth, so each pass is one level
+            nodes = nodes >> 1  # siblings give the same parent twice: the same sum, written twice
+            children = pairs[nodes]
+            self._tree[nodes] = children[:, 0] + children[:, 1]
 
     def find(self, prefix: np.ndarray) -> np.ndarray:
         """Leaf index i of each prefix sum u in [0, total): the first i with sum_{k<=i} v_k > u."""
-        prefix = np.array(prefix, np.float64)
+        prefix = np.array(prefix, np.float64)  # a copy: reduced in place below
         node = np.ones(len(prefix), np.int64)
         while node[0] < self._size:
-            left = 2 * node
-            go_right = prefix >= self._tree[left]
-            prefix = np.where(go_right, prefix - self._tree[left], prefix)
-            node = np.where(go_right, left + 1, left)
+            node *= 2
+            left = self._tree[node]
+            go_right = prefix >= left
+            np.subtract(prefix, left, out=prefix, where=go_right)
+            node += go_right
         return np.minimum(node - self._size, self.capacity - 1)
 
 
@@ -85,6 +94,8 @@ class Sample:
 
 def concat_samples(parts: list[Sample]) -> Sample:
     """One batch from the samples of several buffers; IS weights renormalised by the batch's max."""
+    if len(parts) == 1 and float(parts[0].weights.max(initial=0.0)) == 1.0:
+        return parts[0]  # one buffer's batch, its weights already divided by their max: nothing to do
     fields = {k: np.concatenate([getattr(p, k) for p in parts]) for k in Sample.__dataclass_fields__}
     fields["weights"] = fields["weights"] / max(1e-12, float(fields["weights"].max()))
     return Sample(**fields)
@@ -191,19 +202,19 @@ class ReplayBuffer:
     def gather(self, idx: np.ndarray, weights: np.ndarray, *, n_step: int, bonus_active: bool) -> Sample:
         """The transitions at positions `idx` with their 1-step and n-step targets' ingredients."""
         idx = np.asarray(idx, np.int64)
-        batch_size = len(idx)
         gamma = self.discount
-        n_reward = np.zeros(batch_size, np.float64)
-        last = idx.copy()
-        count = np.zeros(batch_size, np.int64)
-        alive = np.ones(batch_size, bool)
-        for k in range(n_step):
-            j = (idx + k) % self.capacity
-            if k > 0:  # the window stops after its episode's final transition
-                alive &= ~self.final[(idx + k - 1) % self.capacity] & (self.episode[j] == self.episode[idx])
-            n_reward += np.where(alive, gamma**k * self._rewards(j, bonus_active), 0.0)
-            last = np.where(alive, j, last)
-            count = np.where(alive, k + 1, count)
+        # The B windows as one (B, n) array: step k of a window is alive while no earlier step of it was its
+        # episode's final transition and it still holds the same episode; G^n sums gamma^k r over the alive
+        # steps, in float64, k by k (numpy's row sum of n < 8 terms adds them in order).
+        j = (idx[:, None] + np.arange(n_step)) % self.capacity
+        cut = self.final[j[:, :-1]] | (self.episode[j[:, 1:]] != self.episode[idx][:, None])
+        alive = np.ones(j.shape, bool)
+        alive[:, 1:] = np.logical_and.accumulate(~cut, axis=1)
+        powers = np.array([gamma**k for k in range(n_step)], np.float32)  # as float32 x a float32 reward
+        terms = np.where(alive, powers * self._rewards(j, bonus_active), np.float32(0.0))
+        n_reward = terms.astype(np.float64).sum(axis=1)
+        count = alive.sum(axis=1)
+        last = j[np.arange(len(idx)), count - 1]
         return_to_go = self.return_env[idx] + (self.return_bonus[idx] if bonus_active else 0.0)
         return Sample(
             indices=idx,

@@ -52,7 +52,46 @@ class ValueNetwork(nn.Module):
 
 def _adam(module_or_params, lr: float) -> torch.optim.Adam:
     params = module_or_params.parameters() if isinstance(module_or_params, nn.Module) else module_or_params
-    return torch.optim.Adam(params, lr=lr)
+    # foreach: one call per operation over all of a network's tensors instead of one per tensor; on CPU
+    # the same kernels, bit for bit (torch's default picks it only on GPUs)
+    return torch.optim.Adam(params, lr=lr, foreach=True)
+
+
+# The update's bookkeeping on whole networks, on parameter lists gathered once (walking the modules for
+# them every update cost more than the arithmetic), each the same maths as its reference in `losses` or
+# torch (tests/test_online_losses.py checks them against it).
+
+
+def add_l2_gradient(weights: list[torch.Tensor], l2_weight: float) -> None:
+    """grad += d/dW [l2_weight * sum ||W||^2] = 2 l2_weight W for every weight matrix W: the gradient of
+    `losses.l2_penalty`'s term, added after the loss's backward instead of building the penalty's graph
+    (a square, a sum and their backward per matrix: ~2 ms of a ~25 ms update, docs/BENCHMARKS.md)."""
+    if l2_weight <= 0:
+        return
+    for w in weights:
+        if w.grad is None:  # no gradient from the loss: the penalty's alone
+            w.grad = torch.zeros_like(w)
+    torch._foreach_add_([w.grad for w in weights], weights, alpha=2.0 * l2_weight)
+
+
+def clip_grad_norm(params: list[torch.Tensor], max_norm: float) -> None:
+    """`nn.utils.clip_grad_norm_` (2-norm over all gradients, scaled by max_norm / (norm + 1e-6) when
+    above max_norm), without its pass multiplying every gradient by 1.0 when the norm is below."""
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return
+    total = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
+    coef = max_norm / (total + 1e-6)
+    if bool(coef < 1.0):
+        torch._foreach_mul_(grads, coef)
+
+
+def polyak(targets: list[torch.Tensor], online: list[torch.Tensor], tau: float) -> None:
+    """`losses.polyak_update` on parameter lists: target <- (1 - tau) target + tau online, the same two
+    operations per tensor."""
+    with torch.no_grad():
+        torch._foreach_mul_(targets, 1.0 - tau)
+        torch._foreach_add_(targets, online, alpha=tau)
 
 
 class OnlineLearner:
@@ -83,6 +122,17 @@ class OnlineLearner:
             self.target_value = copy.deepcopy(self.value).requires_grad_(False)
             self.value_opt = _adam(self.value, config.value_lr)
         self.steps = 0
+        # Parameter lists for the update's bookkeeping (the same tensors the modules hold; load_state_dict
+        # copies into them, so they stay valid across a checkpoint's restore).
+        self._critic_params = list(self.critics.parameters())
+        self._actor_params = list(self.actor.parameters())
+        self._critic_weights = [p for p in self._critic_params if p.dim() >= 2]  # what losses.l2_penalty sums
+        self._actor_weights = [p for p in self._actor_params if p.dim() >= 2]
+        pairs = [(self.target_critics, self.critics)]
+        pairs += [(self.target_value, self.value)] if self.value is not None else []
+        pairs += [(self.target_actor, self.actor)] if not self.sac else []
+        self._polyak_targets = [list(t.parameters()) for t, _ in pairs]
+        self._polyak_online = [list(o.parameters()) for _, o in pairs]
         self.obs_mean = torch.zeros(obs_dim)
         self.obs_std = torch.ones(obs_dim)
 
@@ -163,41 +213,49 @@ class OnlineLearner:
             target_n = L.td_target(n_reward, t(sample.n_discount), boot[b:]) if use_n else None
 
         # critics
-        critic_loss = torch.zeros(())
-        deltas = []
-        for q in self.critics:
-            loss, delta = L.critic_loss(q(obs, action), target_1, target_n, weights, c.n_step_weight)
-            critic_loss = critic_loss + loss
-            deltas.append(delta.abs())
-        critic_total = critic_loss + c.l2_weight * L.l2_penalty(self.critics)
+        per_critic = [L.critic_loss(q(obs, action), target_1, target_n, weights, c.n_step_weight) for q in self.critics]
+        critic_loss = sum((loss for loss, _ in per_critic[1:]), per_critic[0][0])
+        deltas = [delta.abs() for _, delta in per_critic]
         self.critic_opt.zero_grad()
-        critic_total.backward()
-        nn.utils.clip_grad_norm_(self.critics.parameters(), c.max_grad_norm)
+        critic_loss.backward()
+        add_l2_gradient(self._critic_weights, c.l2_weight)  # + l2_weight * losses.l2_penalty(critics)
+        clip_grad_norm(self._critic_params, c.max_grad_norm)
         self.critic_opt.step()
 
-        # actor (+ BC on the batch's demonstrations)
+        # actor (+ BC on the batch's demonstrations). The critics only pass the gradient on to the actions:
+        # gradients for their own parameters would be discarded by the next critic step's zero_grad, so
+        # none are computed (a third of the critics' backward work in this step)
         metrics: dict = {}
-        if self.sac:
-            new_action, log_prob = self.actor.sample(obs)
-            q_new = [q(obs, new_action) for q in self.critics]
-            actor_loss = L.sac_actor_loss(q_new[0], q_new[1], log_prob, self.alpha)
-        else:
-            new_action = self.actor(obs)
-            actor_loss = L.ddpg_actor_loss(self.critics[0](obs, new_action))
-        bc = torch.zeros(())
-        if c.bc_weight > 0 and bool(is_demo.any()):
-            policy_action = self.actor.mode(obs)
-            q_demo = q_policy = None
-            if c.bc_q_filter:
-                with torch.no_grad():
-                    q_demo = torch.minimum(*(q(obs, action) for q in self.critics)) if self.sac else self.critics[0](obs, action)
-                    q_policy = (torch.minimum(*(q(obs, policy_action) for q in self.critics)) if self.sac
-                                else self.critics[0](obs, policy_action))
-            bc = L.bc_loss(policy_action, action, is_demo, q_demo, q_policy)
-        actor_total = actor_loss + c.bc_weight * bc + c.l2_weight * L.l2_penalty(self.actor)
-        self.actor_opt.zero_grad()
-        actor_total.backward()
-        nn.utils.clip_grad_norm_(self.actor.parameters(), c.max_grad_norm)
+        alpha = self.alpha
+        for p in self._critic_params:
+            p.requires_grad_(False)
+        try:
+            if self.sac:
+                new_action, log_prob = self.actor.sample(obs)
+                q_new = [q(obs, new_action) for q in self.critics]
+                actor_loss = L.sac_actor_loss(q_new[0], q_new[1], log_prob, alpha)
+            else:
+                new_action = self.actor(obs)
+                actor_loss = L.ddpg_actor_loss(self.critics[0](obs, new_action))
+            bc = torch.zeros(())
+            if c.bc_weight > 0 and bool(is_demo.any()):
+                policy_action = self.actor.mode(obs)
+                q_demo = q_policy = None
+                if c.bc_q_filter:
+                    with torch.no_grad():
+                        q_demo = (torch.minimum(*(q(obs, action) for q in self.critics)) if self.sac
+                                  else self.critics[0](obs, action))
+                        q_policy = (torch.minimum(*(q(obs, policy_action) for q in self.critics)) if self.sac
+                                    else self.critics[0](obs, policy_action))
+                bc = L.bc_loss(policy_action, action, is_demo, q_demo, q_policy)
+            actor_total = actor_loss + c.bc_weight * bc if c.bc_weight > 0 else actor_loss
+            self.actor_opt.zero_grad()
+            actor_total.backward()
+        finally:
+            for p in self._critic_params:
+                p.requires_grad_(True)
+        add_l2_gradient(self._actor_weights, c.l2_weight)  # + l2_weight * losses.l2_penalty(actor)
+        clip_grad_norm(self._actor_params, c.max_grad_norm)
         self.actor_opt.step()
 
         if self.sac:
@@ -205,17 +263,16 @@ class OnlineLearner:
             self.alpha_opt.zero_grad()
             alpha_loss.backward()
             self.alpha_opt.step()
-            metrics["alpha"] = float(self.alpha)
+            alpha = self.alpha  # after its step, as the value target uses it
+            metrics["alpha"] = float(alpha)
             if self.value is not None:
-                v_loss = L.value_loss(self.value(obs), q_new[0].detach(), q_new[1].detach(), log_prob.detach(), self.alpha)
+                v_loss = L.value_loss(self.value(obs), q_new[0].detach(), q_new[1].detach(), log_prob.detach(), alpha)
                 self.value_opt.zero_grad()
                 v_loss.backward()
                 self.value_opt.step()
-                L.polyak_update(self.target_value, self.value, c.target_smoothing)
                 metrics["value_loss"] = float(v_loss.detach())
-        else:
-            L.polyak_update(self.target_actor, self.actor, c.target_smoothing)
-        L.polyak_update(self.target_critics, self.critics, c.target_smoothing)
+        for targets, online in zip(self._polyak_targets, self._polyak_online):  # critics, SAC's V, DDPG's mu
+            polyak(targets, online, c.target_smoothing)
         self.steps += 1
         metrics.update(critic_loss=float(critic_loss.detach()), actor_loss=float(actor_loss.detach()), bc_loss=float(bc.detach()),
                        q_mean=float(target_1.mean()), td_errors=torch.stack(deltas).mean(0).numpy())
