@@ -28,7 +28,10 @@ from wire.bus import free_port
 
 FLYWHEEL = [sys.executable, "-m", "deploy.cli"]
 TRIAL_UPDATES = 8
-"""Baseline updates per timed trial of a thread count (two trials each, the faster counts)."""
+"""Baseline updates per timed trial of a thread count (two trials each, the faster counts) ..."""
+TRIAL_S = 1.5
+"""... or fewer, when that many take longer than this: a count that oversubscribes a loaded machine
+(often 5x slower) need not cost the run minutes to be ruled out."""
 
 
 def add_parser(bench_subparsers) -> None:
@@ -48,6 +51,7 @@ def bench_learner(args: argparse.Namespace) -> int:
     if args.threads is not None and args.threads < 1:
         print(f"flywheel bench learner: --threads must be >= 1, got {args.threads}", file=sys.stderr)
         return 2
+    began = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="flywheel-bench-learner-") as tmp:
         work = Path(tmp)
         endpoint, namespace = f"tcp/127.0.0.1:{free_port()}", "bench-learner"
@@ -62,14 +66,19 @@ def bench_learner(args: argparse.Namespace) -> int:
                       for i, policy in enumerate(("expert", "random_watcher"))]
             if any(a.wait(timeout=600) != 0 for a in actors):
                 raise RuntimeError("could not fill the store")
+            fill_s, load = time.perf_counter() - began, _load()
             result = _measure(args, endpoint, namespace)
+            # the machine's 1-minute load average before and after measuring: these machines are shared
+            result |= {"fill_s": round(fill_s, 1), "total_s": round(time.perf_counter() - began, 1),
+                       "load_1min": [load, _load()]}
         finally:
             storage.terminate()
             storage.wait(timeout=30)
     print(f"learner ({'recurrent' if args.recurrent else 'feed-forward'}, batch {args.batch_size} x "
           f"{args.sequence_length}): preloaded {result['bare_updates_per_s']} updates/s, streamed from storage "
           f"{result['updates_per_s']} updates/s, ratio {result['ratio']}; bare passes "
-          f"{result['baseline_updates_per_s']} updates/s, compute_ratio {result['compute_ratio']}; "
+          f"{result['baseline_updates_per_s']} updates/s, compute_ratio {result['compute_ratio']} (CPU time "
+          f"{result['cpu_compute_ratio']}); "
           f"{result['threads']} torch thread(s) (baseline updates/s by thread count: {result['thread_trials']})")
     print(json.dumps(result))
     return 0
@@ -102,17 +111,38 @@ def _measure(args: argparse.Namespace, endpoint: str, namespace: str) -> dict:
             stream.wait_ready(timeout_s=30)
             modes = {"preloaded": lambda: learner.step(preloaded), "baseline": lambda: _bare_update(nets, *bare),
                      "streamed": lambda: learner.step(to_learner_batch(stream.next()))}
-            seconds = dict.fromkeys(modes, 0.0)
+            rounds, cpu = [], dict.fromkeys(modes, 0.0)  # per round: wall seconds of each mode; CPU seconds
             for r in range(args.rounds):  # short rounds, rotating: a neighbour's burst of load hits every mode
+                rounds.append({})
                 for name in [*modes][r % 3:] + [*modes][: r % 3]:
-                    seconds[name] += _timed(args.updates, modes[name])
+                    began = time.process_time()
+                    rounds[-1][name] = _timed(args.updates, modes[name])
+                    cpu[name] += time.process_time() - began
+    return _result(args, rounds, cpu, threads, trials)
+
+
+def _result(args: argparse.Namespace, rounds: list[dict[str, float]], cpu: dict[str, float], threads: int,
+            trials: dict[int, float]) -> dict:
+    """The JSON line's figures from each round's wall seconds per mode and each mode's CPU seconds (this
+    process's, all threads: storage's are another process's). Keys before the baseline's: as before it."""
+    seconds = {name: sum(r[name] for r in rounds) for name in rounds[0]}
     n = args.updates * args.rounds
     return {"name": "learner", "updates": n, "batch_size": args.batch_size, "sequence_length": args.sequence_length,
             "recurrent": args.recurrent, "bare_updates_per_s": round(n / seconds["preloaded"], 2),
             "updates_per_s": round(n / seconds["streamed"], 2), "ratio": round(seconds["preloaded"] / seconds["streamed"], 3),
             "baseline_updates_per_s": round(n / seconds["baseline"], 2),
             "compute_ratio": round(seconds["baseline"] / seconds["preloaded"], 3),
-            "threads": threads, "thread_trials": {str(k): round(v, 2) for k, v in trials.items()}}
+            # by CPU time: steadier than the wall clock where other jobs share the cores
+            "cpu_compute_ratio": round(cpu["baseline"] / cpu["preloaded"], 3),
+            "cpu_ms_per_update": {name: round(1e3 * c / n, 1) for name, c in cpu.items()},
+            "threads": threads, "thread_trials": {str(k): round(v, 2) for k, v in trials.items()},
+            # each round's ratios: the spread that a shared machine's load gives the totals above
+            "round_ratios": [round(r["preloaded"] / r["streamed"], 2) for r in rounds],
+            "round_compute_ratios": [round(r["baseline"] / r["preloaded"], 2) for r in rounds]}
+
+
+def _load() -> float | None:
+    return round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None
 
 
 def _timed(count: int, update) -> float:
@@ -139,7 +169,11 @@ def _thread_trials(nets, bare: tuple, counts: list[int]) -> dict[int, float]:
         for n in counts:
             torch.set_num_threads(n)
             _bare_update(nets, *bare)  # the new count's thread pool up before timing
-            best[n] = max(best[n], TRIAL_UPDATES / _timed(TRIAL_UPDATES, lambda: _bare_update(nets, *bare)))
+            began, done = time.perf_counter(), 0
+            while done < TRIAL_UPDATES and (done == 0 or time.perf_counter() - began < TRIAL_S):
+                _bare_update(nets, *bare)
+                done += 1
+            best[n] = max(best[n], done / (time.perf_counter() - began))
     return best
 
 

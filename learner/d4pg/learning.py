@@ -116,10 +116,12 @@ class D4PGLearner:
             (reward * mask)[:, : t_len - 1], alive[:, : t_len - 1], n, cfg.discount
         )  # each (B, T - n)
 
-        self.policy.train()
-        self.critic.train()
-        self.target_policy.eval()  # targets without keypoint noise
-        self.target_critic.eval()
+        # online nets in training mode, targets without keypoint noise; switched only where they are not
+        # (a switch walks every submodule: 1 ms of a 60 ms update, each step)
+        for net, training in ((self.policy, True), (self.critic, True), (self.target_policy, False),
+                              (self.target_critic, False)):
+            if net.training != training:
+                net.train(training)
         with torch.no_grad():
             next_action = self.target_policy(obs)  # (B, T, A)
             target_all = self.target_critic(obs, action, eval_actions=next_action)  # (B, T, K | 1): Q'(x_t, pi'(x_t))
