@@ -57,6 +57,7 @@ def test_exploration_noise_is_refused_for_other_policies(tmp_path):
         assert "bad settings" in c.log(f"x{i}") and "exploration" in c.log(f"x{i}")
 
 
+@pytest.mark.timeout(600)  # about 100 s alone; a busy 2-core machine has taken over 300 s
 def test_the_iterate_script_runs_one_turn_of_the_loop(tmp_path):
     """learner/experiments/iterate.sh on a tiny store: train offline, serve, store noisy agent episodes, sketch them,
     retrain the reward model, annotate every episode with it, report the iteration."""
