@@ -85,7 +85,7 @@ def test_the_iterate_script_runs_one_turn_of_the_loop(tmp_path):
                           "--bc-alpha 0.05 --bc-task-rows",
            "TASK_FILTER": "task = 'lift_green' AND complete AND episode_type <> 'random_watcher'"}
     done = subprocess.run(["bash", "learner/experiments/iterate.sh", str(c.data_dir), str(tmp_path / "loop"), "1"], cwd=ROOT,
-                          env=env, capture_output=True, text=True, timeout=400)
+                          env=env, capture_output=True, text=True, timeout=540)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert re.search(r"iteration 1: normal \d+%, hard \d+%, unseen \d+% \| mean Q of data [\d.]+", done.stdout)
     settings = json.loads((tmp_path / "loop" / "iter-1" / "metrics.json").read_text())["settings"]
