@@ -602,3 +602,12 @@ def test_the_benchmarks_bare_update_moves_the_online_networks_only():
         changed = any(not torch.equal(before[name][k], v) for k, v in net.state_dict().items())
         assert changed == (name in ("policy", "critic")), name
     assert _thread_counts()[0] == 1 and _thread_counts() == list(range(1, len(_thread_counts()) + 1))
+
+
+def test_the_benchmark_takes_more_threads_only_when_clearly_faster():
+    from learner.d4pg.bench import _best_count
+
+    assert _best_count({1: 10.0, 2: 12.0}) == 1  # a tie in a quiet moment is not worth the risk
+    assert _best_count({1: 10.0, 2: 15.0}) == 2
+    assert _best_count({1: 10.0, 2: 13.0, 3: 20.0, 4: 21.0}) == 3
+    assert _best_count({2: 5.0}) == 2
