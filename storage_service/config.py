@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from storage_service.assembler import PartialLimits
 from wire.bus import BusConfig
 from wire.messages import check_identifier
 
@@ -27,6 +28,12 @@ class StorageConfig:
     """Threads making ready episodes durable (zstd, file writes and fsync release the GIL)."""
     poll_timeout_s: float = 0.2
     """Longest a loop step waits for a message, so a stop request is noticed."""
+    max_episode_bytes: int = PartialLimits.max_episode_bytes
+    """Encoded bytes one episode may hold in memory before its end; a batch over it is refused."""
+    max_partial_bytes: int = PartialLimits.max_total_bytes
+    """Encoded bytes all partial episodes may hold together; beyond it the quietest are recorded incomplete."""
+    max_batches_per_episode: int = PartialLimits.max_batches
+    """Batches one episode may have; an end declaring more is rejected."""
 
     def __post_init__(self) -> None:
         check_identifier("storage_id", self.storage_id)
@@ -35,10 +42,16 @@ class StorageConfig:
             raise ValueError("incomplete_after_s and poll_timeout_s must be positive")
         if not 1 <= self.commit_threads <= 16:
             raise ValueError("commit_threads must be in [1, 16]")
+        self.partial_limits  # validates the three limits
         if self.queue_size < 1:
             raise ValueError("queue_size must be >= 1")
         if self.db_url is not None and not self.db_url.startswith(("sqlite:///", "postgresql://", "postgres://")):
             raise ValueError(f"db_url must be sqlite:///PATH or postgresql://..., got {self.db_url!r}")
+
+    @property
+    def partial_limits(self) -> PartialLimits:
+        return PartialLimits(max_episode_bytes=self.max_episode_bytes, max_batches=self.max_batches_per_episode,
+                             max_total_bytes=self.max_partial_bytes)
 
     @property
     def episodes_dir(self) -> Path:

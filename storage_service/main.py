@@ -22,13 +22,22 @@ def add_parser(subparsers) -> None:
     p.add_argument("--storage-id", default="storage-0")
     p.add_argument("--incomplete-after-s", type=float, default=120.0,
                    help="record an episode whose actor went quiet this long as incomplete")
+    limits = p.add_argument_group("limits on what hostile or broken senders can hold (docs/STORAGE.md)")
+    limits.add_argument("--max-episode-bytes", type=int, default=StorageConfig.max_episode_bytes,
+                        help="encoded bytes one episode may hold before its end (default %(default)s)")
+    limits.add_argument("--max-partial-bytes", type=int, default=StorageConfig.max_partial_bytes,
+                        help="encoded bytes all partial episodes may hold together (default %(default)s)")
+    limits.add_argument("--max-batches-per-episode", type=int, default=StorageConfig.max_batches_per_episode,
+                        help="batches one episode may have (default %(default)s)")
     add_bus_arguments(p, listen_by_default=True)
     p.set_defaults(func=main)
 
 
 def main(args: argparse.Namespace) -> int:
     config = StorageConfig(bus=bus_config(args), data_dir=args.data_dir, db_url=args.db, storage_id=args.storage_id,
-                           incomplete_after_s=args.incomplete_after_s)
+                           incomplete_after_s=args.incomplete_after_s, max_episode_bytes=args.max_episode_bytes,
+                           max_partial_bytes=args.max_partial_bytes,
+                           max_batches_per_episode=args.max_batches_per_episode)
     stop = stop_event_on_signals()
     metadata = open_metadata(config.db_url, config.data_dir)
     try:

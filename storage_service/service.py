@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from storage_service.assembler import EpisodeAssembler, ReadyEpisode
+from storage_service.assembler import EpisodeAssembler, EpisodeRejected, Partial, ReadyEpisode
 from storage_service.batch_server import BatchServer
 from storage_service.config import StorageConfig
 from storage_service.metadata import EpisodeRow, MetadataStore
@@ -81,7 +81,7 @@ class StorageService:
         self.session = session
         self.metadata = metadata
         self.keys = Keys(config.bus.namespace)
-        self.assembler = EpisodeAssembler()
+        self.assembler = EpisodeAssembler(limits=config.partial_limits)
         self.stats: collections.Counter[str] = collections.Counter()
         self._stats_lock = threading.Lock()
         self.rejections: collections.Counter[str] = collections.Counter()
@@ -201,7 +201,7 @@ class StorageService:
             stats = dict(self.stats)
             rejections = dict(self.rejections)
         return {**stats, "rejected_by_reason": rejections, "partial_episodes": len(self.assembler),
-                "inbox": self._inbox.qsize()}
+                "partial_bytes": self.assembler.nbytes, "inbox": self._inbox.qsize()}
 
     # --- the ingest loop ------------------------------------------------------------------------------
     def step(self) -> bool:
@@ -271,10 +271,17 @@ class StorageService:
             return
         try:
             ready = self.assembler.add(where.actor_id, msg, len(payload))
-        except WireError as e:
+        except EpisodeRejected as e:  # it can never be stored: the actor is told, and stops resending
             self._reject(key, e, payload, episode_id=where.episode_id)
-            self.assembler.discard(where.episode_id)
+            self._reject_episode(where.actor_id, where.episode_id, e)
             return
+        except WireError as e:  # this message alone is refused; what was accepted of the episode stays
+            self._reject(key, e, payload, episode_id=where.episode_id)
+            return
+        finally:
+            for partial in self.assembler.evicted():  # made room within max_partial_bytes
+                self._count("evicted_partials")
+                self._expire(partial, "evicted to keep partial episodes within max_partial_bytes")
         if ready is not None:
             self._in_commit.add(ready.start.episode_id)
             self._commits.put((where.actor_id, ready))
@@ -309,6 +316,7 @@ class StorageService:
         except WireError as e:  # inconsistent episode: nothing written
             writer.abort()
             self._reject(self.keys.episode_end(actor_id, episode_id), e, b"", episode_id=episode_id)
+            self._reject_episode(actor_id, episode_id, e)
             return
         self._fault("after_file")
         row = EpisodeRow.from_messages(
@@ -334,9 +342,18 @@ class StorageService:
             log.warning("storage: fault injection: SIGKILL at %s", point)
             os.kill(os.getpid(), signal.SIGKILL)
 
-    def _ack(self, actor_id: str, episode_id: str, status: AckStatus) -> None:
-        ack = Ack(episode_id=episode_id, status=status, stored_time_ns=time.time_ns())
+    def _ack(self, actor_id: str, episode_id: str, status: AckStatus, detail: str = "") -> None:
+        ack = Ack(episode_id=episode_id, status=status, detail=detail[:4096], stored_time_ns=time.time_ns())
         put_data(self.session, self.keys.ack(actor_id, episode_id), codec.encode(ack))
+
+    def _reject_episode(self, actor_id: str, episode_id: str, error: WireError) -> None:
+        """An episode that can never be stored from these bytes: a `rejected` Ack saying why.
+
+        Nothing of it is kept; a resend is judged afresh (and, being the same bytes, earns the same Ack).
+        """
+        self._count("episodes_rejected")
+        log.warning("storage: %s", error)
+        self._ack(actor_id, episode_id, AckStatus.REJECTED, str(error))
 
     def _reject(self, key: str, error: WireError, payload: bytes, episode_id: str = "") -> None:
         self._count("rejected", 1)
@@ -350,17 +367,20 @@ class StorageService:
     def expire_stale(self) -> None:
         """Record partial episodes whose actor went quiet as incomplete (a later resend completes them)."""
         for partial in self.assembler.stale(self.config.incomplete_after_s):
-            if partial.start is None:
-                log.warning("storage: dropping %d batches of episode %s: its start never arrived",
-                            len(partial.batches), partial.episode_id)
-                self._count("dropped_partials", 1)
-                continue
-            row = EpisodeRow.from_messages(partial.start, None, file_path="", file_bytes=0, complete=False,
-                                           stored_time_ns=time.time_ns())
-            self.metadata.record_episode(row)
-            self._count("recorded_incomplete", 1)
-            log.warning("storage: episode %s went quiet with %d batches; recorded incomplete",
-                        partial.episode_id, len(partial.batches))
+            self._expire(partial, "went quiet")
+
+    def _expire(self, partial: Partial, why: str) -> None:
+        if partial.start is None:
+            log.warning("storage: dropping %d batches of episode %s (%s): its start never arrived",
+                        len(partial.batches), partial.episode_id, why)
+            self._count("dropped_partials", 1)
+            return
+        row = EpisodeRow.from_messages(partial.start, None, file_path="", file_bytes=0, complete=False,
+                                       stored_time_ns=time.time_ns())
+        self.metadata.record_episode(row)
+        self._count("recorded_incomplete", 1)
+        log.warning("storage: episode %s %s with %d batches; recorded incomplete",
+                    partial.episode_id, why, len(partial.batches))
 
     def close(self) -> None:
         for _ in self._committers:

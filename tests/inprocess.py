@@ -53,10 +53,11 @@ def _wait_until_visible(session: zenoh.Session, keys: Keys, deadline_s: float) -
 
 
 @contextmanager
-def running_storage(data_dir: Path, port: int, namespace: str) -> Iterator[RunningStorage]:
+def running_storage(data_dir: Path, port: int, namespace: str, **config_changes) -> Iterator[RunningStorage]:
+    """`config_changes`: StorageConfig fields other than bus and data_dir (limits, timeouts)."""
     storage_bus = BusConfig.loopback(port, namespace=namespace)
     client_bus = BusConfig.loopback(port, listen=False, namespace=namespace)
-    config = StorageConfig(bus=storage_bus, data_dir=data_dir)
+    config = StorageConfig(bus=storage_bus, data_dir=data_dir, **config_changes)
     stop = threading.Event()
     with open_session(storage_bus) as storage_session, open_session(client_bus) as client_session:
         metadata = open_metadata(None, config.data_dir)

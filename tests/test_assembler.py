@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from storage_service.assembler import EpisodeAssembler
+from storage_service.assembler import EpisodeAssembler, EpisodeRejected, PartialLimits
 from tests import samples
 from wire.errors import WireError
 from wire.messages import EndReason
@@ -86,3 +86,51 @@ def test_stale_partials_expire_oldest_first():
     assert [p.episode_id for p in expired] == [samples.episode_id(10), samples.episode_id(11)]
     now[0] = 200.0
     assert len(a.stale(older_than_s=100)) == 2 and len(a) == 0
+
+
+def test_a_refused_batch_keeps_the_start_and_a_good_copy_completes_the_episode():
+    a, eid = EpisodeAssembler(), samples.episode_id(20)
+    start, batches, end = _messages(eid, n_batches=2)
+    a.add("actor-0", start)
+    with pytest.raises(WireError) as info:
+        a.add("actor-0", samples.batch(eid=eid, first_step=0, action=batches[0].action[:, :6]))
+    assert not isinstance(info.value, EpisodeRejected) and eid in a
+    a.add("actor-0", batches[1])
+    a.add("actor-0", batches[0])
+    ready = a.add("actor-0", end)
+    assert ready is not None and ready.complete and len(a) == 0 and a.nbytes == 0
+
+
+def test_an_end_with_only_refused_batches_missing_rejects_the_episode():
+    a, eid = EpisodeAssembler(), samples.episode_id(21)
+    start, batches, end = _messages(eid, n_batches=2)
+    a.add("actor-0", start)
+    a.add("actor-0", batches[0], 100)
+    with pytest.raises(WireError):
+        a.add("actor-0", samples.batch(eid=eid, first_step=4, last=True, action=batches[1].action[:, :6]))
+    with pytest.raises(EpisodeRejected, match="batch 1 refused"):
+        a.add("actor-0", end)
+    assert eid not in a and a.nbytes == 0
+
+
+def test_batches_beyond_the_end_or_the_cap_are_refused_and_too_many_declared_rejected():
+    a, eid = EpisodeAssembler(limits=PartialLimits(max_batches=8)), samples.episode_id(22)
+    a.add("actor-0", samples.start(eid=eid))
+    with pytest.raises(WireError, match="max_batches_per_episode"):
+        a.add("actor-0", samples.batch(eid=eid, first_step=32))  # index 8
+    a.add("actor-0", samples.end(eid=eid, num_steps=8, num_batches=2))
+    with pytest.raises(WireError, match="beyond the end"):
+        a.add("actor-0", samples.batch(eid=eid, first_step=8))
+    with pytest.raises(EpisodeRejected, match="declares 9 batches"):
+        a.add("actor-0", samples.end(eid=eid, num_steps=36, num_batches=9))
+
+
+def test_total_bytes_evict_the_quietest_partial_episodes():
+    now = [0.0]
+    a = EpisodeAssembler(limits=PartialLimits(max_episode_bytes=2048, max_total_bytes=4096), clock=lambda: now[0])
+    for i in range(3):
+        now[0] = float(i)
+        a.add("actor-0", samples.batch(eid=samples.episode_id(30 + i)), 2000)
+    assert a.nbytes <= 4096
+    assert [p.episode_id for p in a.evicted()] == [samples.episode_id(30)]
+    assert a.evicted() == [] and len(a) == 2
