@@ -177,6 +177,12 @@ def test_train_smoke_writes_metrics_curve_and_checkpoint(store, tmp_path):
     assert png.startswith(b"\x89PNG") and struct.unpack(">II", png[16:24]) == (2 * 434 + 14, 268)  # IHDR width, height
     assert (tmp_path / "run" / "checkpoint").is_dir()
     assert experiment.main(["table", str(tmp_path / "run")]) == 0
+    # the policy file runs where any policy runs, and names its config (the BC weight included)
+    from actors.policies.agent import AgentPolicy
+
+    agent = AgentPolicy.from_file(str(tmp_path / "run" / "policy.safetensors"))
+    assert agent.version == 2 and agent.settings()["config"]["bc_alpha"] == 0.0
+    assert agent.settings()["config"]["torso_dim"] == settings.torso_dim
 
 
 def test_held_actions_are_zero_in_training_and_on_actors():

@@ -93,6 +93,12 @@ def test_the_iterate_script_runs_one_turn_of_the_loop(tmp_path):
     rows = c.rows("SELECT policy_name, policy_version, count(*) FROM episodes WHERE episode_type IN "
                   "('agent', 'intervention') GROUP BY 1, 2")
     assert rows == [("loop-1", 3, 2)]  # served at the run's 3 updates, deployed with the simulated intervener
+    (generation,) = [json.loads(line) for line in (tmp_path / "loop" / "generations.jsonl").read_text().splitlines()]
+    assert generation["generation"] == 1 and generation["deploy"] == "intervene" and generation["updates"] == 3
+    assert generation["trained_on"]["episodes"] == 3 and generation["collected"]["episodes"] == 2
+    assert generation["collected"]["steps"] > 0 and generation["reward_model_after"] == {"version": 2, "sketches": 10}
+    assert generation["final"].keys() == {"normal", "hard", "unseen"}
+    assert 0 < generation["wall_s"]["train"] <= generation["wall_s"]["generation"]
     settings = c.rows("SELECT DISTINCT policy_config_json FROM episodes WHERE policy_name = 'loop-1'")
     assert [json.loads(s)["intervener"] for (s,) in settings] == ["simulated"]
     sketched = c.rows("SELECT e.episode_type = 'scripted', count(*) FROM reward_sketches s JOIN episodes e "

@@ -16,6 +16,8 @@ sets' 10 fixed conditions each (in process, not streamed to NES). Writes to `--o
   metrics.json   settings, store contents, the learning curve, final success per set, timings
   curve.png      success on the normal set (black) and Q of the data (blue) and of the policy (red) / v_max
   checkpoint/    the final learner checkpoint (learner.d4pg.checkpoint)
+  policy.safetensors  the final policy as the learner broadcasts it (its config, BC weight included, in
+                 the metadata): `flywheel run-episodes --policy file:<run>/policy.safetensors` runs it
 
 Ablations (Table II, docs/LEARNER.md): `full` (75% all of NES / 25% the task's episodes, categorical
 critic), `task_only` (only the task's own non-random_watcher episodes), `no_random_watcher` (every task,
@@ -381,6 +383,7 @@ def train(s: RunSettings, data_dir: Path, out: Path, eval_every: int, eval_repea
     final = evaluate_sets(learner, s.task, EVAL_SETS, repeats=eval_repeats, conditions=eval_conditions)
     timings["eval"] += time.perf_counter() - t
     save_checkpoint(out / "checkpoint", learner, keep=1)
+    (out / "policy.safetensors").write_bytes(policy_to_safetensors(learner))
     write_png(out / "curve.png", curve_image([curve], s.steps, s.v_max))
     summary = {
         "command": " ".join(["python -m learner.experiments.d4pg", *sys.argv[1:]]),

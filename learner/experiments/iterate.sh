@@ -15,6 +15,8 @@
 # 3. sketch and annotate: `flywheel oracle-sketch` sketches SKETCH of this iteration's episodes (2 simulated
 #    annotators each), `flywheel reward` retrains TASK's reward model once RETRAIN new sketches are in and
 #    annotates every stored episode with the newest model; the phase ends when no episode lacks it.
+# Each generation appends one JSON line to OUT/generations.jsonl (store size, updates, evaluation, what it collected,
+# the reward model after it, wall times).
 # The store then holds the agent's episodes (episode_type 'agent' or 'intervention', policy version = the run's updates),
 # and iteration k + 1 trains on all of it. TRAIN_FLAGS are passed to every training run, and TASK_FILTER (an SQL
 # condition, e.g. "task = 'lift_green' AND complete AND episode_type <> 'random_watcher'") as its --task-filter.
@@ -58,11 +60,14 @@ unannotated() {  # complete episodes without an annotation by TASK's newest rewa
 
 for k in $(seq "$FIRST" "$ITERATIONS"); do
   run="$OUT/iter-$k"
+  began=$SECONDS
+  store_before=$(query "SELECT count(*) || '|' || sum(num_steps) FROM episodes WHERE complete")
   echo "== iteration $k: train on $(query "SELECT count(*) || ' episodes, ' || sum(num_steps) || ' steps' FROM episodes WHERE complete")"
   # shellcheck disable=SC2086
   nice -n 10 "$PY" -m learner.experiments.d4pg train --data-dir "$STORE" --task "$TASK" --ablation full --steps "$STEPS" \
     --eval-every 1000 --seed 0 $TRAIN_FLAGS ${TASK_FILTER:+--task-filter "$TASK_FILTER"} --out "$run" >"$run.log" 2>&1
   tail -n 3 "$run.log"
+  trained=$SECONDS
 
   rm -rf "$run/serve"; cp -r "$run/checkpoint" "$run/serve"
   nice -n 10 "$FW" --log-level WARNING storage --data-dir "$STORE" --listen "tcp/127.0.0.1:$PORT" --namespace "$NS" \
@@ -100,9 +105,25 @@ for k in $(seq "$FIRST" "$ITERATIONS"); do
     alive; sleep 5
   done
   cleanup; wait || true; PIDS=()
-  query "SELECT 'iteration $k agent episodes: ' || count(*) || ' (' || sum(episode_type = 'intervention') ||
-    ' with interventions), env success ' || round(avg(env_success), 2)
-    FROM episodes WHERE episode_type IN ('agent', 'intervention') AND policy_name LIKE '%loop-$k'"
+  deployed=$(query "SELECT count(*) || '|' || sum(episode_type = 'intervention') || '|' || round(avg(env_success), 3) ||
+    '|' || sum(num_steps) FROM episodes WHERE episode_type IN ('agent', 'intervention') AND policy_name LIKE '%loop-$k'")
+  echo "iteration $k agent episodes, with interventions, env success, steps: $deployed"
+  model=$(query "SELECT max(version) || '|' || max(num_sketches) FROM reward_models WHERE task = '$TASK'")
+  # one JSON line per generation: what it trained on, what it collected, its evaluation, its wall time
+  "$PY" - "$run/metrics.json" "$k" "$store_before" "$deployed" "$model" $((trained - began)) $((SECONDS - began)) \
+    "$DEPLOY" >>"$OUT/generations.jsonl" <<'PYEOF'
+import json, sys
+m = json.load(open(sys.argv[1]))
+k, store, deployed, model = sys.argv[2], sys.argv[3].split("|"), sys.argv[4].split("|"), sys.argv[5].split("|")
+print(json.dumps({"generation": int(k), "deploy": sys.argv[8], "trained_on": {"episodes": int(store[0]), "steps": int(store[1])},
+    "updates": m["settings"]["steps"], "final": {s: m["final"][s]["success"] for s in m["final"]},
+    "curve_normal": [[p["step"], p["normal"]] for p in m["curve"]], "q_data_final": m["curve"][-1].get("q_mean"),
+    "q_policy_final": m["curve"][-1].get("q_policy_mean"),
+    "collected": {"episodes": int(deployed[0]), "with_interventions": int(deployed[1] or 0),
+                  "env_success": float(deployed[2] or 0), "steps": int(deployed[3] or 0)},
+    "reward_model_after": {"version": int(model[0]), "sketches": int(model[1])},
+    "wall_s": {"train": int(sys.argv[6]), "generation": int(sys.argv[7])}, "train_timings_s": m["timings_s"]}))
+PYEOF
 done
 for k in $(seq "$FIRST" "$ITERATIONS"); do  # one line per iteration: its training run's final success and mean Q
   "$PY" -c "import json, sys; m = json.load(open(sys.argv[1])); f = m['final']
