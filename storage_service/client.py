@@ -37,8 +37,9 @@ class NesReader:
         self.data_dir = Path(data_dir)
         self.metadata = open_metadata(db_url, self.data_dir)
 
-    def query(self, sql: str, params: Sequence = (), max_rows: int = 10_000) -> QueryResult:
-        return self.metadata.query(sql, params, max_rows=max_rows)
+    def query(self, sql: str, params: Sequence = (), max_rows: int = 10_000, max_bytes: int | None = None) -> QueryResult:
+        """Rows of a read-only query; `truncated` says if `max_rows` or `max_bytes` cut them."""
+        return self.metadata.query(sql, params, max_rows=max_rows, max_bytes=max_bytes)
 
     def episodes(self, sql: str, params: Sequence = (), max_rows: int = 10_000) -> Iterator[StoredEpisode]:
         """The episodes whose ids the query's `episode_id` column returns, in its order."""

@@ -34,6 +34,12 @@ class StorageConfig:
     """Encoded bytes all partial episodes may hold together; beyond it the quietest are recorded incomplete."""
     max_batches_per_episode: int = PartialLimits.max_batches
     """Batches one episode may have; an end declaring more is rejected."""
+    query_threads: int = 4
+    """NES queries answered at once, each on its own read-only connection; up to 4x more wait their turn."""
+    query_timeout_s: float = 10.0
+    """A query running longer is cancelled and answered with a QueryTimeout error."""
+    max_reply_bytes: int = 16 << 20
+    """Most bytes of one nes/query reply; rows beyond are cut and the reply says `truncated`."""
 
     def __post_init__(self) -> None:
         check_identifier("storage_id", self.storage_id)
@@ -42,6 +48,10 @@ class StorageConfig:
             raise ValueError("incomplete_after_s and poll_timeout_s must be positive")
         if not 1 <= self.commit_threads <= 16:
             raise ValueError("commit_threads must be in [1, 16]")
+        if not 1 <= self.query_threads <= 64 or self.query_timeout_s <= 0:
+            raise ValueError("query_threads must be in [1, 64] and query_timeout_s positive")
+        if not 1024 <= self.max_reply_bytes <= 1 << 30:
+            raise ValueError("max_reply_bytes must be in [1024, 2^30]")
         self.partial_limits  # validates the three limits
         if self.queue_size < 1:
             raise ValueError("queue_size must be >= 1")

@@ -7,8 +7,7 @@ import logging
 
 from wire.cli import add_bus_arguments, bus_config, stop_event_on_signals
 from storage_service.config import StorageConfig
-from storage_service.metadata import open_metadata
-from storage_service.service import StorageService
+from storage_service.service import StorageService, open_store
 from wire.bus import open_session
 
 log = logging.getLogger(__name__)
@@ -29,6 +28,13 @@ def add_parser(subparsers) -> None:
                         help="encoded bytes all partial episodes may hold together (default %(default)s)")
     limits.add_argument("--max-batches-per-episode", type=int, default=StorageConfig.max_batches_per_episode,
                         help="batches one episode may have (default %(default)s)")
+    queries = p.add_argument_group("NES queries over the bus")
+    queries.add_argument("--query-threads", type=int, default=StorageConfig.query_threads,
+                         help="queries answered at once, each on its own read-only connection (default %(default)s)")
+    queries.add_argument("--query-timeout-s", type=float, default=StorageConfig.query_timeout_s,
+                         help="cancel a query running longer (default %(default)s)")
+    queries.add_argument("--max-reply-bytes", type=int, default=StorageConfig.max_reply_bytes,
+                         help="most bytes of one query reply; rows beyond are cut, `truncated` set (default %(default)s)")
     add_bus_arguments(p, listen_by_default=True)
     p.set_defaults(func=main)
 
@@ -37,9 +43,10 @@ def main(args: argparse.Namespace) -> int:
     config = StorageConfig(bus=bus_config(args), data_dir=args.data_dir, db_url=args.db, storage_id=args.storage_id,
                            incomplete_after_s=args.incomplete_after_s, max_episode_bytes=args.max_episode_bytes,
                            max_partial_bytes=args.max_partial_bytes,
-                           max_batches_per_episode=args.max_batches_per_episode)
+                           max_batches_per_episode=args.max_batches_per_episode, query_threads=args.query_threads,
+                           query_timeout_s=args.query_timeout_s, max_reply_bytes=args.max_reply_bytes)
     stop = stop_event_on_signals()
-    metadata = open_metadata(config.db_url, config.data_dir)
+    metadata = open_store(config)
     try:
         with open_session(config.bus) as session:
             service = StorageService(config, session, metadata)

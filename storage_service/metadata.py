@@ -30,6 +30,7 @@ import numpy as np
 from storage_service.readonly import (
     PostgresReader,
     QueryError,
+    ReaderPool,
     QueryResult,
     QueryTimeout,
     ReadOnlyViolation,
@@ -185,7 +186,7 @@ def _pack(values: np.ndarray, name: str, *, unit_interval: bool) -> bytes:
 class _SqliteBackend:
     dialect = SQLITE
 
-    def __init__(self, path: Path, *, busy_timeout_ms: int, query_timeout_s: float):
+    def __init__(self, path: Path, *, busy_timeout_ms: int, query_timeout_s: float, readers: int, reader_wait_s: float):
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
         self.busy_timeout_ms = busy_timeout_ms
@@ -197,8 +198,8 @@ class _SqliteBackend:
         self.conn.execute("PRAGMA synchronous = FULL")  # fsync the WAL on every commit
         self.conn.execute("PRAGMA foreign_keys = ON")
         self.lock = threading.Lock()
-        self.reader_lock = threading.Lock()
-        self._reader: SqliteReader | None = None
+        # Their own connections: queries do not hold up episode commits, nor each other.
+        self.readers = ReaderPool(lambda: SqliteReader(path, query_timeout_s, busy_timeout_ms), readers, reader_wait_s)
 
     @contextmanager
     def transaction(self, exclusive: bool = False) -> Iterator[Execute]:
@@ -221,11 +222,8 @@ class _SqliteBackend:
         with self.transaction():
             self.conn.executemany(sql, rows)
 
-    def read(self, sql: str, params: tuple, max_rows: int) -> QueryResult:
-        with self.reader_lock:  # its own connection: queries do not hold up episode commits
-            if self._reader is None:
-                self._reader = SqliteReader(self.path, self.query_timeout_s, self.busy_timeout_ms)
-            return self._reader.execute(sql, params, max_rows)
+    def read(self, sql: str, params: tuple, max_rows: int, max_bytes: int | None) -> QueryResult:
+        return self.readers.execute(sql, params, max_rows, max_bytes)
 
     def optimize(self) -> None:
         with self.lock:
@@ -237,9 +235,7 @@ class _SqliteBackend:
         return rows == [("ok",)]
 
     def close(self) -> None:
-        with self.reader_lock:
-            if self._reader is not None:
-                self._reader.close()
+        self.readers.close()
         with self.lock:
             self.conn.close()
 
@@ -247,7 +243,8 @@ class _SqliteBackend:
 class _PostgresBackend:
     dialect = POSTGRES
 
-    def __init__(self, url: str, *, query_url: str | None, query_timeout_s: float, connect_timeout_s: float = 5.0):
+    def __init__(self, url: str, *, query_url: str | None, query_timeout_s: float, readers: int, reader_wait_s: float,
+                 connect_timeout_s: float = 5.0):
         import psycopg
 
         try:
@@ -255,8 +252,8 @@ class _PostgresBackend:
         except psycopg.OperationalError as e:
             raise MetadataError(f"cannot connect to PostgreSQL: {str(e).strip().splitlines()[0]}") from None
         self.lock = threading.Lock()
-        self.reader = PostgresReader(query_url or url, query_timeout_s, connect_timeout_s)
-        self.reader_lock = threading.Lock()
+        self.readers = ReaderPool(lambda: PostgresReader(query_url or url, query_timeout_s, connect_timeout_s),
+                                  readers, reader_wait_s)
 
     @contextmanager
     def transaction(self, exclusive: bool = False) -> Iterator[Execute]:
@@ -284,9 +281,8 @@ class _PostgresBackend:
         with self.lock, self.conn.transaction(), self.conn.cursor() as cursor:
             cursor.executemany(POSTGRES.sql(sql), rows)
 
-    def read(self, sql: str, params: tuple, max_rows: int) -> QueryResult:
-        with self.reader_lock:
-            return self.reader.execute(sql, params, max_rows)
+    def read(self, sql: str, params: tuple, max_rows: int, max_bytes: int | None) -> QueryResult:
+        return self.readers.execute(sql, params, max_rows, max_bytes)
 
     def optimize(self) -> None:
         with self.lock:  # autocommit connection: VACUUM cannot run inside a transaction
@@ -299,8 +295,7 @@ class _PostgresBackend:
         return row is not None and row[0] >= 1
 
     def close(self) -> None:
-        with self.reader_lock:
-            self.reader.close()
+        self.readers.close()
         with self.lock:
             self.conn.close()
 
@@ -481,14 +476,17 @@ class MetadataStore:
 
     # -- queries and upkeep
 
-    def query(self, sql: str, params: tuple = (), max_rows: int = 10_000) -> QueryResult:
-        """Run one read-only statement (`?` markers); at most `max_rows` rows come back.
+    def query(self, sql: str, params: tuple = (), max_rows: int = 10_000, max_bytes: int | None = None) -> QueryResult:
+        """Run one read-only statement (`?` markers); at most `max_rows` rows come back, and with
+        `max_bytes`, rows of about that many bytes as JSON at most (`truncated` says if any were cut).
 
-        Raises ReadOnlyViolation for anything that would write, QueryError for bad SQL, QueryTimeout.
+        Concurrent calls run concurrently, each on its own read-only connection (up to `query_readers`).
+        Raises ReadOnlyViolation for anything that would write, QueryError for bad SQL or when every
+        reader stays busy, QueryTimeout.
         """
-        if max_rows < 0:
-            raise ValueError("max_rows must be >= 0")
-        return self._db.read(check_query(sql), tuple(params), max_rows)
+        if max_rows < 0 or (max_bytes is not None and max_bytes < 1):
+            raise ValueError("max_rows must be >= 0 and max_bytes >= 1")
+        return self._db.read(check_query(sql), tuple(params), max_rows, max_bytes)
 
     def integrity_check(self) -> bool:
         return self._db.integrity_check()
@@ -513,23 +511,28 @@ def sqlite_url(path: Path) -> str:
 
 def open_metadata(
     url: str | None, data_dir: Path, *, query_url: str | None = None, query_timeout_s: float = 10.0,
-    busy_timeout_ms: int = 5000, migrations: tuple[Migration, ...] = MIGRATIONS,
+    query_readers: int = 4, reader_wait_s: float | None = None, busy_timeout_ms: int = 5000,
+    migrations: tuple[Migration, ...] = MIGRATIONS,
 ) -> MetadataStore:
     """Open (creating and migrating as needed) the metadata store.
 
     url: None for SQLite at `<data_dir>/nes.sqlite3`; `sqlite:///abs/path`; or `postgresql://...`
     (a `?options=-csearch_path%3Dname` parameter picks the schema). query_url: PostgreSQL only, an
-    optional URL of a SELECT-only role for `query()`.
+    optional URL of a SELECT-only role for `query()`. query_readers: read-only connections, so that
+    many queries run at once (each within query_timeout_s); one more waits up to reader_wait_s
+    (default query_timeout_s) for a free one, then fails "busy".
     """
+    wait_s = query_timeout_s if reader_wait_s is None else reader_wait_s
+    pool = dict(query_timeout_s=query_timeout_s, readers=query_readers, reader_wait_s=wait_s)
     if url is None:
         url = sqlite_url(Path(data_dir) / SQLITE_FILENAME)
     if url.startswith("sqlite:///"):
         path = Path(url.removeprefix("sqlite:///"))
         if not path.is_absolute():
             path = Path("/") / path  # sqlite:///abs/path names /abs/path
-        return MetadataStore(_SqliteBackend(path, busy_timeout_ms=busy_timeout_ms, query_timeout_s=query_timeout_s), migrations)
+        return MetadataStore(_SqliteBackend(path, busy_timeout_ms=busy_timeout_ms, **pool), migrations)
     if url.startswith(("postgresql://", "postgres://")):
-        return MetadataStore(_PostgresBackend(url, query_url=query_url, query_timeout_s=query_timeout_s), migrations)
+        return MetadataStore(_PostgresBackend(url, query_url=query_url, **pool), migrations)
     raise MetadataError(f"unsupported metadata URL {url!r}: use sqlite:///ABSOLUTE/PATH or postgresql://...")
 
 

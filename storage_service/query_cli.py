@@ -22,6 +22,7 @@ from storage_service.metadata import SQLITE_FILENAME, MetadataError, MetadataSto
 
 DB_ENV = "FLYWHEEL_NES_DB"  # default for --db
 FORMATS = ("table", "csv", "json")
+DEFAULT_MAX_BYTES = 64 << 20
 
 
 def _add_store_arguments(p: argparse.ArgumentParser) -> None:
@@ -36,6 +37,8 @@ def add_parsers(subparsers) -> None:
     _add_store_arguments(q)
     q.add_argument("--format", choices=FORMATS, default="table", help="output format (default table)")
     q.add_argument("--max-rows", type=int, default=10_000, help="print at most this many rows (default 10000)")
+    q.add_argument("--max-bytes", type=int, default=DEFAULT_MAX_BYTES,
+                   help="fetch at most about this many bytes of rows, as JSON (default %(default)s)")
     q.set_defaults(func=query_main)
 
     t = subparsers.add_parser("tag", help="add, remove or list an episode's tags")
@@ -73,14 +76,16 @@ def query_main(args: argparse.Namespace, out: TextIO | None = None) -> int:
     out = out or sys.stdout
     try:
         with _open(args) as store:
-            result = store.query(args.sql, max_rows=args.max_rows)
+            result = store.query(args.sql, max_rows=args.max_rows, max_bytes=args.max_bytes)
     except _NoDatabase as e:
         return _fail(str(e), 2)
     except (MetadataError, ValueError) as e:
         return _fail(str(e))
     write_result(result, args.format, out)
     if result.truncated:
-        print(f"warning: output cut at {args.max_rows} rows (--max-rows)", file=sys.stderr)
+        cut = (f"{args.max_rows} rows (--max-rows)" if len(result.rows) == args.max_rows
+               else f"{len(result.rows)} rows, about {args.max_bytes} bytes (--max-bytes)")
+        print(f"warning: truncated: output cut at {cut}", file=sys.stderr)
     return 0
 
 

@@ -16,10 +16,13 @@ Layers, outermost first (each alone stops a write; the outer ones give the clear
 
 from __future__ import annotations
 
+import queue
 import re
 import sqlite3
+import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from decimal import Decimal
 from pathlib import Path
@@ -130,11 +133,36 @@ def _plain(value: object) -> object:
     return value
 
 
-def _result(cursor, max_rows: int, began: float) -> QueryResult:
+FETCH_CHUNK_ROWS = 256
+
+
+def value_bytes(value: object) -> int:
+    """About the bytes `value` takes in a JSON reply (bytes travel as hex); never much less."""
+    if isinstance(value, (bytes, bytearray, memoryview)):
+        return 2 * len(value) + 3
+    if isinstance(value, str):
+        return (len(value) if value.isascii() else 6 * len(value)) + 3
+    return 24
+
+
+def _result(cursor, max_rows: int, began: float, max_bytes: int | None = None) -> QueryResult:
+    """At most `max_rows` rows, and no more than about `max_bytes` of them: fetched a chunk at a
+    time, so a query's result is never held whole before it is cut."""
     columns = [d[0] for d in cursor.description] if cursor.description else []
-    rows = cursor.fetchmany(max_rows + 1) if cursor.description else []
-    truncated = len(rows) > max_rows
-    rows = [tuple(_plain(v) for v in r) for r in rows[:max_rows]]
+    rows: list[tuple] = []
+    truncated, size = False, 2
+    while cursor.description and not truncated:
+        chunk = cursor.fetchmany(min(FETCH_CHUNK_ROWS, max_rows + 1 - len(rows)))
+        if not chunk:
+            break
+        for r in chunk:
+            row = tuple(_plain(v) for v in r)
+            if max_bytes is not None:
+                size += sum(value_bytes(v) for v in row) + 3
+            if len(rows) == max_rows or (max_bytes is not None and size > max_bytes):
+                truncated = True
+                break
+            rows.append(row)
     return QueryResult(columns, rows, truncated, (time.perf_counter() - began) * 1e3)
 
 
@@ -162,6 +190,7 @@ class SqliteReader:
         self._deadline = 0.0
         self.conn.set_authorizer(self._authorize)
         self.conn.set_progress_handler(self._progress, 10_000)  # called every 10k VM instructions
+        self._default_length_limit = self.conn.getlimit(sqlite3.SQLITE_LIMIT_LENGTH)
 
     def _authorize(self, action: int, arg1, arg2, db_name, trigger) -> int:
         if action in _SQLITE_READ_ACTIONS and not (action == sqlite3.SQLITE_FUNCTION and (arg2 or "").lower() in _SQLITE_DENIED_FUNCTIONS):
@@ -172,15 +201,20 @@ class SqliteReader:
     def _progress(self) -> int:
         return 1 if time.monotonic() > self._deadline else 0  # nonzero interrupts the statement
 
-    def execute(self, sql: str, params: tuple, max_rows: int) -> QueryResult:
-        """Run one statement (already `check_query`-ed or not: this connection cannot write either way)."""
+    def execute(self, sql: str, params: tuple, max_rows: int, max_bytes: int | None = None) -> QueryResult:
+        """Run one statement (already `check_query`-ed or not: this connection cannot write either way).
+
+        With `max_bytes`, no string or blob the query makes or reads may be longer (SQLite's length
+        limit), so a query such as `SELECT zeroblob(1e9)` fails before it allocates.
+        """
         self._denied = None
         began = time.perf_counter()
         self._deadline = time.monotonic() + self.timeout_s
+        self.conn.setlimit(sqlite3.SQLITE_LIMIT_LENGTH, max(1024, max_bytes) if max_bytes else self._default_length_limit)
         cursor = self.conn.cursor()
         try:
             cursor.execute(sql, tuple(params))
-            return _result(cursor, max_rows, began)
+            return _result(cursor, max_rows, began, max_bytes)
         except (sqlite3.Warning, sqlite3.DatabaseError) as e:
             if "one statement" in str(e):
                 raise ReadOnlyViolation("read-only query: only one statement is allowed") from None
@@ -191,6 +225,8 @@ class SqliteReader:
                 raise QueryTimeout(f"query ran past {self.timeout_s:g} s and was cancelled") from None
             if "readonly" in msg or "read-only" in msg or "query_only" in msg:
                 raise ReadOnlyViolation(f"read-only query: {msg}") from None
+            if "too big" in msg and max_bytes:
+                raise QueryError(f"{msg}: a value would exceed the reply's {max_bytes} bytes") from None
             raise QueryError(msg) from None
         except (sqlite3.ProgrammingError, ValueError, OverflowError) as e:
             raise QueryError(str(e)) from None
@@ -226,7 +262,7 @@ class PostgresReader:
             self.conn = conn
         return self.conn
 
-    def execute(self, sql: str, params: tuple, max_rows: int) -> QueryResult:
+    def execute(self, sql: str, params: tuple, max_rows: int, max_bytes: int | None = None) -> QueryResult:
         import psycopg
 
         try:
@@ -238,7 +274,7 @@ class PostgresReader:
             with conn.cursor() as cursor:
                 # prepare=True: the extended protocol, where the server refuses a second statement.
                 cursor.execute(to_pyformat(sql) if params else sql, tuple(params) if params else None, prepare=True)
-                return _result(cursor, max_rows, began)
+                return _result(cursor, max_rows, began, max_bytes)
         except psycopg.errors.QueryCanceled:
             raise QueryTimeout(f"query ran past {self.timeout_s:g} s and was cancelled") from None
         except psycopg.Error as e:
@@ -261,6 +297,61 @@ class PostgresReader:
     def close(self) -> None:
         if self.conn is not None:
             self.conn.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# concurrency: a few readers, each running one query at a time
+
+
+class ReaderPool:
+    """Up to `size` read-only connections, opened on first need; concurrent queries each get their own.
+
+    A query that finds all `size` busy waits at most `wait_s` for one, then fails with "busy" (the
+    readers' own time limits bound how long that can last). Thread-safe.
+    """
+
+    def __init__(self, open_reader: Callable[[], SqliteReader | PostgresReader], size: int, wait_s: float):
+        if size < 1:
+            raise ValueError("query_readers must be >= 1")
+        self._open = open_reader
+        self.size = size
+        self.wait_s = wait_s
+        self._slots = threading.BoundedSemaphore(size)
+        self._idle: queue.LifoQueue = queue.LifoQueue()  # the most recently used first: warm caches
+        self._opened: list = []
+        self._lock = threading.Lock()
+        self._closed = False
+
+    @contextmanager
+    def reader(self) -> Iterator[SqliteReader | PostgresReader]:
+        if not self._slots.acquire(timeout=self.wait_s):
+            raise QueryError(f"busy: {self.size} queries are running; none finished within {self.wait_s:g} s, try again")
+        try:
+            try:
+                reader = self._idle.get_nowait()
+            except queue.Empty:
+                with self._lock:
+                    if self._closed:
+                        raise QueryError("the store is closed") from None
+                    reader = self._open()
+                    self._opened.append(reader)
+            try:
+                yield reader
+            finally:
+                self._idle.put(reader)
+        finally:
+            self._slots.release()
+
+    def execute(self, sql: str, params: tuple, max_rows: int, max_bytes: int | None = None) -> QueryResult:
+        with self.reader() as reader:
+            return reader.execute(sql, params, max_rows, max_bytes)
+
+    def close(self) -> None:
+        with self._lock:
+            self._closed = True
+            opened, self._opened = self._opened, []
+        for reader in opened:
+            reader.close()
 
 
 def _first_line(e: Exception) -> str:

@@ -19,6 +19,7 @@ import queue
 import signal
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -27,12 +28,13 @@ import zenoh
 from storage_service.assembler import EpisodeAssembler, EpisodeRejected, Partial, ReadyEpisode
 from storage_service.batch_server import BatchServer
 from storage_service.config import StorageConfig
-from storage_service.metadata import EpisodeRow, MetadataStore
+from storage_service.metadata import EpisodeRow, MetadataStore, open_metadata
 from wire import codec
 from wire.bus import put_data
 from wire.episode_file import EpisodeFileWriter
 from wire.errors import WireError
 from wire.keys import Keys
+from wire.nes import encode_query_reply
 from wire.messages import (
     EPISODE_ID_RE,
     Ack,
@@ -55,10 +57,6 @@ MAX_QUERY_ROWS = 100_000
 RECENT_IDS = 4096  # episode ids known complete, kept in memory to answer resends without a query
 
 
-def _json_value(value):
-    return value.hex() if isinstance(value, (bytes, bytearray, memoryview)) else str(value)
-
-
 def episode_path(episodes_dir: Path, episode_id: str) -> Path:
     """Where an episode's file lives: sharded by the id's first two hex digits."""
     return episodes_dir / episode_id[:2] / f"{episode_id}.mcap"
@@ -71,6 +69,12 @@ def remove_temporary_files(episodes_dir: Path) -> int:
         tmp.unlink(missing_ok=True)
         removed += 1
     return removed
+
+
+def open_store(config: StorageConfig) -> MetadataStore:
+    """The metadata store as `config` says: enough read-only connections for every query thread."""
+    return open_metadata(config.db_url, config.data_dir, query_timeout_s=config.query_timeout_s,
+                         query_readers=config.query_threads + 1)
 
 
 class StorageService:
@@ -104,6 +108,9 @@ class StorageService:
                             for i in range(config.commit_threads)]
         for t in self._committers:
             t.start()
+        self._query_workers = ThreadPoolExecutor(config.query_threads, thread_name_prefix="storage-query")
+        self._query_backlog = 5 * config.query_threads  # running + waiting; beyond, a query is refused "busy"
+        self._query_slots = threading.BoundedSemaphore(self._query_backlog)
         self._sub = session.declare_subscriber(self.keys.all_episodes(), self._on_sample)
         self._status = session.declare_queryable(self.keys.status("storage", config.storage_id), self._on_status)
         self._nes_query = session.declare_queryable(self.keys.nes_query(), self._on_nes_query)
@@ -122,21 +129,47 @@ class StorageService:
         query.reply(self.keys.status("storage", self.config.storage_id), json.dumps(self.status()).encode())  # its own key: who answers a wildcard
 
     def _on_nes_query(self, query: zenoh.Query) -> None:
-        """Read-only SQL for remote tools: JSON {"sql", "params", "max_rows"} in, {"columns", "rows"} out."""
+        # Zenoh runs a link's callbacks one at a time: answering here would make every query (and the
+        # rest of that link's traffic) wait behind a slow one. A worker answers; the query stays open.
+        if not self._query_slots.acquire(blocking=False):
+            self._count("queries_refused")
+            query.reply_err(f"busy: {self._query_backlog} queries running or waiting; try again".encode())
+            query.drop()
+            return
+        try:
+            self._query_workers.submit(self._answer_query, query)
+        except RuntimeError:  # shutting down
+            self._query_slots.release()
+            query.reply_err(b"storage is stopping")
+            query.drop()
+
+    def _answer_query(self, query: zenoh.Query) -> None:
+        """Read-only SQL for remote tools: JSON {"sql", "params", "max_rows", "max_bytes"} in,
+        {"columns", "rows", "truncated"} of at most max_reply_bytes out (docs/PROTOCOL.md)."""
+        self._count("queries_running")
         try:
             request = json.loads(query.payload.to_bytes()) if query.payload is not None else None
             if not isinstance(request, dict) or not isinstance(request.get("sql"), str):
                 raise ValueError('the query payload must be JSON {"sql": "...", "params": [...]}')
             params = request.get("params", [])
             max_rows = request.get("max_rows", 10_000)
+            max_bytes = request.get("max_bytes", self.config.max_reply_bytes)
             if not isinstance(params, list) or not isinstance(max_rows, int) or not 1 <= max_rows <= MAX_QUERY_ROWS:
                 raise ValueError(f"params must be a list and max_rows an integer in [1, {MAX_QUERY_ROWS}]")
-            result = self.metadata.query(request["sql"], params, max_rows=max_rows)
-            body = {"columns": list(result.columns), "rows": [list(r) for r in result.rows]}
-            query.reply(query.key_expr, json.dumps(body, default=_json_value).encode())
+            if type(max_bytes) is not int or max_bytes < 1:
+                raise ValueError(f"max_bytes must be a positive integer (storage caps it at {self.config.max_reply_bytes})")
+            max_bytes = min(max_bytes, self.config.max_reply_bytes)
+            result = self.metadata.query(request["sql"], params, max_rows=max_rows, max_bytes=max_bytes)
+            reply, truncated = encode_query_reply(result.columns, result.rows, result.truncated, max_bytes)
+            self._count("queries_truncated" if truncated else "queries_answered")
+            query.reply(query.key_expr, reply)
         except Exception as e:  # every failure becomes the reply, never a dead queryable
             self._count("queries_refused", 1)
-            query.reply_err(f"{type(e).__name__}: {e}".encode())
+            query.reply_err(f"{type(e).__name__}: {e}"[:4096].encode())
+        finally:
+            self._count("queries_running", -1)
+            self._query_slots.release()
+            query.drop()  # the reply is final: the querier's get ends now
 
     def _count(self, name: str, n: int = 1) -> None:
         with self._stats_lock:  # counted from the ingest thread, the commit thread and Zenoh's
@@ -391,6 +424,7 @@ class StorageService:
         self._sub.undeclare()
         self._status.undeclare()
         self._nes_query.undeclare()
+        self._query_workers.shutdown(wait=True, cancel_futures=True)
         self._nes_episode.undeclare()
         self._nes_record.undeclare()
         self.batches.close()

@@ -14,8 +14,8 @@ import zenoh
 from actors.config import ActorConfig
 from actors.service import ActorService
 from storage_service.config import StorageConfig
-from storage_service.metadata import MetadataStore, open_metadata
-from storage_service.service import StorageService
+from storage_service.metadata import MetadataStore
+from storage_service.service import StorageService, open_store
 from wire.bus import BusConfig, open_session
 from wire.keys import Keys
 
@@ -60,7 +60,7 @@ def running_storage(data_dir: Path, port: int, namespace: str, **config_changes)
     config = StorageConfig(bus=storage_bus, data_dir=data_dir, **config_changes)
     stop = threading.Event()
     with open_session(storage_bus) as storage_session, open_session(client_bus) as client_session:
-        metadata = open_metadata(None, config.data_dir)
+        metadata = open_store(config)
         service = StorageService(config, storage_session, metadata)
         thread = threading.Thread(target=service.run, args=(stop,))
         thread.start()

@@ -13,6 +13,8 @@ import signal
 import sqlite3
 import subprocess
 import sys
+import threading
+import time
 import uuid
 from pathlib import Path
 
@@ -412,6 +414,49 @@ def test_query_timeout(db_url, tmp_path):
         with pytest.raises(QueryTimeout, match="0.2 s"):
             s.query(slow)
         assert s.query("SELECT 1").rows == [(1,)]  # the session is usable afterwards
+
+
+SLOW_SQLITE = "WITH RECURSIVE r(n) AS (SELECT 1 UNION ALL SELECT n + 1 FROM r) SELECT count(*) FROM r"
+
+
+def test_concurrent_queries_do_not_wait_behind_a_slow_one(db_url, tmp_path):
+    slow = SLOW_SQLITE if db_url is None else "SELECT pg_sleep(10)"
+    with open_metadata(db_url, tmp_path, query_timeout_s=3.0, query_readers=3) as s:
+        s.query("SELECT 1")  # the first reader is open
+        outcome: list[BaseException] = []
+        started = threading.Event()
+
+        def run_slow():
+            started.set()
+            try:
+                s.query(slow)
+            except QueryTimeout as e:
+                outcome.append(e)
+
+        slow_threads = [threading.Thread(target=run_slow) for _ in range(2)]
+        for t in slow_threads:
+            t.start()
+        started.wait(5)
+        time.sleep(0.3)  # let both slow queries get going: what is measured is a query behind them
+        began = time.perf_counter()
+        assert s.query("SELECT 1").rows == [(1,)]
+        latency_s = time.perf_counter() - began
+        for t in slow_threads:
+            t.join(10)
+        assert latency_s < 0.5, f"SELECT 1 waited {latency_s:.2f} s behind slow queries"
+        assert len(outcome) == 2  # each slow one still ran into its own time limit
+
+
+def test_queries_beyond_the_readers_wait_their_turn_then_fail_clearly(tmp_path):
+    with open_metadata(None, tmp_path, query_timeout_s=1.0, query_readers=1, reader_wait_s=0.2) as s:
+        errors: list[BaseException] = []
+        t = threading.Thread(target=lambda: errors.append(pytest.raises(QueryTimeout, s.query, SLOW_SQLITE)))
+        t.start()
+        time.sleep(0.1)
+        with pytest.raises(QueryError, match="busy"):  # waited reader_wait_s for the one reader
+            s.query("SELECT 1")
+        t.join(5)
+        assert s.query("SELECT 1").rows == [(1,)]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -70,6 +70,15 @@ def test_query_cuts_at_max_rows(cli):
     assert code == 0 and len(out.splitlines()) == 2 and "--max-rows" in err
 
 
+def test_query_cuts_at_max_bytes_and_says_truncated(cli):
+    code, out, err = cli("query", "SELECT episode_id, task, env_config_hash FROM episodes ORDER BY episode_id",
+                         "--max-bytes", "150", "--format", "csv")
+    assert code == 0 and len(out.splitlines()) == 2  # the header and one row of about 120 bytes
+    assert "truncated" in err and "--max-bytes" in err
+    code, out, err = cli("query", "SELECT episode_id FROM episodes", "--format", "csv")
+    assert code == 0 and len(out.splitlines()) == 4 and err == ""
+
+
 def test_tag_add_list_remove(cli):
     eid = samples.episode_id(1)
     assert cli("tag", "add", eid, "hard")[0] == 0

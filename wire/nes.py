@@ -34,6 +34,34 @@ class NesError(RuntimeError):
 class Rows:
     columns: list[str]
     rows: list[tuple]
+    truncated: bool = False  # storage cut the rows at max_rows or at its reply byte cap
+
+
+def _json_value(value: object) -> str:
+    return value.hex() if isinstance(value, (bytes, bytearray, memoryview)) else str(value)
+
+
+def encode_query_reply(columns: Sequence[str], rows: Sequence[Sequence], truncated: bool,
+                       max_bytes: int) -> tuple[bytes, bool]:
+    """The nes/query reply, `{"columns": [..], "rows": [[..], ..], "truncated": bool}`, at most `max_bytes`.
+
+    Rows are kept whole, in order, while they fit; the first that would not fit and every row after it
+    are left out, and `truncated` is then true. Bytes values travel as hex, other non-JSON values as
+    text. Returns the reply and its `truncated`. Raises ValueError if not even the column names fit.
+    """
+    head = '{"columns":' + json.dumps(list(columns)) + ',"rows":['
+    size = len(head) + len('],"truncated":false}')  # ASCII: json.dumps escapes everything else
+    if size > max_bytes:
+        raise ValueError(f"the column names alone exceed the reply's {max_bytes} bytes")
+    parts = []
+    for row in rows:
+        text = json.dumps(list(row), default=_json_value)
+        if size + len(text) + 1 > max_bytes:
+            truncated = True
+            break
+        parts.append(text)
+        size += len(text) + 1
+    return (head + ",".join(parts) + f'],"truncated":{"true" if truncated else "false"}}}').encode(), truncated
 
 
 class NesClient:
@@ -49,11 +77,15 @@ class NesClient:
             raise NesError(reply.err.payload.to_string())
         raise NesError(f"no storage answered on {key} within {self.timeout_s} s")
 
-    def query(self, sql: str, params: Sequence = (), *, max_rows: int = 10_000) -> Rows:
-        """Read-only SQL, run by storage (placeholders are `?`)."""
-        body = json.loads(self._ask(self.keys.nes_query(),
-                                    json.dumps({"sql": sql, "params": list(params), "max_rows": max_rows}).encode()))
-        return Rows(columns=body["columns"], rows=[tuple(r) for r in body["rows"]])
+    def query(self, sql: str, params: Sequence = (), *, max_rows: int = 10_000, max_bytes: int | None = None) -> Rows:
+        """Read-only SQL, run by storage (placeholders are `?`). At most `max_rows` rows and a reply of
+        at most `max_bytes` (storage's own cap when None, or when smaller); `truncated` says if rows were cut."""
+        request = {"sql": sql, "params": list(params), "max_rows": max_rows}
+        if max_bytes is not None:
+            request["max_bytes"] = max_bytes
+        body = json.loads(self._ask(self.keys.nes_query(), json.dumps(request).encode()))
+        return Rows(columns=body["columns"], rows=[tuple(r) for r in body["rows"]],
+                    truncated=bool(body.get("truncated", False)))  # absent from storage before the flag
 
     def fetch_episode(self, episode_id: str) -> EpisodeData:
         """An episode's file, fetched and decoded (raises NesError if storage has none)."""
