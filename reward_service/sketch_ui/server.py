@@ -27,6 +27,7 @@ import json
 import logging
 import math
 import re
+import socket
 import threading
 import uuid
 import zlib
@@ -90,6 +91,11 @@ class SketchUiConfig:
     """Most episodes one queue request returns."""
     cached_episodes: int = 4
     """Fetched episodes kept in memory (one cage episode with three cameras is ~10 MB)."""
+    request_timeout_s: float = 10.0
+    """Longest a client may take to send one request (its line, headers and body), or stay idle
+    between requests; then its connection is answered 408 or closed, and its thread freed."""
+    max_body_bytes: int = MAX_BODY_BYTES
+    """Largest POST body accepted; a larger Content-Length is refused (413) before any of it is read."""
 
     def __post_init__(self) -> None:
         if not 0 <= self.port <= 65535:
@@ -102,6 +108,10 @@ class SketchUiConfig:
             raise ValueError(f"filter must be 1-{MAX_FILTER_CHARS} characters")
         if not 1 <= self.queue_limit <= 10_000 or self.cached_episodes < 1:
             raise ValueError("queue_limit must be in [1, 10000] and cached_episodes >= 1")
+        if not 0 < self.request_timeout_s <= 3600:
+            raise ValueError("request_timeout_s must be in (0, 3600]")
+        if not 1024 <= self.max_body_bytes <= 1 << 30:
+            raise ValueError("max_body_bytes must be in [1024, 2^30]")
 
 
 def _nes_failure(e: NesError, what: str) -> ApiError:
@@ -304,6 +314,39 @@ class _Handler(BaseHTTPRequestHandler):
     def log_message(self, format: str, *args) -> None:  # noqa: A002 - the base class's signature
         log.debug("%s %s", self.address_string(), format % args)
 
+    # -- time limits: a stalled or trickling client holds its thread for request_timeout_s at most
+
+    def setup(self) -> None:
+        self.timeout = self.server.api.config.request_timeout_s  # per recv: an idle client (StreamRequestHandler)
+        super().setup()
+
+    def handle_one_request(self) -> None:
+        # Per request: however slowly the bytes come, the request must be in by the deadline. At it the
+        # read side is shut, so the pending read ends and the reply (408) can still be written.
+        self._deadline = threading.Timer(self.timeout, self._cut_off)
+        self._deadline.daemon = True
+        self._deadline.start()
+        self._timed_out = False
+        try:
+            super().handle_one_request()
+        except TimeoutError:  # idle past the timeout while waiting for a request line
+            self.close_connection = True
+        finally:
+            self._deadline.cancel()
+
+    def _cut_off(self) -> None:
+        self._timed_out = True
+        try:
+            self.connection.shutdown(socket.SHUT_RD)
+        except OSError:
+            pass
+
+    def _request_in(self) -> None:
+        """The whole request has arrived: the handler's own work (a NES round trip) is not limited here."""
+        self._deadline.cancel()
+        if self._timed_out:
+            raise ApiError(HTTPStatus.REQUEST_TIMEOUT, f"the request did not arrive within {self.timeout:g} s")
+
     # -- plumbing
 
     def _send(self, status: int, body: bytes, content_type: str, headers: dict | None = None) -> None:
@@ -351,10 +394,14 @@ class _Handler(BaseHTTPRequestHandler):
     # -- methods
 
     def do_GET(self) -> None:  # noqa: N802 - http.server's naming
-        self._guarded(self._get)
+        self._guarded(self._get_in_time)
 
     def do_HEAD(self) -> None:  # noqa: N802
-        self._guarded(self._get)
+        self._guarded(self._get_in_time)
+
+    def _get_in_time(self) -> None:
+        self._request_in()
+        self._get()
 
     def do_POST(self) -> None:  # noqa: N802
         self._guarded(self._post)
@@ -408,9 +455,17 @@ class _Handler(BaseHTTPRequestHandler):
         length = self.headers.get("Content-Length", "")
         if not length.isdigit():
             raise ApiError(HTTPStatus.LENGTH_REQUIRED, "Content-Length required")
-        if int(length) > MAX_BODY_BYTES:
-            raise ApiError(HTTPStatus.REQUEST_ENTITY_TOO_LARGE, f"body over {MAX_BODY_BYTES} bytes")
-        raw = self.rfile.read(int(length))
+        cap = self.server.api.config.max_body_bytes
+        if int(length) > cap:
+            raise ApiError(HTTPStatus.REQUEST_ENTITY_TOO_LARGE, f"body over {cap} bytes")
+        try:
+            raw = self.rfile.read(int(length))
+        except TimeoutError:  # idle past request_timeout_s mid-body
+            raise ApiError(HTTPStatus.REQUEST_TIMEOUT, f"the body stalled for {self.timeout:g} s") from None
+        if len(raw) != int(length):  # the deadline shut the read, or the client hung up
+            raise ApiError(HTTPStatus.REQUEST_TIMEOUT, f"{len(raw)} of the promised {length} body bytes arrived "
+                           f"within {self.timeout:g} s")
+        self._request_in()
         try:
             body = json.loads(raw)
         except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
