@@ -24,6 +24,8 @@ class StorageConfig:
     """A partial episode not heard of for this long is recorded as incomplete."""
     queue_size: int = 1024
     """Messages buffered between Zenoh and the ingest loop; when full, publishers block."""
+    inbox_bytes: int = 128 << 20
+    """Bytes buffered between Zenoh and the ingest loop (one message is always let in); beyond, publishers block."""
     commit_threads: int = 2
     """Threads making ready episodes durable (zstd, file writes and fsync release the GIL)."""
     poll_timeout_s: float = 0.2
@@ -53,8 +55,8 @@ class StorageConfig:
         if not 1024 <= self.max_reply_bytes <= 1 << 30:
             raise ValueError("max_reply_bytes must be in [1024, 2^30]")
         self.partial_limits  # validates the three limits
-        if self.queue_size < 1:
-            raise ValueError("queue_size must be >= 1")
+        if self.queue_size < 1 or self.inbox_bytes < 1:
+            raise ValueError("queue_size and inbox_bytes must be >= 1")
         if self.db_url is not None and not self.db_url.startswith(("sqlite:///", "postgresql://", "postgres://")):
             raise ValueError(f"db_url must be sqlite:///PATH or postgresql://..., got {self.db_url!r}")
 

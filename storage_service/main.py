@@ -26,6 +26,8 @@ def add_parser(subparsers) -> None:
                         help="encoded bytes one episode may hold before its end (default %(default)s)")
     limits.add_argument("--max-partial-bytes", type=int, default=StorageConfig.max_partial_bytes,
                         help="encoded bytes all partial episodes may hold together (default %(default)s)")
+    limits.add_argument("--inbox-bytes", type=int, default=StorageConfig.inbox_bytes,
+                        help="bytes buffered between Zenoh and the ingest loop before publishers block (default %(default)s)")
     limits.add_argument("--max-batches-per-episode", type=int, default=StorageConfig.max_batches_per_episode,
                         help="batches one episode may have (default %(default)s)")
     queries = p.add_argument_group("NES queries over the bus")
@@ -43,7 +45,8 @@ def main(args: argparse.Namespace) -> int:
     config = StorageConfig(bus=bus_config(args), data_dir=args.data_dir, db_url=args.db, storage_id=args.storage_id,
                            incomplete_after_s=args.incomplete_after_s, max_episode_bytes=args.max_episode_bytes,
                            max_partial_bytes=args.max_partial_bytes,
-                           max_batches_per_episode=args.max_batches_per_episode, query_threads=args.query_threads,
+                           max_batches_per_episode=args.max_batches_per_episode, inbox_bytes=args.inbox_bytes,
+                           query_threads=args.query_threads,
                            query_timeout_s=args.query_timeout_s, max_reply_bytes=args.max_reply_bytes)
     stop = stop_event_on_signals()
     metadata = open_store(config)

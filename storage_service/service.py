@@ -77,6 +77,40 @@ def open_store(config: StorageConfig) -> MetadataStore:
                          query_readers=config.query_threads + 1)
 
 
+class Inbox:
+    """Messages from Zenoh's threads to the ingest loop, bounded by count and by bytes.
+
+    A put that would exceed either waits (back-pressure reaches the publishers through BLOCK); one
+    message is always admitted to an empty inbox, so a message of any accepted size gets through.
+    """
+
+    def __init__(self, max_items: int, max_bytes: int) -> None:
+        self.max_items, self.max_bytes = max_items, max_bytes
+        self._items: collections.deque[tuple[str, bytes]] = collections.deque()
+        self.nbytes = 0
+        self._changed = threading.Condition()
+
+    def put(self, key: str, payload: bytes) -> None:
+        with self._changed:
+            while self._items and (len(self._items) >= self.max_items or self.nbytes + len(payload) > self.max_bytes):
+                self._changed.wait()
+            self._items.append((key, payload))
+            self.nbytes += len(payload)
+            self._changed.notify_all()
+
+    def get(self, timeout_s: float) -> tuple[str, bytes] | None:
+        with self._changed:
+            if not self._changed.wait_for(lambda: self._items, timeout=timeout_s):
+                return None
+            key, payload = self._items.popleft()
+            self.nbytes -= len(payload)
+            self._changed.notify_all()
+            return key, payload
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+
 class StorageService:
     def __init__(self, config: StorageConfig, session: zenoh.Session, metadata: MetadataStore,
                  telemetry: Telemetry | None = None) -> None:
@@ -92,7 +126,7 @@ class StorageService:
         self._recent: collections.OrderedDict[str, None] = collections.OrderedDict()
         self._record_lock = threading.Lock()
         self._sketch_ids: set[str] = set()
-        self._inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize=config.queue_size)
+        self._inbox = Inbox(config.queue_size, config.inbox_bytes)
         kill_at = os.environ.get("FLYWHEEL_STORAGE_KILL_AT")
         self._kill_at = (kill_at.split(":")[0], int(kill_at.split(":")[1])) if kill_at else None
         self._fault_hits = 0
@@ -123,7 +157,7 @@ class StorageService:
     # --- Zenoh threads -------------------------------------------------------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # Blocks when the inbox is full: back-pressure reaches the publishers through BLOCK.
-        self._inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
+        self._inbox.put(str(sample.key_expr), sample.payload.to_bytes())
 
     def _on_status(self, query: zenoh.Query) -> None:
         query.reply(self.keys.status("storage", self.config.storage_id), json.dumps(self.status()).encode())  # its own key: who answers a wildcard
@@ -234,17 +268,16 @@ class StorageService:
             stats = dict(self.stats)
             rejections = dict(self.rejections)
         return {**stats, "rejected_by_reason": rejections, "partial_episodes": len(self.assembler),
-                "partial_bytes": self.assembler.nbytes, "inbox": self._inbox.qsize()}
+                "partial_bytes": self.assembler.nbytes, "inbox": len(self._inbox), "inbox_bytes": self._inbox.nbytes}
 
     # --- the ingest loop ------------------------------------------------------------------------------
     def step(self) -> bool:
         """Handle one message (waiting at most poll_timeout_s); False if none came."""
-        try:
-            key, payload = self._inbox.get(timeout=self.config.poll_timeout_s)
-        except queue.Empty:
+        item = self._inbox.get(self.config.poll_timeout_s)
+        if item is None:
             self.expire_stale()
             return False
-        self.handle(key, payload)
+        self.handle(*item)
         return True
 
     def run(self, stop: threading.Event) -> None:

@@ -13,6 +13,7 @@ import sqlite3
 import time
 import uuid
 
+import numpy as np
 import pytest
 import zenoh
 
@@ -201,5 +202,50 @@ def test_ingest_into_postgresql_with_a_storage_restart(tmp_path, postgres_url):
             assert wait_exit(proc, 180, c, name) == 0, c.log(name)[-2000:]
         rows = check_store(c, list(actors))
         assert len([r for r in rows.values() if r[1]]) == 8
+    finally:
+        c.stop_all()
+
+
+def test_hostile_partial_episodes_hold_bounded_memory(tmp_path):
+    """Three episodes of 30 x 8 MiB batches that never end: without bounds storage held them all
+    (720 MB; its RSS 335 -> 1182 MiB) until the incomplete timeout; now it holds at most
+    --max-partial-bytes, and an end for an episode over --max-episode-bytes is rejected."""
+    import psutil
+
+    c = Cluster(tmp_path)
+    cap = 64 << 20
+    try:
+        proc = c.storage("--max-episode-bytes", str(cap), "--max-partial-bytes", str(2 * cap),
+                         "--incomplete-after-s", "600")
+        wait_ready(c)
+        rss_before = psutil.Process(proc.pid).memory_info().rss
+        keys = Keys(c.namespace)
+        camera = samples.STREAMS[0]  # 8 x 12 x 3 bytes a step
+        rows = (8 << 20) // (8 * 12 * 3)
+        frames = np.random.default_rng(0).integers(0, 256, (rows, *camera.shape), dtype=np.uint8)
+        with open_session(BusConfig(namespace=c.namespace, connect=(c.endpoint,))) as session:
+            acks = session.declare_subscriber(keys.acks_for("actor-0"), zenoh.handlers.FifoChannel(64))
+            wait_for(lambda: c.storage_status() is not None, 10, "storage reachable")
+            ids = [uuid.uuid4().hex for _ in range(3)]
+            for eid in ids:
+                put_data(session, keys.episode_start("actor-0", eid),
+                         codec.encode(samples.start(eid=eid, streams=(camera,), max_steps=1_000_000)))
+                for i in range(30):
+                    b = samples.batch(eid=eid, first_step=rows * i, n=rows, observations={camera.name: frames})
+                    put_data(session, keys.episode_steps("actor-0", eid, i), codec.encode(b))
+            status = wait_for(lambda: (s := c.storage_status()) and s["received"] >= 93 and s, 120, "every batch handled")
+            rss_after = psutil.Process(proc.pid).memory_info().rss
+            put_data(session, keys.episode_end("actor-0", ids[-1]),
+                     codec.encode(samples.end(eid=ids[-1], num_steps=30 * rows, num_batches=30)))
+            ack = codec.decode(wait_for(acks.try_recv, 10, "an ack for the over-cap episode").payload.to_bytes())
+        held_mb, grew_mb = status["partial_bytes"] / 2**20, (rss_after - rss_before) / 2**20
+        print(f"partial bytes held {held_mb:.0f} MiB, storage RSS grew {grew_mb:.0f} MiB")
+        assert status["partial_bytes"] <= 2 * cap and status["evicted_partials"] >= 1
+        # Zenoh's buffers and the allocator add ~250 MiB under this load whatever is held (measured:
+        # +376 MiB here, and flat with 8 such episodes); without the bounds it grew +850 MiB.
+        assert grew_mb < 2 * cap / 2**20 + 320, f"storage RSS grew {grew_mb:.0f} MiB"
+        assert ack.episode_id == ids[-1] and ack.status == "rejected" and "max_episode_bytes" in ack.detail
+        actor = c.actor("a0", 1)  # the service still stores honest episodes
+        assert wait_exit(actor, 120, c, "a0") == 0
     finally:
         c.stop_all()

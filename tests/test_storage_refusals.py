@@ -6,6 +6,7 @@ each test publishes raw episode messages as an actor (or a hostile peer) would a
 
 from __future__ import annotations
 
+import threading
 import time
 
 import pytest
@@ -226,3 +227,18 @@ def test_limits_are_validated():
         StorageConfig(bus=bus, max_episode_bytes=10, max_partial_bytes=5)
     with pytest.raises(ValueError, match="max_batches_per_episode"):
         StorageConfig(bus=bus, max_batches_per_episode=0)
+
+
+def test_the_inbox_is_bounded_by_bytes_but_always_admits_one_message():
+    from storage_service.service import Inbox
+
+    inbox = Inbox(max_items=100, max_bytes=1000)
+    inbox.put("k", b"x" * 5000)  # an empty inbox takes a message of any size
+    admitted = threading.Event()
+    t = threading.Thread(target=lambda: (inbox.put("k", b"y" * 10), admitted.set()))
+    t.start()
+    assert not admitted.wait(0.3) and inbox.nbytes == 5000  # the publisher waits: back-pressure
+    assert inbox.get(1.0) == ("k", b"x" * 5000)
+    assert admitted.wait(5) and inbox.get(1.0) == ("k", b"y" * 10) and inbox.nbytes == 0
+    assert inbox.get(0.05) is None
+    t.join(5)
