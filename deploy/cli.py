@@ -7,12 +7,14 @@ import logging
 import os
 import sys
 
+from wire.bus import BusSecurityError
+
 
 def build_parser() -> argparse.ArgumentParser:
     from actors import bench, episodes, evaluate
     from actors import main as actor_main
     from actors.teleop import main as teleop_main
-    from deploy import bench_telemetry, rerun_screenshot, up
+    from deploy import bench_telemetry, certs, rerun_screenshot, up
     from learner.d4pg import bench as bench_learner
     from learner.d4pg import bench_broadcast
     from learner.d4pg import main as learner_main
@@ -28,6 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
     sub = parser.add_subparsers(dest="command", required=True)
     up.add_parser(sub)
+    certs.add_parser(sub)
     episodes.add_parser(sub)
     actor_main.add_parser(sub)
     teleop_main.add_parser(sub)
@@ -56,7 +59,11 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")  # software rendering without a display
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    return args.func(args) or 0
+    try:
+        return args.func(args) or 0
+    except BusSecurityError as e:  # plaintext beyond loopback, a missing certificate: one line, not a traceback
+        print(f"flywheel {args.command}: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -130,6 +130,47 @@ class LearnerSettings:
             raise ValueError(f"[learner]: kind must be one of {', '.join(LEARNER_KINDS)}, got {self.kind!r}")
 
 
+@dataclass(frozen=True)
+class SecuritySettings:
+    """Mutual TLS on the cluster's bus (docs/SECURITY.md); off by default, as `up` runs on loopback."""
+
+    certs: str | None = None
+    """A folder made by `flywheel certs` for this host (`certs/<host>/`): ca.pem and <role>.pem/.key."""
+    access_control: bool = True
+    """With certs: storage, the hub, enforces the role rules of wire.access on what it routes."""
+
+    def __post_init__(self) -> None:
+        if self.certs is not None and (not isinstance(self.certs, str) or not self.certs):
+            raise ValueError("[security]: certs must be a folder made by `flywheel certs`")
+        if not isinstance(self.access_control, bool):
+            raise ValueError("[security]: access_control must be true or false")
+
+    @property
+    def enabled(self) -> bool:
+        return self.certs is not None
+
+    def bus_args(self, role: str) -> tuple[str, ...]:
+        """The bus security flags of a process with `role` (none without certs)."""
+        if self.certs is None:
+            return ()
+        folder = Path(self.certs)
+        args = ("--tls-ca", str(folder / "ca.pem"), "--tls-cert", str(folder / f"{role}.pem"),
+                "--tls-key", str(folder / f"{role}.key"))
+        return args + (("--access-control",) if role == "storage" and self.access_control else ())
+
+    def bus_config(self, role: str, **values) -> BusConfig:
+        """A BusConfig with `role`'s certificate (for `up`'s own status board)."""
+        if self.certs is None:
+            return BusConfig(**values)
+        folder = Path(self.certs)
+        return BusConfig(tls_ca=str(folder / "ca.pem"), tls_cert=str(folder / f"{role}.pem"),
+                         tls_key=str(folder / f"{role}.key"), **values)
+
+
+PROCESS_ROLES = {"storage": "storage", "sketcher": "reader", "reward": "reward", "learner": "learner", "actor": "actor"}
+"""The certificate each process of the plan holds: the oracle sketcher records sketches as the sketch UI does."""
+
+
 DEFAULT_ACTORS = (ActorGroup("expert", 3), ActorGroup("random_watcher", 2), ActorGroup("agent", None))
 
 
@@ -146,6 +187,12 @@ class ClusterConfig:
     reward: RewardSettings = field(default_factory=RewardSettings)
     sketcher: SketcherSettings = field(default_factory=SketcherSettings)
     learner: LearnerSettings = field(default_factory=LearnerSettings)
+    security: SecuritySettings = field(default_factory=SecuritySettings)
+
+    @property
+    def endpoint(self) -> str:
+        """Storage's endpoint, which every other process connects to: tls/ when the cluster has certificates."""
+        return f"{'tls' if self.security.enabled else 'tcp'}/127.0.0.1:{self.port}"
 
     def __post_init__(self) -> None:
         if not self.actors:
@@ -195,7 +242,8 @@ def _section(cls, table: dict, name: str):
 def config_from_toml(text: str) -> ClusterConfig:
     """A ClusterConfig from TOML text; unknown keys are errors, so a typo never goes unnoticed."""
     data = tomllib.loads(text)
-    sections = {"reward": RewardSettings, "sketcher": SketcherSettings, "learner": LearnerSettings}
+    sections = {"reward": RewardSettings, "sketcher": SketcherSettings, "learner": LearnerSettings,
+                "security": SecuritySettings}
     kwargs = {}
     for key, value in data.items():
         if key in sections:
@@ -233,7 +281,7 @@ def parse_actor_list(text: str, episodes: int | None) -> tuple[ActorGroup, ...]:
 
 def plan(config: ClusterConfig, data_dir: Path) -> list[ProcessSpec]:
     """The processes of the cluster, in start order."""
-    endpoint = f"tcp/127.0.0.1:{config.port}"
+    endpoint = config.endpoint
     client = ("--connect", endpoint, "--namespace", config.namespace)
     specs = [ProcessSpec("storage", "storage", ("storage", "--data-dir", str(data_dir), "--listen", endpoint,
                                                 "--namespace", config.namespace), False)]
@@ -270,6 +318,8 @@ def plan(config: ClusterConfig, data_dir: Path) -> list[ProcessSpec]:
                 "--cameras", config.cameras, "--spool-dir", str(data_dir / "spool"), *group.mistakes_arg, *client),
                 group.episodes is not None))
             i += 1
+    if config.security.enabled:  # each process holds its role's certificate
+        specs = [replace(s, argv=(*s.argv, *config.security.bus_args(PROCESS_ROLES[s.role]))) for s in specs]
     return specs
 
 
@@ -280,11 +330,12 @@ def plan(config: ClusterConfig, data_dir: Path) -> list[ProcessSpec]:
 class StatusBoard:
     """Every process's status queryable (flywheel/<ns>/status/<role>/<id>), read over one client session."""
 
-    def __init__(self, endpoint: str, namespace: str) -> None:
+    def __init__(self, endpoint: str, namespace: str, security: SecuritySettings | None = None) -> None:
         from wire.nes import NesClient
 
         self.keys = Keys(namespace)
-        self.session = open_session(BusConfig(namespace=namespace, mode="client", connect=(endpoint,)))
+        bus = (security or SecuritySettings()).bus_config("reader", namespace=namespace, mode="client", connect=(endpoint,))
+        self.session = open_session(bus)
         self.nes = NesClient(self.session, self.keys, timeout_s=5.0)
 
     def read(self, timeout_s: float = 1.0) -> dict[str, dict]:
@@ -385,6 +436,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--viewer", action="store_true", help="open Rerun's native viewer on the run (needs a display)")
     p.add_argument("--web", action="store_true", help="serve Rerun's web viewer on loopback and print its address")
     p.add_argument("--no-rerun", action="store_true", help="no Rerun recording (no run.rrd)")
+    p.add_argument("--certs", metavar="DIR", help="run the bus over mutual TLS with access control, each process "
+                                                  "holding its role's certificate from DIR (`flywheel certs --out certs`: "
+                                                  "certs/localhost); docs/SECURITY.md")
     p.set_defaults(func=main)
 
 
@@ -415,6 +469,8 @@ def config_from_args(args: argparse.Namespace) -> ClusterConfig:
             config = replace(config, actors=parse_actor_list(args.actors, episodes))
     if args.no_rerun:
         config = replace(config, rerun=False)
+    if args.certs is not None:
+        config = replace(config, security=replace(config.security, certs=args.certs))
     if args.no_reward:
         config = replace(config, reward=replace(config.reward, enabled=False),
                          sketcher=replace(config.sketcher, enabled=False))
@@ -446,7 +502,7 @@ def main(args: argparse.Namespace) -> int:
     data_dir = Path(args.data_dir)
     logs = data_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
-    endpoint = f"tcp/127.0.0.1:{config.port}"
+    endpoint = config.endpoint
     specs = plan(config, data_dir)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     hub = None
@@ -466,7 +522,7 @@ def main(args: argparse.Namespace) -> int:
     policies: dict = {}
     try:
         supervisor.start(["storage"])
-        board = StatusBoard(endpoint, config.namespace)
+        board = StatusBoard(endpoint, config.namespace, config.security)
         deadline = time.monotonic() + 60
         while "storage" not in (statuses := board.read(0.5)):
             supervisor.poll()

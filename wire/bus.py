@@ -10,20 +10,25 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import re
 import socket
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import zenoh
 
+from wire.access import access_control_config
 from wire.errors import WireError
 from wire.keys import NAMESPACE_RE
 
 MODES = ("peer", "client", "router")
 ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/[^\s]+$")
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "[::1]")
+SECURE_PROTOCOLS = ("tls", "quic")
+SECURITY_HINT = ("use tls/ endpoints with --tls-ca, --tls-cert and --tls-key (`flywheel certs` makes them; "
+                 "docs/SECURITY.md), or --insecure-plaintext on a network you trust")
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +41,20 @@ def check_endpoint(name: str, endpoint: object) -> str:
         if not host or not port.isdigit() or not 0 <= int(port) <= 65535:
             raise WireError(name, f"{endpoint!r} needs host:port with a port in 0..65535")
     return endpoint
+
+
+def endpoint_host(endpoint: str) -> str:
+    return endpoint.split("/", 1)[1].split("#", 1)[0].rpartition(":")[0]
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """Whether an endpoint stays on this machine (a loopback address, or a Unix socket)."""
+    return endpoint.startswith("unixsock-stream/") or endpoint_host(endpoint) in LOOPBACK_HOSTS
+
+
+class BusSecurityError(WireError):
+    """A bus config that would carry the cluster's traffic in the clear beyond this machine, or whose
+    TLS, user/password or access control settings do not fit together."""
 
 
 @dataclass(frozen=True)
@@ -58,6 +77,24 @@ class BusConfig:
     """Same-host shared memory for large payloads (Zenoh's default)."""
     max_message_bytes: int = 64 * 1024 * 1024
     """Largest message a receiver accepts (the codec's cap)."""
+    tls_ca: str | None = None
+    """PEM file of the CA every other process's certificate must be signed by (`flywheel certs`: ca.pem)."""
+    tls_cert: str | None = None
+    """PEM file of this process's certificate (its subject CN is its role), used to listen and to connect."""
+    tls_key: str | None = None
+    """PEM file of that certificate's private key."""
+    tls_verify_name: bool = True
+    """When connecting, check that the listener's certificate names the endpoint's host (its SAN)."""
+    user: str | None = None
+    """Zenoh usrpwd user name this process authenticates with (the role, when access control names users)."""
+    password: str | None = field(default=None, repr=False)
+    """That user's password."""
+    users_file: str | None = None
+    """A listener's usrpwd dictionary: one `user:password` per line; connecting processes must be in it."""
+    access_control: bool = False
+    """Enforce wire.access's role rules on what this process receives (the hub's job): needs TLS or users_file."""
+    insecure_plaintext: bool = False
+    """Allow plain tcp/udp/ws endpoints beyond loopback (off: such a config is refused when the session opens)."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.namespace, str) or not NAMESPACE_RE.match(self.namespace):
@@ -77,9 +114,52 @@ class BusConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
                 raise WireError(f"bus.{name}", f"must be an integer in [{lo}, {hi}], got {value!r}")
-        for name in ("multicast_scouting", "shared_memory"):
+        for name in ("multicast_scouting", "shared_memory", "tls_verify_name", "access_control", "insecure_plaintext"):
             if not isinstance(getattr(self, name), bool):
                 raise WireError(f"bus.{name}", "must be true or false")
+        self._check_security_settings()
+
+    def _check_security_settings(self) -> None:
+        for name in ("tls_ca", "tls_cert", "tls_key", "user", "password", "users_file"):
+            value = getattr(self, name)
+            if value is not None and (not isinstance(value, str) or not value):
+                raise BusSecurityError(f"bus.{name}", "must be a non-empty string")
+        tls = (self.tls_ca, self.tls_cert, self.tls_key)
+        if any(tls) and not all(tls):
+            missing = [n for n, v in zip(("tls_ca", "tls_cert", "tls_key"), tls) if not v][0]
+            raise BusSecurityError(f"bus.{missing}", "mutual TLS needs all three of tls_ca, tls_cert and tls_key")
+        secure = [e for e in self.listen + self.connect if e.split("/", 1)[0] in SECURE_PROTOCOLS]
+        if secure and not self.tls_cert:
+            raise BusSecurityError("bus.tls_cert", f"{secure[0]} needs tls_ca, tls_cert and tls_key (--tls-ca, --tls-cert, --tls-key; "
+                                                  "`flywheel certs` makes them, docs/SECURITY.md)")
+        if (self.user is None) != (self.password is None):
+            raise BusSecurityError("bus.password" if self.user else "bus.user", "user and password go together")
+        if self.access_control and not (self.tls_cert or self.users_file):
+            raise BusSecurityError("bus.access_control", "tells roles apart by certificate or user name: give TLS "
+                                                  "settings or users_file")
+
+    def transport_problem(self) -> str | None:
+        """Why this config would send traffic in the clear beyond loopback, or None if it does not.
+
+        Plain endpoints on loopback (or a Unix socket) are fine: development needs no certificates.
+        Beyond it every endpoint must be tls/ or quic/ (mutual TLS), unless `insecure_plaintext`.
+        Multicast scouting discovers peers beyond this machine, so it needs TLS on every endpoint.
+        """
+        if self.insecure_plaintext:
+            return None
+        for endpoint in self.listen + self.connect:
+            if endpoint.split("/", 1)[0] not in SECURE_PROTOCOLS and not is_loopback_endpoint(endpoint):
+                return f"{endpoint} would carry the bus in the clear beyond loopback; {SECURITY_HINT}"
+        if self.multicast_scouting and not (self.listen and all(
+                e.split("/", 1)[0] in SECURE_PROTOCOLS for e in self.listen + self.connect)):
+            return f"multicast scouting finds peers beyond loopback, so every endpoint must be tls/ or quic/; {SECURITY_HINT}"
+        return None
+
+    def check_transport_security(self) -> None:
+        """Raise BusSecurityError (one line, naming the endpoint and the fix) if `transport_problem`."""
+        problem = self.transport_problem()
+        if problem:
+            raise BusSecurityError("bus", problem)
 
     @classmethod
     def loopback(cls, port: int, *, listen: bool = True, **overrides) -> BusConfig:
@@ -116,6 +196,27 @@ class BusConfig:
             json.dumps(self.block_timeout_ms * 1000),  # Zenoh takes microseconds
         )
         conf.insert_json5("transport/shared_memory/enabled", json.dumps(self.shared_memory))
+        if self.tls_cert:
+            conf.insert_json5("transport/link/tls", json.dumps({
+                "root_ca_certificate": self.tls_ca,
+                "listen_certificate": self.tls_cert, "listen_private_key": self.tls_key,
+                "connect_certificate": self.tls_cert, "connect_private_key": self.tls_key,
+                "enable_mtls": True,  # a listener refuses a peer whose certificate the CA did not sign
+                "verify_name_on_connect": self.tls_verify_name,
+            }))
+            if self.multicast_scouting and not self.insecure_plaintext:
+                # scouted peers are reached at whatever locators they advertise: only encrypted ones
+                conf.insert_json5("transport/link/protocols", json.dumps(list(SECURE_PROTOCOLS)))
+        usrpwd = {}
+        if self.user is not None:
+            usrpwd.update(user=self.user, password=self.password)
+        if self.users_file is not None:
+            usrpwd["dictionary_file"] = self.users_file
+        if usrpwd:
+            conf.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
+        if self.access_control:
+            conf.insert_json5("access_control", json.dumps(access_control_config(
+                self.namespace, by_certificate=self.tls_cert is not None, by_username=self.users_file is not None)))
         return conf
 
 
@@ -124,7 +225,13 @@ def open_session(config: BusConfig, *, wait_s: float = 60.0, stop: threading.Eve
 
     A client needs its router to be up to open at all; this retries for up to `wait_s` seconds
     (or until `stop` is set), so a client may start before the router. Peers and routers open at once.
+    A config that would carry the bus in the clear beyond loopback raises BusSecurityError first.
     """
+    config.check_transport_security()
+    for name in ("tls_ca", "tls_cert", "tls_key", "users_file"):
+        path = getattr(config, name)
+        if path is not None and not os.path.isfile(path):
+            raise BusSecurityError(f"bus.{name}", f"{path} is not a file")
     deadline = time.monotonic() + wait_s
     while True:
         try:

@@ -1,8 +1,10 @@
 """The command line every Flywheel service shares: the bus flags and how a service is stopped.
 
 Every service's `main` (storage, actors, reward, learners, the sketch UI, eval, teleop) takes the same
-bus flags, `--namespace --listen --connect --mode --multicast-scouting --max-message-bytes`, and turns
-them into a `wire.bus.BusConfig` the same way; and every one of them stops cleanly on SIGINT or
+bus flags, `--namespace --listen --connect --mode --multicast-scouting --max-message-bytes`, the
+security flags `--tls-ca --tls-cert --tls-key --no-tls-verify-name --user --password-file --users-file
+--access-control --insecure-plaintext` (docs/SECURITY.md), and turns them into a `wire.bus.BusConfig`
+the same way; and every one of them stops cleanly on SIGINT or
 SIGTERM (finish the step, seal what is open, exit), which is what `flywheel up` and any other
 supervisor rely on. Both are part of what a process must do to take part in a cluster, so they live
 with the protocol, below every service.
@@ -40,7 +42,30 @@ def add_bus_arguments(p: argparse.ArgumentParser, *, listen_by_default: bool) ->
     g.add_argument("--multicast-scouting", action="store_true", help="find peers by multicast (off by default)")
     g.add_argument("--max-message-bytes", type=int, default=64 * 1024 * 1024,
                    help="largest message accepted (default 64 MiB)")
+    s = p.add_argument_group("bus security (docs/SECURITY.md; `flywheel certs` makes the files)")
+    s.add_argument("--tls-ca", metavar="PEM", help="CA certificate every peer's certificate must be signed by")
+    s.add_argument("--tls-cert", metavar="PEM", help="this process's certificate (CN = its role); with --tls-key and "
+                   "--tls-ca, tls/ endpoints use mutual TLS")
+    s.add_argument("--tls-key", metavar="PEM", help="the private key of --tls-cert")
+    s.add_argument("--no-tls-verify-name", dest="tls_verify_name", action="store_false",
+                   help="do not check that a listener's certificate names the host connected to")
+    s.add_argument("--user", help="Zenoh user/password authentication: this process's user name (its role)")
+    s.add_argument("--password-file", metavar="FILE", help="file holding --user's password (one line)")
+    s.add_argument("--users-file", metavar="FILE", help="listener: the user:password lines of who may connect")
+    s.add_argument("--access-control", action="store_true",
+                   help="enforce the role rules (who may put policies, episodes, acks, answer NES) on what this "
+                        "process receives; the hub's job")
+    s.add_argument("--insecure-plaintext", action="store_true",
+                   help="allow plain tcp/udp/ws endpoints beyond loopback (refused otherwise)")
     p.set_defaults(listen_by_default=listen_by_default)
+
+
+def read_password(path: str | None) -> str | None:
+    """The first line of a password file, or None without one."""
+    if path is None:
+        return None
+    with open(path, encoding="utf-8") as f:
+        return f.readline().rstrip("\r\n")
 
 
 def bus_config(args: argparse.Namespace) -> BusConfig:
@@ -49,8 +74,14 @@ def bus_config(args: argparse.Namespace) -> BusConfig:
         endpoint = [f"tcp/127.0.0.1:{DEFAULT_PORT}"]
         listen, connect = (endpoint, []) if args.listen_by_default else ([], endpoint)
     mode = "peer" if args.mode == "client" and not connect else args.mode  # a client needs somewhere to connect
-    return BusConfig(namespace=args.namespace, mode=mode, listen=tuple(listen), connect=tuple(connect),
-                     multicast_scouting=args.multicast_scouting, max_message_bytes=args.max_message_bytes)
+    config = BusConfig(namespace=args.namespace, mode=mode, listen=tuple(listen), connect=tuple(connect),
+                       multicast_scouting=args.multicast_scouting, max_message_bytes=args.max_message_bytes,
+                       tls_ca=args.tls_ca, tls_cert=args.tls_cert, tls_key=args.tls_key,
+                       tls_verify_name=args.tls_verify_name, user=args.user, password=read_password(args.password_file),
+                       users_file=args.users_file, access_control=args.access_control,
+                       insecure_plaintext=args.insecure_plaintext)
+    config.check_transport_security()  # refused at start, in one line, before anything else is opened
+    return config
 
 
 def stop_event_on_signals() -> threading.Event:
