@@ -204,10 +204,11 @@ def test_an_end_declaring_a_million_batches_is_rejected_and_costs_nothing_later(
     assert time.monotonic() - began < 5.0
 
 
+@pytest.mark.parametrize("probe", [{"max_batches_per_episode": 1_000_000}], indirect=True)
 def test_every_held_batch_cost_is_independent_of_the_declared_count(probe):
-    eid = samples.episode_id(150)  # within the cap: 10 000 declared, batches then trickle in
+    eid = samples.episode_id(150)  # within a raised cap: 10^6 declared, then batches trickle in
     probe.start(samples.start(eid=eid, max_steps=1_000_000))
-    probe.end(samples.end(eid=eid, num_steps=40_000, num_batches=10_000))
+    probe.end(samples.end(eid=eid, num_steps=1_000_000, num_batches=1_000_000))
     began = time.monotonic()
     for i in range(500):
         probe.batch(samples.batch(eid=eid, first_step=4 * i))
