@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import subprocess
 import threading
 from pathlib import Path
 
@@ -18,7 +20,7 @@ from cryptography.x509.oid import NameOID
 
 from deploy import cli, up
 from deploy.certs import write_certs
-from tests.cluster import Cluster, wait_for
+from tests.cluster import FLYWHEEL, ROOT, Cluster, sqlite_rows, wait_for
 from wire.access import ROLES
 from wire.bus import BusConfig, BusSecurityError, open_session, put_data
 from wire.cli import add_bus_arguments, bus_config
@@ -136,7 +138,7 @@ def test_tls_bus_config_writes_zenoh_tls_usrpwd_and_access_control(certs):
     assert denied["policy"] == set(ROLES) - {"learner"}
     assert denied["episodes"] == set(ROLES) - {"actor", "teleop"}
     assert denied["acks"] == denied["nes-answers"] == set(ROLES) - {"storage"}
-    assert denied["readers-put-nothing"] == {"reader"}
+    assert denied["readers-put-nothing"] == {"reader"} and denied["nes-record"] == {"actor", "teleop"}
     rules = {r["id"]: r for r in acl["rules"]}
     assert rules["policy"]["key_exprs"] == [f"flywheel/{NS}/policy/*"] and rules["policy"]["permission"] == "deny"
     assert rules["namespace"]["key_exprs"] == [f"flywheel/{NS}/**"] and rules["namespace"]["permission"] == "allow"
@@ -378,3 +380,22 @@ def test_tls_storage_ingests_an_episode_from_an_actor_over_tls(certs, tmp_path):
         assert "tls/127.0.0.1" in c.log("storage")
     finally:
         c.stop_all()
+
+
+@pytest.mark.slow
+def test_tls_up_runs_the_cycle_over_mutual_tls_with_access_control(certs, tmp_path, port):
+    """`flywheel up --certs`: storage, the learner and actors, each with its role's certificate, through a hub
+    that enforces the rules: episodes stored and acknowledged, the learner's versions reach the agent actor
+    and are recorded in NES (the learner's nes/record query is allowed), nothing refused on the way."""
+    data = tmp_path / "data"
+    out = subprocess.run([*FLYWHEEL, "up", "--data-dir", str(data), "--certs", str(certs), "--actors", "expert,agent",
+                          "--episodes", "2", "--learner-steps", "50", "--no-reward", "--no-rerun", "--cameras", "none",
+                          "--task", "reach", "--port", str(port)],
+                         capture_output=True, text=True, timeout=240, cwd=ROOT, env={**os.environ, "MUJOCO_GL": "egl"})
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    assert f"tls/127.0.0.1:{port}" in (data / "logs" / "storage.log").read_text()
+    assert "could not record" not in (data / "logs" / "learner.log").read_text()
+    rows = sqlite_rows(data / "nes.sqlite3", "SELECT count(*), max(version) FROM policies")
+    assert rows[0][0] >= 1 and rows[0][1] >= 50, rows
+    assert sqlite_rows(data / "nes.sqlite3", "SELECT count(*) FROM episodes WHERE policy_name = 'expert' AND complete")[0][0] == 2
+    assert not any((data / "spool").rglob("*.ep")), "an episode left unacknowledged"

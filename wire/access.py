@@ -8,7 +8,8 @@ connects to, enforces the rules on what it receives (`ingress`) and so on what i
 - only learners put on policy keys and answer the latest-policy query;
 - only actors and teleop put episode data;
 - only storage puts acks and answers NES queries (`nes/**`);
-- only storage, reward and readers record into NES (`nes/record`: sketches, reward models, annotations);
+- only storage, learners, reward and readers record into NES (`nes/record`: policy lineage, sketches,
+  reward models, annotations);
 - readers (sketch UI, query, eval, `flywheel up`'s status board) put nothing;
 - nothing outside the namespace is allowed, and a process that proves no role (no certificate, no
   user) matches no subject and is allowed nothing.
@@ -37,7 +38,7 @@ GUARDS: tuple[tuple[str, tuple[str, ...], str, tuple[str, ...]], ...] = (
     ("episodes", WRITE, "episodes/**", ("actor", "teleop")),
     ("acks", WRITE, "acks/**", ("storage",)),
     ("nes-answers", ANSWER, "nes/**", ("storage",)),
-    ("nes-record", ("query",), "nes/record", ("storage", "reward", "reader")),
+    ("nes-record", ("query",), "nes/record", ("storage", "learner", "reward", "reader")),
     ("readers-put-nothing", WRITE, "**", tuple(r for r in ROLES if r != "reader")),
 )
 
