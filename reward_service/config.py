@@ -26,6 +26,10 @@ class RewardServiceConfig:
     """Train a new version once this many sketches arrived after the latest one."""
     train_steps: int = 1500
     """Gradient steps per training."""
+    mu_s: float = 0.2
+    """Sketch margin of L_rank: pairs sketched further apart than this must be ordered (the paper: 0.2)."""
+    mu_r: float = 0.1
+    """Reward margin of L_rank: by at least this much (the paper: 0.1)."""
     annotate_batch: int = 32
     """Episodes annotated per round and task (a round also checks for training)."""
     poll_interval_s: float = 2.0
@@ -45,5 +49,7 @@ class RewardServiceConfig:
             raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
         if min(self.min_sketches, self.retrain_every, self.train_steps, self.annotate_batch) < 1:
             raise ValueError("min_sketches, retrain_every, train_steps and annotate_batch must be >= 1")
+        if not (0 <= self.mu_s <= 1 and 0 <= self.mu_r <= 1):
+            raise ValueError(f"mu_s and mu_r must lie in [0, 1], got {self.mu_s}, {self.mu_r}")
         if self.poll_interval_s <= 0 or self.nes_timeout_s <= 0:
             raise ValueError("poll_interval_s and nes_timeout_s must be positive")

@@ -33,7 +33,11 @@ def add_parsers(subparsers) -> None:
     p.add_argument("--variant", choices=VARIANTS, default="state")
     p.add_argument("--min-sketches", type=int, default=20)
     p.add_argument("--retrain-every", type=int, default=50)
-    p.add_argument("--train-steps", type=int, default=1500)
+    p.add_argument("--train-steps", type=int, default=RewardServiceConfig.train_steps)
+    p.add_argument("--mu-s", type=float, default=RewardServiceConfig.mu_s,
+                   help="sketch margin of the rank loss (default %(default)s; the paper: 0.2)")
+    p.add_argument("--mu-r", type=float, default=RewardServiceConfig.mu_r,
+                   help="reward margin of the rank loss (default %(default)s; the paper: 0.1)")
     p.add_argument("--annotate-batch", type=int, default=32, help="episodes annotated per round and task")
     p.add_argument("--poll-interval-s", type=float, default=2.0)
     p.add_argument("--service-id", default="reward-0")
@@ -62,7 +66,7 @@ def main(args: argparse.Namespace) -> int:
     config = RewardServiceConfig(
         bus=bus_config(args), tasks=tuple(t for t in args.tasks.split(",") if t), model_dir=args.model_dir,
         variant=args.variant, min_sketches=args.min_sketches, retrain_every=args.retrain_every,
-        train_steps=args.train_steps, annotate_batch=args.annotate_batch, poll_interval_s=args.poll_interval_s, service_id=args.service_id,
+        train_steps=args.train_steps, mu_s=args.mu_s, mu_r=args.mu_r, annotate_batch=args.annotate_batch, poll_interval_s=args.poll_interval_s, service_id=args.service_id,
     )
     stop = stop_event_on_signals()
     with open_session(config.bus, stop=stop) as session:

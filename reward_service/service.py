@@ -24,14 +24,16 @@ import os
 import signal
 import threading
 import time
+from dataclasses import replace
 
 import numpy as np
 import torch
 import zenoh
 
 from reward_service.config import RewardServiceConfig
+from reward_service.losses import PAPER_CONSTANTS
 from reward_service.networks import RewardModelConfig, RewardNet, predict_rewards
-from reward_service.training import RewardExample, load_reward_model, save_reward_model, train_reward_model
+from reward_service.training import RewardExample, TrainConfig, load_reward_model, save_reward_model, train_reward_model
 from wire.keys import Keys
 from wire.messages import RewardAnnotation, RewardModelRecord
 from wire.nes import NesClient, NesError
@@ -116,10 +118,13 @@ class RewardService:
             raise RuntimeError(f"no usable sketched episodes for {task}")
         latest = self.latest_model(task)
         version = 1 if latest is None else latest[0] + 1
-        model, report = train_reward_model(examples, model_config, self.config.train_steps, seed=self.config.seed + version)
+        constants = replace(PAPER_CONSTANTS, mu_s=self.config.mu_s, mu_r=self.config.mu_r)
+        model, report = train_reward_model(examples, model_config, self.config.train_steps, seed=self.config.seed + version,
+                                           train_config=TrainConfig(constants=constants))
         save_reward_model(model, self.config.model_dir / task / f"v{version}")  # weights first, then the record
         metrics = {**report.to_json_dict(), "episodes": len({x.episode_id for x in examples}),
-                   "wall_s": round(time.perf_counter() - began, 2), "variant": self.config.variant}
+                   "wall_s": round(time.perf_counter() - began, 2), "variant": self.config.variant,
+                   "train_steps": self.config.train_steps, "mu_s": self.config.mu_s, "mu_r": self.config.mu_r}
         self.nes.record(RewardModelRecord(task, version, len(examples), json.dumps(metrics, default=float),
                                           created_time_ns=time.time_ns()))
         self._models[(task, version)] = model

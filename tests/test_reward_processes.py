@@ -3,6 +3,8 @@ and picks up where it left off after a SIGKILL."""
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from tests.cluster import Cluster, wait_for
@@ -25,8 +27,8 @@ def test_reward_service_annotates_every_episode_once_across_a_sigkill(tmp_path):
         assert "20 sketches stored" in sketched.stdout
         assert c.rows("SELECT count(*) FROM reward_sketches")[0][0] == 20
 
-        reward = c.reward("--min-sketches", "10", "--train-steps", "150", "--annotate-batch", "2",
-                          env={"FLYWHEEL_REWARD_KILL_AFTER": "3"})  # dies mid-way, after its 3rd annotation
+        reward = c.reward("--min-sketches", "10", "--train-steps", "150", "--annotate-batch", "2", "--mu-s", "0.05",
+                          "--mu-r", "0.02", env={"FLYWHEEL_REWARD_KILL_AFTER": "3"})  # dies mid-way, after its 3rd annotation
         assert wait_exit(reward, 120, c, "reward") == -9
         assert len(c.rows(ANNOTATIONS)) == 3
         c.reward("--min-sketches", "10", "--train-steps", "150", "--annotate-batch", "1")
@@ -41,6 +43,9 @@ def test_reward_service_annotates_every_episode_once_across_a_sigkill(tmp_path):
         steps = dict(c.rows("SELECT episode_id, num_steps FROM episodes"))
         assert all(r[2] == 4 * steps[r[0]] for r in rows)  # one float32 per time step
         assert c.rows("SELECT version, num_sketches FROM reward_models WHERE task = 'lift_green'") == [(1, 20)]
+        (metrics,) = c.rows("SELECT metrics_json FROM reward_models")[0]  # trained with the margins it was given
+        assert {k: json.loads(metrics)[k] for k in ("mu_s", "mu_r", "train_steps")} == {"mu_s": 0.05, "mu_r": 0.02,
+                                                                                       "train_steps": 150}
         assert (tmp_path / "reward_models" / "lift_green" / "v1" / "weights.safetensors").exists()
     finally:
         c.stop_all()

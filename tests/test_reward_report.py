@@ -63,3 +63,29 @@ def test_no_model_is_one_line_and_exit_2(tmp_path, capsys):
     args = build_parser().parse_args(["reward-metrics", "--data-dir", str(tmp_path), "--task", "lift_green"])
     assert report.main(args) == 2
     assert "no reward model" in capsys.readouterr().err
+
+
+def test_the_margins_experiment_trains_one_model_per_pair_and_scores_each_held_out(tmp_path, port, capsys):
+    from reward_service import experiment_margins
+
+    with running_storage(tmp_path / "nes", port, "margins") as storage:
+        storage.deliver("e0", 3, task="lift_green")
+        storage.deliver("w0", 1, task="lift_green", policy="random_watcher")
+        with NesReader(storage.config.data_dir) as nes:
+            for episode in list(nes.episodes("SELECT episode_id FROM episodes ORDER BY actor_id, start_time_ns"))[:2]:
+                steps = episode.data().steps
+                for annotator in (0, 1):
+                    storage.metadata.add_sketch(episode.row.episode_id, f"oracle-{annotator}", "lift_green",
+                                                oracle_sketch(steps.progress, episode.row.episode_id, annotator,
+                                                              steps.env_success))
+            assert len(experiment_margins.sketched_examples(nes, "lift_green", ("proprio", "privileged"))) == 4
+        assert experiment_margins.main(["--data-dir", str(storage.config.data_dir), "--task", "lift_green",
+                                        "--margins", "0.2:0.1,0.02:0.01", "--steps", "20",
+                                        "--out", str(tmp_path / "margins")]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert [(r["mu_s"], r["mu_r"], r["sketches"]) for r in result["reports"]] == [(0.2, 0.1, 4), (0.02, 0.01, 4)]
+    for r in result["reports"]:  # the unsketched expert episode and the watcher's, by type
+        assert {k: m["episodes"] for k, m in r["by_type"].items()} == {"scripted": 1, "random_watcher": 1}
+    assert (tmp_path / "margins" / "mu_s0.02-mu_r0.01" / "lift_green" / "v1" / "weights.safetensors").exists()
+    with pytest.raises(SystemExit):
+        experiment_margins.main(["--data-dir", "x", "--task", "t", "--out", "o", "--margins", "0.2"])
