@@ -27,7 +27,7 @@ from actors.runner import run_episode, type_by_who_acted
 from actors.sinks import McapDirectorySink
 from actors.spool import Spool
 from wire import codec
-from wire.bus import put_data
+from wire.bus import put_data, sender_problem
 from wire.errors import WireError
 from wire.keys import Keys
 from wire.messages import Ack, AckStatus, EpisodeEnd, EpisodeStart, Message, StepBatch
@@ -48,6 +48,7 @@ class ActorService:
         self.successes: list[bool] = []  # env success of each episode this run finished
         self.acked = 0
         self.resent = 0
+        self.forged_acks = 0  # acks not signed by storage (with certificates): ignored, the episode kept
         self._acks: queue.SimpleQueue[str] = queue.SimpleQueue()
         self._storage_appeared = threading.Event()
         self._last_sent: dict[str, float] = {}  # episode id -> monotonic time of its last (re)send
@@ -96,6 +97,7 @@ class ActorService:
         return {"actor_id": self.config.actor_id, "policy": self.config.policy, "task": self.config.task,
                 "episodes": self.episodes_done, "acknowledged": self.acked, "in_spool": len(self.spool),
                 "successes": sum(self.successes), "steps": self.steps, "steps_per_s": self.steps / elapsed,
+                "forged_acks": self.forged_acks,
                 "policy_version": self.policy_version, "pid": os.getpid()}
 
     # --- bus callbacks (Zenoh threads): hand over to the actor loop ---------------------------
@@ -103,8 +105,14 @@ class ActorService:
         query.reply(self.keys.status("actor", self.config.actor_id), json.dumps(self.status()).encode())  # its own key: who answers a wildcard
 
     def _on_ack(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        forged = sender_problem(self.session, sample, "storage", payload)  # None without certificates
+        if forged:  # never delete a spooled episode on the word of anyone but storage
+            self.forged_acks += 1
+            log.warning("actor %s: ignored an ack on %s: %s", self.config.actor_id, sample.key_expr, forged)
+            return
         try:
-            ack = codec.decode(sample.payload.to_bytes())
+            ack = codec.decode(payload)
         except WireError as e:
             log.warning("actor %s: bad ack on %s: %s", self.config.actor_id, sample.key_expr, e)
             return

@@ -50,7 +50,8 @@ def other_certs(tmp_path_factory) -> Path:
 def tls_bus(certs: Path, role: str, port: int, *, listen: bool, **values) -> BusConfig:
     endpoint = (f"tls/127.0.0.1:{port}",)
     mode = values.pop("mode", "router" if listen else "client")
-    return BusConfig(namespace=NS, mode=mode, listen=endpoint if listen else (), connect=() if listen else endpoint,
+    values.setdefault("namespace", NS)
+    return BusConfig(mode=mode, listen=endpoint if listen else (), connect=() if listen else endpoint,
                      tls_ca=str(certs / "ca.pem"), tls_cert=str(certs / f"{role}.pem"), tls_key=str(certs / f"{role}.key"),
                      **values)
 
@@ -399,3 +400,5 @@ def test_tls_up_runs_the_cycle_over_mutual_tls_with_access_control(certs, tmp_pa
     assert rows[0][0] >= 1 and rows[0][1] >= 50, rows
     assert sqlite_rows(data / "nes.sqlite3", "SELECT count(*) FROM episodes WHERE policy_name = 'expert' AND complete")[0][0] == 2
     assert not any((data / "spool").rglob("*.ep")), "an episode left unacknowledged"
+    for log in (data / "logs").glob("actor-*.log"):  # storage's acks and the learner's weights came signed
+        assert "ignored an ack" not in log.read_text() and "rejected weights" not in log.read_text(), log.name

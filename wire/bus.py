@@ -1,5 +1,9 @@
 """One typed bus configuration that becomes a `zenoh.Config`, and the publishing rules.
 
+With certificates (docs/SECURITY.md) a session speaks mutual TLS, and what it puts on the signed key
+families (acks, policy) carries a signature by its certificate in the Zenoh attachment (wire.signing);
+`sender_problem` is the receiver's check.
+
 Zenoh's default congestion control is DROP, which loses messages even on loopback; every data and
 weights publisher here is reliable with `CongestionControl.BLOCK`. Under BLOCK a consumer stalled
 longer than `block_timeout_ms` gets its link closed, so that timeout is long (a storage service busy
@@ -8,6 +12,7 @@ fsyncing must not be cut off), and delivery is still made certain by acknowledge
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -21,6 +26,7 @@ import zenoh
 
 from wire.access import access_control_config
 from wire.errors import WireError
+from wire.signing import SenderCheck, Signer, is_signed_key
 from wire.keys import NAMESPACE_RE
 
 MODES = ("peer", "client", "router")
@@ -232,10 +238,14 @@ def open_session(config: BusConfig, *, wait_s: float = 60.0, stop: threading.Eve
         path = getattr(config, name)
         if path is not None and not os.path.isfile(path):
             raise BusSecurityError(f"bus.{name}", f"{path} is not a file")
+    senders = (Signer(config.tls_cert, config.tls_key), SenderCheck(config.tls_ca)) if config.tls_cert else None
     deadline = time.monotonic() + wait_s
     while True:
         try:
-            return zenoh.open(config.to_zenoh())
+            session = zenoh.open(config.to_zenoh())
+            if senders is not None:
+                _SENDERS[str(session.info.zid())] = senders
+            return session
         except zenoh.ZError as e:
             if config.mode != "client" or time.monotonic() > deadline or (stop is not None and stop.is_set()):
                 raise
@@ -243,16 +253,79 @@ def open_session(config: BusConfig, *, wait_s: float = 60.0, stop: threading.Eve
             (stop or threading.Event()).wait(0.5)
 
 
-def declare_data_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
-    """A publisher for data that must not be lost: reliable, BLOCK congestion control."""
-    return session.declare_publisher(
+# --- acks and weights bound to their sender (wire.signing) ----------------------------------------
+
+_SENDERS: dict[str, tuple[Signer, SenderCheck]] = {}
+"""Session id -> its certificate's signer and its CA's check, for sessions opened with certificates."""
+_SIGNED_LATEST: dict[bytes, tuple[str, bytes]] = {}
+"""Signed publications of this process by SHA-256 of the payload -> (key, attachment), so `reply_latest`
+can answer a late joiner with the broadcast's own signature (a Query does not know its session)."""
+
+
+def _signer(session: zenoh.Session, key: str) -> Signer | None:
+    if not _SENDERS or not is_signed_key(key):
+        return None
+    senders = _SENDERS.get(str(session.info.zid()))
+    return senders[0] if senders else None
+
+
+def _attachment(session: zenoh.Session, key: str, payload: bytes) -> bytes | None:
+    signer = _signer(session, key)
+    return None if signer is None else signer.attachment(key, payload)
+
+
+def sender_problem(session: zenoh.Session, sample: zenoh.Sample, role: str, payload: bytes | None = None) -> str | None:
+    """Why `sample` (a subscriber's sample or a reply's) was not signed by `role`, or None if it was.
+
+    A session opened without certificates has no CA to check against (loopback development): it
+    accepts every sample. Give `payload` when already read, so a large one is not copied twice.
+    """
+    senders = _SENDERS.get(str(session.info.zid())) if _SENDERS else None
+    if senders is None:
+        return None
+    attachment = sample.attachment.to_bytes() if sample.attachment is not None else None
+    data = sample.payload.to_bytes() if payload is None else payload
+    return senders[1].problem(str(sample.key_expr), data, attachment, role)
+
+
+class SignedPublisher:
+    """A publisher whose every put carries its session's signature (wire.signing); otherwise the publisher."""
+
+    def __init__(self, publisher: zenoh.Publisher, signer: Signer) -> None:
+        self._publisher, self._signer = publisher, signer
+        self._key = str(publisher.key_expr)
+
+    def put(self, payload: bytes, **options) -> None:
+        payload = bytes(payload)
+        attachment = self._signer.attachment(self._key, payload)
+        self._publisher.put(payload, attachment=attachment, **options)
+        if len(_SIGNED_LATEST) >= 16:
+            _SIGNED_LATEST.clear()
+        _SIGNED_LATEST[hashlib.sha256(payload).digest()] = (self._key, attachment)
+
+    def __getattr__(self, name: str):
+        return getattr(self._publisher, name)
+
+
+def declare_data_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher | SignedPublisher:
+    """A publisher for data that must not be lost: reliable, BLOCK congestion control.
+
+    On a signed key family (policy) of a session with certificates, its puts are signed.
+    """
+    publisher = session.declare_publisher(
         key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
     )
+    signer = _signer(session, key)
+    return publisher if signer is None else SignedPublisher(publisher, signer)
 
 
 def put_data(session: zenoh.Session, key: str, payload: bytes) -> None:
-    """One reliable, blocking put, for keys that change every message (episode steps, acks)."""
-    session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+    """One reliable, blocking put, for keys that change every message (episode steps, acks).
+
+    On a signed key family (acks) of a session with certificates, the put is signed.
+    """
+    session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK,
+                attachment=_attachment(session, key, payload))
 
 
 def wait_until_matched(entity: zenoh.Publisher | zenoh.Querier, timeout_s: float) -> bool:
@@ -271,11 +344,15 @@ def wait_until_matched(entity: zenoh.Publisher | zenoh.Querier, timeout_s: float
 
 
 def reply_latest(query: zenoh.Query, latest: bytes | None, missing: bytes = b"no policy published yet") -> None:
-    """Answer a late joiner's query with the newest payload a service published, or an error if none yet."""
+    """Answer a late joiner's query with the newest payload a service published, or an error if none yet.
+
+    With certificates, the reply carries the signature its broadcast was published with (SignedPublisher)."""
     if latest is None:
         query.reply_err(missing)
-    else:
-        query.reply(query.key_expr, latest)
+        return
+    key, attachment = _SIGNED_LATEST.get(hashlib.sha256(latest).digest(), (None, None)) if _SIGNED_LATEST else (None, None)
+    # the broadcast's own signature, when it was signed for the key this reply goes out on
+    query.reply(query.key_expr, latest, attachment=attachment if key == str(query.key_expr) else None)
 
 
 def free_port() -> int:

@@ -31,6 +31,7 @@ import zenoh
 from wire import codec
 from learner.d4pg.networks import Policy
 from learner.d4pg.weights import policy_from_safetensors
+from wire.bus import sender_problem
 from wire.errors import WireError
 from wire.keys import Keys
 from wire.messages import PolicyWeights
@@ -86,11 +87,12 @@ class AgentPolicy:
         self._pending: PolicyWeights | None = None
         self._lock = threading.Lock()
         self._sub = None
+        self._session = session
         if session is not None:
             self._sub = session.declare_subscriber(keys.policy(policy_name), self._on_sample)
             for reply in session.get(keys.policy(policy_name), timeout=fetch_timeout_s):  # late joiner: the latest
                 if reply.ok is not None:
-                    self._offer(reply.ok.payload.to_bytes())
+                    self._on_sample(reply.ok)
             self._swap()
 
     @classmethod
@@ -163,7 +165,13 @@ class AgentPolicy:
         return np.zeros(width, np.float32)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        self._offer(sample.payload.to_bytes())
+        payload = sample.payload.to_bytes()
+        forged = sender_problem(self._session, sample, "learner", payload)  # None without certificates
+        if forged:  # weights only from a learner: a forged v10^15 would otherwise shadow every real version
+            self.rejected += 1
+            log.error("agent %s: rejected weights on %s: %s", self.name, sample.key_expr, forged)
+            return
+        self._offer(payload)
 
     def _offer(self, payload: bytes) -> None:
         try:
