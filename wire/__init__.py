@@ -2,7 +2,8 @@
 
 Owns: messages (typed, frozen, self-validating), errors (WireError, naming the field), codec (binary, versioned, never pickle), keys (every
 Zenoh key expression), bus (the Zenoh configuration, its TLS / usrpwd settings and publishing rules), access
-(the roles and the hub's access control rules, docs/SECURITY.md), cli (the bus flags and the
+(the roles and the hub's access control rules, docs/SECURITY.md), signing (acks and weights signed
+with the sender's certificate key), cli (the bus flags and the
 stop-on-signal every service shares), episode_file (the MCAP layout of one episode), policy_weights
 (the weights format and its checks), batches (training batches on the bus), nes (the client of NES's
 queryables), telemetry (the live Rerun log). docs/PROTOCOL.md is the normative description.
