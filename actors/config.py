@@ -33,6 +33,8 @@ class ActorConfig:
     """Seed of the first episode; episode i uses seed + i."""
     cameras: tuple[str, ...] = ALL_CAMERAS
     """Cameras rendered and sent; () for state only."""
+    labels: bool = False
+    """Each camera also sends its depth and segmentation streams (actors.cage.labels)."""
     condition: str = "train"
     """"train", or an evaluation set whose 10 conditions are cycled."""
     episode_type: str | None = None

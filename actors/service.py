@@ -66,7 +66,8 @@ class ActorService:
 
     # --- what a variant of the actor may change (actors.teleop wraps both) ---------------------
     def make_env(self):
-        return CageEnv(task=self.config.task, cameras=self.config.cameras, condition=self.config.condition)
+        return CageEnv(task=self.config.task, cameras=self.config.cameras, condition=self.config.condition,
+                       labels=self.config.labels)
 
     def make_policy(self):
         if self.config.policy.startswith(BUS_PREFIXES):  # agent:, online:, intervene:<name>: weights from the bus

@@ -18,7 +18,9 @@ weld constraint over the 50 physics substeps of one 0.1 s control step.
 
 Observation: one uint8 (H, W, 3) image per requested camera (see `CAMERA_SHAPES`), "proprio" float32
 laid out by `PROPRIO_LAYOUT`, "privileged" float32 laid out by `PRIVILEGED_LAYOUT`; use
-`unpack_proprio` / `unpack_privileged` instead of offsets.
+`unpack_proprio` / `unpack_privileged` instead of offsets. With `labels=True`, each camera also gives
+"<camera>_depth" (float32 (H, W), metres) and "<camera>_segmentation" (uint8 (H, W) class ids), see
+`actors.cage.labels`.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from actors.cage import configs as cfg  # noqa: E402
+from actors.cage import labels as lab  # noqa: E402
 from actors.cage.scene import CAMERA_SHAPES, FINGER_OPEN_M, TIMESTEP_S, build_model  # noqa: E402
 from actors.cage.tasks import TASKS, CageState, ClothState, ObjectState  # noqa: E402
 
@@ -146,6 +149,7 @@ class _CameraRig:
         self._opt.flags[mujoco.mjtVisFlag.mjVIS_FLEXEDGE] = 0
         self._cam = mujoco.MjvCamera()
         self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._geom_classes = np.zeros(0, np.uint8)
 
     def set_model(self, model: mujoco.MjModel) -> None:
         self._gl.make_current()
@@ -154,9 +158,41 @@ class _CameraRig:
         self._model = model
         self._scene = mujoco.MjvScene(model, maxgeom=1000)
         self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_50)
+        self._ctx.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR  # as mujoco.Renderer reads depth
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
+        self._geom_classes = lab.geom_classes(model)
 
     def render(self, data: mujoco.MjData, camera: str) -> np.ndarray:
+        """The camera's uint8 (H, W, 3) RGB image."""
+        viewport = self._update(data, camera)
+        mujoco.mjr_render(viewport, self._scene, self._ctx)
+        rgb = np.empty((viewport.height, viewport.width, 3), dtype=np.uint8)
+        mujoco.mjr_readPixels(rgb, None, viewport, self._ctx)
+        return np.ascontiguousarray(rgb[::-1])
+
+    def render_labels(self, data: mujoco.MjData, camera: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """RGB, float32 (H, W) depth in metres and uint8 (H, W) segmentation classes of one camera.
+
+        One scene update, two passes: the RGB render, then a segmentation render (flat id colours, as
+        `mujoco.Renderer` does for both depth and segmentation) whose colour and depth buffers are read."""
+        viewport = self._update(data, camera)
+        mujoco.mjr_render(viewport, self._scene, self._ctx)
+        rgb = np.empty((viewport.height, viewport.width, 3), dtype=np.uint8)
+        mujoco.mjr_readPixels(rgb, None, viewport, self._ctx)
+        flags = self._scene.flags
+        flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 1
+        try:
+            mujoco.mjr_render(viewport, self._scene, self._ctx)
+            ids = np.empty_like(rgb)
+            depth = np.empty((viewport.height, viewport.width), dtype=np.float32)
+            mujoco.mjr_readPixels(ids, depth, viewport, self._ctx)
+        finally:
+            flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 0
+        classes = lab.classes_from_ids(ids[::-1], lab.segment_lut(self._scene, self._geom_classes))
+        return (np.ascontiguousarray(rgb[::-1]), np.ascontiguousarray(lab.linear_depth(depth[::-1], self._model)),
+                np.ascontiguousarray(classes))
+
+    def _update(self, data: mujoco.MjData, camera: str) -> mujoco.MjrRect:
         assert self._model is not None and self._ctx is not None and self._scene is not None
         height, width, _ = CAMERA_SHAPES[camera]
         self._gl.make_current()
@@ -164,11 +200,7 @@ class _CameraRig:
         mujoco.mjv_updateScene(
             self._model, data, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL, self._scene
         )
-        viewport = mujoco.MjrRect(0, 0, width, height)
-        mujoco.mjr_render(viewport, self._scene, self._ctx)
-        rgb = np.empty((height, width, 3), dtype=np.uint8)
-        mujoco.mjr_readPixels(rgb, None, viewport, self._ctx)
-        return np.ascontiguousarray(rgb[::-1])
+        return mujoco.MjrRect(0, 0, width, height)
 
     def close(self) -> None:
         if self._gl is None:
@@ -195,7 +227,9 @@ class CageEnv(gym.Env):
         cameras: tuple[str, ...] = ("front_left", "back_left", "wrist"),
         condition: str = "train",
         render_mode: str | None = "rgb_array",
+        labels: bool = False,
     ) -> None:
+        """`labels`: each camera also renders depth and segmentation streams (actors.cage.labels)."""
         if task not in TASKS:
             raise ValueError(f"unknown task {task!r}; expected one of {tuple(TASKS)}")
         if condition not in cfg.CONDITIONS:
@@ -208,12 +242,17 @@ class CageEnv(gym.Env):
         self.cameras = tuple(cameras)
         self.condition = condition
         self.render_mode = render_mode
+        self.labels = bool(labels)
         self.max_steps = self.task.max_steps
         self.control_period_s = CONTROL_PERIOD_S
 
         spaces: dict[str, gym.Space] = {
             cam: gym.spaces.Box(0, 255, CAMERA_SHAPES[cam], np.uint8) for cam in self.cameras
         }
+        for cam in self.cameras if self.labels else ():
+            shape = CAMERA_SHAPES[cam][:2]
+            spaces[lab.depth_stream(cam)] = gym.spaces.Box(0.0, np.inf, shape, np.float32)
+            spaces[lab.segmentation_stream(cam)] = gym.spaces.Box(0, len(lab.SEGMENTATION_CLASSES) - 1, shape, np.uint8)
         spaces["proprio"] = gym.spaces.Box(-np.inf, np.inf, (PROPRIO_SIZE,), np.float32)
         spaces["privileged"] = gym.spaces.Box(-np.inf, np.inf, (PRIVILEGED_SIZE,), np.float32)
         self.observation_space = gym.spaces.Dict(spaces)
@@ -419,7 +458,12 @@ class CageEnv(gym.Env):
         return False
 
     def _observation(self, state: CageState) -> dict[str, np.ndarray]:
-        obs = {cam: self._rig.render(self.data, cam) for cam in self.cameras}
+        if self.labels:
+            obs = {}
+            for cam in self.cameras:
+                obs[cam], obs[lab.depth_stream(cam)], obs[lab.segmentation_stream(cam)] = self._rig.render_labels(self.data, cam)
+        else:
+            obs = {cam: self._rig.render(self.data, cam) for cam in self.cameras}
         obs["proprio"] = self._proprio()
         obs["privileged"] = self._privileged(state)
         return obs
