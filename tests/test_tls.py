@@ -22,7 +22,7 @@ from deploy import cli, up
 from deploy.certs import write_certs
 from tests.cluster import FLYWHEEL, ROOT, Cluster, sqlite_rows, wait_for
 from wire.access import ROLES
-from wire.bus import BusConfig, BusSecurityError, open_session, put_data
+from wire.bus import BusConfig, BusSecurityError, free_port, open_session, put_data
 from wire.cli import add_bus_arguments, bus_config
 from wire.errors import WireError
 from wire.keys import Keys
@@ -166,12 +166,13 @@ def test_tls_settings_that_do_not_fit_are_refused(values, field):
 
 def test_tls_plaintext_beyond_loopback_is_refused_in_one_line(tmp_path, capsys):
     for cfg in (BusConfig(listen=("tcp/0.0.0.0:7447",)), BusConfig(mode="client", connect=("tcp/10.0.0.2:7447",)),
+                BusConfig(mode="client", connect=("tcp/storage1.lab:7447",)), BusConfig(listen=("udp/[::]:7447",)),
                 BusConfig(multicast_scouting=True), BusConfig(listen=("ws/192.168.1.5:80",))):
         with pytest.raises(BusSecurityError, match="clear beyond loopback|multicast scouting") as info:
             open_session(cfg, wait_s=0)
         assert "\n" not in str(info.value) and "docs/SECURITY.md" in str(info.value)
     for fine in (BusConfig.loopback(7447), BusConfig(listen=("tcp/0.0.0.0:7447",), insecure_plaintext=True),
-                 BusConfig(listen=("tcp/[::1]:7447", "unixsock-stream//tmp/z.sock")),
+                 BusConfig(listen=("tcp/[::1]:7447", "tcp/127.0.0.2:7447", "unixsock-stream//tmp/z.sock")),
                  BusConfig(listen=("tls/0.0.0.0:7447",), tls_ca="c", tls_cert="c", tls_key="k")):
         assert fine.transport_problem() is None, fine
     # every service's command line: exit 2, one line on stderr, before anything is opened
@@ -179,6 +180,12 @@ def test_tls_plaintext_beyond_loopback_is_refused_in_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith("flywheel storage: bus: tcp/0.0.0.0:7447 would carry the bus in the clear") and "\n" not in err
     assert not (tmp_path / "nes").exists()
+    (tmp_path / "junk.pem").write_text("not a certificate")
+    junk = BusConfig.loopback(7447, tls_ca=str(tmp_path / "junk.pem"), tls_cert=str(tmp_path / "junk.pem"),
+                              tls_key=str(tmp_path / "junk.pem"))
+    with pytest.raises(BusSecurityError, match="cannot use") as info:
+        open_session(junk, wait_s=0)
+    assert "\n" not in str(info.value)
 
 
 def test_tls_cli_flags_become_the_bus_config(tmp_path, certs):
@@ -278,7 +285,7 @@ def test_access_control_denies_an_actor_on_policy_and_ack_keys(certs, port):
     Order proves absence without a timeout: the actor's forged puts go first on its one link to the hub,
     then a legitimate episode put; once that arrives, anything earlier on the link would have too.
     """
-    plain_port = port + 1 if port < 65000 else port - 1
+    plain_port = free_port()
     hub_config = tls_bus(certs, "storage", port, listen=True, access_control=True).with_(
         listen=(f"tls/127.0.0.1:{port}", f"tcp/127.0.0.1:{plain_port}"))
     inbox = Inbox()

@@ -7,7 +7,8 @@ with the sender's certificate key), cli (the bus flags and the
 stop-on-signal every service shares), episode_file (the MCAP layout of one episode), policy_weights
 (the weights format and its checks), batches (training batches on the bus), nes (the client of NES's
 queryables), telemetry (the live Rerun log). docs/PROTOCOL.md is the normative description.
-May import: the standard library, zenoh, numpy, mcap, protobuf, rerun; never torch, never another
+May import: the standard library, zenoh, numpy, mcap, protobuf, rerun, cryptography (wire.signing,
+only when certificates are used); never torch, never another
 Flywheel package. Imported by every other package; it is the ground floor.
 """
 

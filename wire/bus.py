@@ -13,6 +13,7 @@ fsyncing must not be cut off), and delivery is still made certain by acknowledge
 from __future__ import annotations
 
 import hashlib
+import ipaddress
 import json
 import logging
 import os
@@ -31,7 +32,6 @@ from wire.keys import NAMESPACE_RE
 
 MODES = ("peer", "client", "router")
 ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/[^\s]+$")
-LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "[::1]")
 SECURE_PROTOCOLS = ("tls", "quic")
 SECURITY_HINT = ("use tls/ endpoints with --tls-ca, --tls-cert and --tls-key (`flywheel certs` makes them; "
                  "docs/SECURITY.md), or --insecure-plaintext on a network you trust")
@@ -54,8 +54,14 @@ def endpoint_host(endpoint: str) -> str:
 
 
 def is_loopback_endpoint(endpoint: str) -> bool:
-    """Whether an endpoint stays on this machine (a loopback address, or a Unix socket)."""
-    return endpoint.startswith("unixsock-stream/") or endpoint_host(endpoint) in LOOPBACK_HOSTS
+    """Whether an endpoint stays on this machine (localhost, 127.0.0.0/8, ::1, or a Unix socket)."""
+    if endpoint.startswith("unixsock-stream/"):
+        return True
+    host = endpoint_host(endpoint)
+    try:
+        return host == "localhost" or ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:  # a DNS name: it may resolve anywhere
+        return False
 
 
 class BusSecurityError(WireError):
@@ -184,9 +190,7 @@ class BusConfig:
         return replace(self, **changes)
 
     def is_loopback_only(self) -> bool:
-        return not self.multicast_scouting and all(
-            e.split("/", 1)[1].rpartition(":")[0] in LOOPBACK_HOSTS for e in self.listen + self.connect
-        )
+        return not self.multicast_scouting and all(is_loopback_endpoint(e) for e in self.listen + self.connect)
 
     def to_zenoh(self) -> zenoh.Config:
         conf = zenoh.Config()
@@ -238,7 +242,11 @@ def open_session(config: BusConfig, *, wait_s: float = 60.0, stop: threading.Eve
         path = getattr(config, name)
         if path is not None and not os.path.isfile(path):
             raise BusSecurityError(f"bus.{name}", f"{path} is not a file")
-    senders = (Signer(config.tls_cert, config.tls_key), SenderCheck(config.tls_ca)) if config.tls_cert else None
+    try:
+        senders = (Signer(config.tls_cert, config.tls_key), SenderCheck(config.tls_ca)) if config.tls_cert else None
+    except (ValueError, TypeError, OSError) as e:  # not PEM, a key that is not the certificate's kind, unreadable
+        raise BusSecurityError("bus.tls_cert", f"cannot use {config.tls_cert} / {config.tls_key} / {config.tls_ca}: "
+                               f"{' '.join(str(e).split())}") from None
     deadline = time.monotonic() + wait_s
     while True:
         try:
