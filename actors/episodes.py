@@ -66,6 +66,13 @@ def add_mistakes_argument(p: argparse.ArgumentParser) -> None:
                         "(actors/policies/mistakes.py); recorded on every episode")
 
 
+def add_labels_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--labels", action="store_true",
+                   help="each camera also records <camera>_depth (float32 metres) and <camera>_segmentation (uint8 "
+                        "class ids: background, floor_walls, table, robot, gripper, objects), rendered by MuJoCo "
+                        "(actors/cage/labels.py); off by default")
+
+
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("run-episodes", help="run a policy in the cage; print success rate and steps/s")
     p.add_argument("--task", choices=sorted(TASKS), default="lift_green")
@@ -78,6 +85,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--cameras", type=parse_cameras, default=CAMERA_CHOICES["all"],
                    help="all | none | comma-separated subset of front_left,back_left,wrist")
     p.add_argument("--record", metavar="DIR", help="write each episode as DIR/<episode_id>.mcap")
+    add_labels_argument(p)
     p.add_argument("--actor-id", default="actor-0")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object as the last line")
     add_mistakes_argument(p)
@@ -86,10 +94,12 @@ def add_parser(subparsers) -> None:
 
 def run_episodes(task: str, policy_name: str, episodes: int, *, seed: int = 0, condition: str = "train",
                  cameras: tuple[str, ...] = CAMERA_CHOICES["all"], sink: EpisodeSink | None = None,
-                 actor_id: str = "actor-0", mistakes: Mistakes | None = None) -> list[EpisodeSummary]:
-    """Run `episodes` episodes, sending every message to `sink`; one summary per episode."""
+                 actor_id: str = "actor-0", mistakes: Mistakes | None = None,
+                 labels: bool = False) -> list[EpisodeSummary]:
+    """Run `episodes` episodes, sending every message to `sink`; one summary per episode. `labels`: each
+    camera's depth and segmentation streams too (actors.cage.labels)."""
     sink = sink or MemorySink()
-    env = CageEnv(task=task, cameras=cameras, condition="train" if condition == "train" else "normal")
+    env = CageEnv(task=task, cameras=cameras, condition="train" if condition == "train" else "normal", labels=labels)
     policy = make_policy(policy_name, task, seed, mistakes, env=env)
     summaries = []
     try:
@@ -130,7 +140,8 @@ def main(args: argparse.Namespace) -> int:
     sink = McapDirectorySink(args.record) if args.record else None
     try:
         summaries = run_episodes(args.task, args.policy, args.episodes, seed=args.seed, condition=args.condition,
-                                 cameras=args.cameras, sink=sink, actor_id=args.actor_id, mistakes=args.mistakes)
+                                 cameras=args.cameras, sink=sink, actor_id=args.actor_id, mistakes=args.mistakes,
+                                 labels=args.labels)
     except (WeightsError, OSError, ValueError) as e:  # a policy file that is not one, unreadable, mismatched
         print(f"flywheel run-episodes: {args.policy}: {e}", file=sys.stderr)
         return 2
@@ -138,7 +149,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"episode {s.episode_id[:8]} seed={s.seed:<4d} steps={s.steps:<4d} success={int(s.success)} "
               f"reward={s.total_reward:8.2f} end={s.end_reason:<10s} {s.steps_per_s:7.1f} steps/s")
     summary = summarize(summaries, task=args.task, policy=args.policy, condition=args.condition,
-                        cameras=list(args.cameras))
+                        cameras=list(args.cameras), labels=args.labels)
     print(f"{summary['successes']}/{summary['episodes']} succeeded ({summary['success_rate']:.0%}), "
           f"{summary['steps_per_s']} env steps/s" + (f", recorded to {args.record}" if args.record else ""))
     if args.json:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from actors.cage import TASKS
 from actors.config import ActorConfig
-from actors.episodes import CONDITIONS, add_mistakes_argument, parse_cameras
+from actors.episodes import CONDITIONS, add_labels_argument, add_mistakes_argument, parse_cameras
 from actors.cage import CageEnv
 from actors.policies import BUS_PREFIXES, FILE_PREFIX, POLICY_NAMES, make_policy
 from actors.service import ActorService
@@ -50,6 +50,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--set", dest="condition", choices=CONDITIONS, default="train")
     p.add_argument("--cameras", type=parse_cameras, default=parse_cameras("all"))
+    add_labels_argument(p)
     p.add_argument("--spool-dir", default="data/spool", help="unacknowledged episodes are kept here")
     p.add_argument("--record", metavar="DIR", help="also keep a local MCAP copy of each episode in DIR")
     p.add_argument("--resend-after-s", type=float, default=30.0)
@@ -64,7 +65,7 @@ def main(args: argparse.Namespace) -> int:
         config = ActorConfig(
             bus=bus_config(args), actor_id=args.actor_id, task=args.task, policy=args.policy, episodes=episodes,
             exploration_noise=args.exploration_noise, mistakes=args.mistakes,
-            seed=args.seed, cameras=args.cameras, condition=args.condition, spool_dir=args.spool_dir,
+            seed=args.seed, cameras=args.cameras, labels=args.labels, condition=args.condition, spool_dir=args.spool_dir,
             record_dir=args.record, resend_after_s=args.resend_after_s, drain_timeout_s=args.drain_timeout_s,
         )
     except ValueError as e:

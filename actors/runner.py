@@ -3,7 +3,8 @@
 `run_episode` is a generator: it yields the `EpisodeStart`, then a `StepBatch` every
 `batch_steps` time steps, then the `EpisodeEnd`, so a sink can stream an episode while it runs.
 Any Gymnasium environment works: a `Dict` observation space of `Box`es is split into streams
-(uint8 (H, W, 3) boxes are cameras; keys "proprio" and "privileged" keep their role), a plain `Box`
+(uint8 (H, W, 3) boxes are cameras; float32 (H, W) "*_depth" and uint8 (H, W) "*_segmentation" boxes a
+camera's labels; keys "proprio" and "privileged" keep their role), a plain `Box`
 becomes one stream named "state". The cage's info keys ("progress", "success", "config_hash")
 are used when present.
 """
@@ -23,6 +24,7 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 import numpy as np
 
+from actors.cage.labels import DEPTH_SUFFIX, SEGMENTATION_SUFFIX
 from actors.policies.base import Policy
 from wire.messages import (
     Actor,
@@ -51,6 +53,10 @@ def streams_of(space: gym.Space) -> tuple[StreamSpec, ...]:
         dtype = np.dtype(box.dtype).name
         if dtype == "uint8" and len(box.shape) == 3 and box.shape[2] == 3:
             kind = "camera"
+        elif dtype == "float32" and len(box.shape) == 2 and name.endswith(DEPTH_SUFFIX):
+            kind = "depth"
+        elif dtype == "uint8" and len(box.shape) == 2 and name.endswith(SEGMENTATION_SUFFIX):
+            kind = "segmentation"
         else:
             kind = name if name in ("proprio", "privileged") else "other"
         out.append(StreamSpec(re.sub(r"[^A-Za-z0-9_.-]", "_", name), kind, dtype, tuple(box.shape) or (1,)))

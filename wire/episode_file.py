@@ -1,8 +1,10 @@
 """The MCAP layout of one episode: written by actors (`--record`) and by storage, read by everyone.
 
 One file per episode; chunked, zstd-compressed, CRCs on. Channels:
-  /camera/<name>   foxglove.RawImage (protobuf, rgb8) — Rerun and Foxglove show these as video
-  /obs/<name>      every non-camera observation stream
+  /camera/<name>   foxglove.RawImage (protobuf): rgb8 cameras, and a camera's labels when recorded:
+                   depth 32FC1 (float32 metres), segmentation mono8 (uint8 class ids) — Rerun and
+                   Foxglove show these as video
+  /obs/<name>      every other observation stream
   /step_type /reward /discount /action /acted_by /progress /env_success
 Non-camera channels carry one step's value as raw little-endian bytes (message encoding
 `flywheel.ndarray`); their schema record (encoding `flywheel.ndarray`) is JSON naming dtype and
@@ -36,6 +38,10 @@ META_START = "flywheel.episode_start"
 META_END = "flywheel.episode_end"
 PROFILE = "flywheel"
 STEP_TOPICS = codec.STEP_ARRAYS  # per-step scalars and the action, in wire order
+IMAGE_ENCODINGS = {"camera": "rgb8", "depth": "32FC1", "segmentation": "mono8"}
+"""RawImage encoding of each image stream kind."""
+_ENCODING_LAYOUT = {"rgb8": ("|u1", 3), "32FC1": ("<f4", None), "mono8": ("|u1", None)}
+"""numpy dtype and channels (None: an (H, W) image) of each RawImage encoding read back."""
 
 
 def _meta_json(msg: EpisodeStart | EpisodeEnd) -> dict[str, str]:
@@ -72,7 +78,7 @@ class EpisodeFileWriter:
         image_schema = register_schema(self._writer, RawImage)
         self._channels: dict[str, int] = {}
         for s in start.streams:
-            if s.kind == "camera":
+            if s.kind in IMAGE_ENCODINGS:
                 self._channels["obs/" + s.name] = self._writer.register_channel(f"/camera/{s.name}", "protobuf", image_schema)
             else:
                 self._channels["obs/" + s.name] = self._ndarray_channel(f"/obs/{s.name}", s.dtype, s.shape, s.kind)
@@ -90,7 +96,7 @@ class EpisodeFileWriter:
         check_batch_matches_start(self.start, batch)
         if batch.first_step != self.next_step:
             raise WireError("first_step", f"expected step {self.next_step}, got {batch.first_step}")
-        cameras = {s.name for s in self.start.cameras}
+        images = {s.name: IMAGE_ENCODINGS[s.kind] for s in self.start.streams if s.kind in IMAGE_ENCODINGS}
         for row in range(batch.num_steps):
             t = batch.first_step + row
             log_time = self.start.start_time_ns + t * self._period_ns
@@ -98,9 +104,11 @@ class EpisodeFileWriter:
                 self._add(name, log_time, t, getattr(batch, name)[row].tobytes())
             for name, arr in batch.observations.items():
                 frame = arr[row]
-                if name in cameras:
-                    h, w, _ = frame.shape
-                    image = RawImage(frame_id=name, width=w, height=h, encoding="rgb8", step=w * 3, data=frame.tobytes())
+                if name in images:
+                    h, w = frame.shape[:2]
+                    data = frame.astype("<f4", copy=False).tobytes() if images[name] == "32FC1" else frame.tobytes()
+                    image = RawImage(frame_id=name, width=w, height=h, encoding=images[name], step=len(data) // h,
+                                     data=data)
                     image.timestamp.FromNanoseconds(log_time)
                     payload = image.SerializeToString()
                 else:
@@ -185,7 +193,11 @@ def read_episode_file(path: str | os.PathLike | bytes) -> EpisodeData:
             if schema.encoding == "protobuf":
                 image = RawImage.FromString(message.data)
                 payload = image.data
-                shapes.setdefault(name, ("|u1", (image.height, image.width, 3)))
+                if name not in shapes:
+                    if image.encoding not in _ENCODING_LAYOUT:
+                        raise WireError(channel.topic, f"unknown image encoding {image.encoding!r}")
+                    dtype, channels = _ENCODING_LAYOUT[image.encoding]
+                    shapes[name] = (dtype, (image.height, image.width) + ((channels,) if channels else ()))
             else:
                 payload = message.data
             column = columns.setdefault(name, [])

@@ -29,7 +29,8 @@ SHA256_RE = re.compile(r"^[0-9a-f]{64}$")
 
 # dtypes allowed in observation streams (numpy dtype names; little-endian on the wire).
 OBSERVATION_DTYPES = ("uint8", "int32", "int64", "float32", "float64")
-STREAM_KINDS = ("camera", "proprio", "privileged", "other")
+STREAM_KINDS = ("camera", "proprio", "privileged", "other", "depth", "segmentation")
+"""depth: float32 (H, W) metres; segmentation: uint8 (H, W) class ids (a camera's labels, actors.cage.labels)."""
 MAX_STREAMS = 32
 MAX_TEXT_CHARS = 4096
 MAX_CONFIG_CHARS = 65536
@@ -214,6 +215,10 @@ class StreamSpec:
         object.__setattr__(self, "shape", check_shape(f"stream.{self.name}.shape", self.shape))
         if self.kind == "camera" and (self.dtype != "uint8" or len(self.shape) != 3 or self.shape[2] != 3):
             raise WireError(f"stream.{self.name}", "a camera stream must be uint8 (H, W, 3)")
+        if self.kind == "depth" and (self.dtype != "float32" or len(self.shape) != 2):
+            raise WireError(f"stream.{self.name}", "a depth stream must be float32 (H, W)")
+        if self.kind == "segmentation" and (self.dtype != "uint8" or len(self.shape) != 2):
+            raise WireError(f"stream.{self.name}", "a segmentation stream must be uint8 (H, W)")
 
 
 @dataclass(frozen=True)

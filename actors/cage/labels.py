@@ -67,8 +67,9 @@ def geom_classes(model: mujoco.MjModel) -> np.ndarray:
 
 
 def far_clip_m(model: mujoco.MjModel) -> float:
-    """Depth (m) a pixel reads where no geom is drawn."""
-    return float(np.float32(model.vis.map.zfar * model.stat.extent))
+    """Depth (m) a pixel reads where no geom is drawn: the far clipping plane (vis.map.zfar x stat.extent,
+    ~38 m in the cage) as the linearisation of an empty depth buffer gives it."""
+    return float(linear_depth(np.zeros(1, np.float32), model)[0])
 
 
 def linear_depth(buffer: np.ndarray, model: mujoco.MjModel) -> np.ndarray:
