@@ -29,6 +29,7 @@ GYM_IDS = {
     "lift_cloth": "flywheel/LiftCloth-v0",
     "reach": "flywheel/Reach-v0",
     "push_button": "flywheel/PushButton-v0",
+    "slide": "flywheel/Slide-v0",
 }
 """gymnasium id of each task (no TimeLimit wrapper: CageEnv ends its own episodes)."""
 

@@ -8,6 +8,8 @@ deterministic). Configurations are drawn by `sample_config` from one of four con
 - ``unseen``: compound shapes (L-block, T-block, dumbbell) that ``train``/``normal``/``hard`` never
   produce.
 
+(push_button and slide draw their own scenes: `_button_config`, `_slide_config`.)
+
 `eval_configs(task, condition_set)` gives the fixed 10 initial conditions of an evaluation set, and
 `config_hash` a stable identity for a configuration (sha256 of its canonical JSON).
 
@@ -39,7 +41,8 @@ UNSEEN_SHAPES = ("l_block", "t_block", "dumbbell")
 """Compound shapes used only by the unseen condition."""
 SHAPES = RIGID_SHAPES + UNSEEN_SHAPES
 
-TASK_NAMES = ("lift_green", "stack_green_on_red", "lift_cloth", "reach", "push_button")
+TASK_NAMES = ("lift_green", "stack_green_on_red", "lift_cloth", "reach", "push_button", "slide")
+"""In this order for good: an evaluation set's seeds depend on a task's index."""
 CONDITIONS = ("train", "normal", "hard", "unseen")
 EVAL_SETS = ("normal", "hard", "unseen")
 EVAL_SET_SIZE = 10
@@ -102,7 +105,8 @@ class SceneConfig:
     objects: tuple[ObjectConfig, ...]
     cloth: ClothConfig | None = None
     target: tuple[float, float, float] | None = None
-    """reach: the marker's position (m); push_button: the button cap's top centre at rest (m)."""
+    """reach: the marker's position (m); push_button: the button cap's top centre at rest (m); slide: the
+    target square's centre on the floor (m, z = 0)."""
     gripper_start: tuple[float, float, float] = (0.0, 0.0, 0.13)
 
     def __post_init__(self) -> None:
@@ -264,6 +268,8 @@ def sample_config(
     rng = _as_rng(rng_or_seed)
     if task == "push_button":
         return _button_config(rng, condition)
+    if task == "slide":
+        return _slide_config(rng, condition)
     roles = ("red", "blue") if task == "lift_cloth" else ("red", "green", "blue")
     drafts = []
     for role in roles:
@@ -323,6 +329,59 @@ def _button_config(rng: np.random.Generator, condition: str) -> SceneConfig:
         xy = rng.uniform(-0.12, 0.12, 2)
     target = (round(float(xy[0]), 5), round(float(xy[1]), 5), BUTTON_CAP_TOP_M)
     return SceneConfig(task="push_button", condition=condition, objects=(), target=target)
+
+
+SLIDE_PUSHER_CLEARANCE_M = 0.05
+"""slide: room left behind the block (away from the target) for the closed fingers to push from."""
+
+
+def _slide_block_size(rng: np.random.Generator, shape: str, condition: str) -> tuple[float, ...]:
+    """Blocks that slide rather than roll or tip: flat boxes and upright cylinders (unseen: L/T-blocks)."""
+    u = rng.uniform
+    if condition == "hard":  # small, or a long bar that turns when pushed off its centre
+        if shape == "box":
+            if rng.random() < 0.5:
+                return (u(0.012, 0.016), u(0.012, 0.016), u(0.012, 0.016))
+            return (u(0.035, 0.045), u(0.012, 0.015), u(0.012, 0.018))
+        return (u(0.012, 0.016), u(0.012, 0.02))  # cylinder
+    if shape == "box":
+        return (u(0.018, 0.025), u(0.018, 0.025), u(0.015, 0.022))
+    if shape == "cylinder":
+        return (u(0.018, 0.024), u(0.015, 0.022))
+    return _sample_size(rng, shape, condition)  # l_block, t_block
+
+
+def _slide_config(rng: np.random.Generator, condition: str) -> SceneConfig:
+    """slide: the red block and a target square 10-18 cm away (hard: 15-22 cm, block or target near a
+    wall); there must be room behind the block, on the far side from the target, to push from."""
+    from actors.cage.tasks import SLIDE_TARGET_HALF_M
+
+    shapes = ("l_block", "t_block") if condition == "unseen" else ("box", "cylinder")
+    shape = str(rng.choice(shapes))
+    size = tuple(round(float(s), 5) for s in _slide_block_size(rng, shape, condition))
+    rgb, yaw = _shade(rng, "red"), round(float(rng.uniform(-math.pi, math.pi)), 5)
+    radius = footprint_radius(ObjectConfig("red", shape, size, (0, 0, 0), 0, 0, 0))
+    near, far = (0.15, 0.22) if condition == "hard" else (0.10, 0.18)
+    target_lim = BASKET_HALF_M - SLIDE_TARGET_HALF_M - 0.01
+    for _ in range(5000):
+        lim = BASKET_HALF_M - radius - 0.01
+        if condition == "hard" and rng.random() < 0.6:  # the target along a wall or in a corner
+            target = rng.uniform(target_lim - 0.03, target_lim, 2) * rng.choice([-1.0, 1.0], 2)
+            if rng.random() < 0.5:
+                target[rng.integers(2)] = rng.uniform(-target_lim, target_lim)
+        else:
+            target = rng.uniform(-target_lim, target_lim, 2)
+        angle, distance = rng.uniform(-math.pi, math.pi), rng.uniform(near, far)
+        direction = np.array([math.cos(angle), math.sin(angle)])
+        block = target - distance * direction
+        pusher = block - (radius + SLIDE_PUSHER_CLEARANCE_M) * direction
+        if np.all(np.abs(block) <= lim) and np.all(np.abs(pusher) <= BASKET_HALF_M - 0.012):
+            break
+    else:  # pragma: no cover - the ranges leave plenty of room
+        raise RuntimeError("could not place the slide block")
+    red = ObjectConfig("red", shape, size, rgb, round(float(block[0]), 5), round(float(block[1]), 5), yaw)
+    return SceneConfig(task="slide", condition=condition, objects=(red,),
+                       target=(round(float(target[0]), 5), round(float(target[1]), 5), 0.0))
 
 
 _EVAL_SEED_BASE = {"normal": 10_000, "hard": 20_000, "unseen": 30_000}

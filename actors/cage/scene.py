@@ -183,6 +183,18 @@ def _button_xml(target: tuple[float, float, float]) -> str:
 </body>"""
 
 
+def _slide_target_xml(target: tuple[float, float, float]) -> str:
+    """slide: the green target square, 1 mm thick on the floor, visual only (never collides)."""
+    from actors.cage.tasks import SLIDE_TARGET_HALF_M
+
+    h = SLIDE_TARGET_HALF_M
+    return (
+        f'<body name="target" pos="{_f(target[0], target[1], 0)}">'
+        f'<geom name="target" type="box" pos="0 0 0.0005" size="{_f(h, h, 0.0005)}" rgba="0.15 0.7 0.18 1" '
+        'contype="0" conaffinity="0" mass="0"/></body>'
+    )
+
+
 def build_mjcf(config: SceneConfig) -> str:
     """The MJCF (XML) text of the scene described by `config`."""
     objects = "\n".join(_object_xml(o) for o in config.objects)
@@ -191,6 +203,8 @@ def build_mjcf(config: SceneConfig) -> str:
     target = ""
     if config.task == "push_button":
         target = _button_xml(config.target)
+    elif config.task == "slide":
+        target = _slide_target_xml(config.target)
     elif config.target is not None:
         # visual only: contype/conaffinity 0 so it never collides with the gripper or objects
         target = (

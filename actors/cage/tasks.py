@@ -8,6 +8,7 @@ Reward conventions:
   episodes end by time limit (truncation) after `max_steps`.
 - reach: +100 on the step that reaches the target, 0 otherwise; success is a true terminal.
 - push_button: +100 on the step the button is pressed down far enough, 0 otherwise; a true terminal.
+- slide: +100 on the step the block's centre enters the target square, 0 otherwise; a true terminal.
 """
 
 from __future__ import annotations
@@ -28,6 +29,11 @@ REACH_REWARD = 100.0
 BUTTON_PRESS_M = 0.006
 """push_button: the cap must be pressed this far down (of its 1 cm travel)."""
 BUTTON_REWARD = 100.0
+SLIDE_TARGET_HALF_M = 0.03
+"""slide: half side of the target square (6 x 6 cm, axis-aligned) the block's centre must enter."""
+SLIDE_SCALE_M = 0.25
+"""slide: block-to-target distance at which the sliding part of progress falls to 0."""
+SLIDE_REWARD = 100.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -207,6 +213,36 @@ def push_button_progress(state: CageState) -> float:
     return max(value, 0.95) if push_button_success(state) else min(value, 0.94)
 
 
+# --- slide ------------------------------------------------------------------------------------
+# After the thesis's slide-block-to-target (RLBench): push the red block across the basket floor into a
+# target square. The block must stay on the floor: carried there does not count.
+
+
+def _slide_block(state: CageState) -> ObjectState:
+    assert state.target is not None and "red" in state.objects, "slide needs the red block and a target"
+    return state.objects["red"]
+
+
+def slide_distance(state: CageState) -> float:
+    """Horizontal distance (m) of the block's centre from the target square's centre."""
+    return float(np.linalg.norm(_slide_block(state).pos[:2] - state.target[:2]))
+
+
+def slide_success(state: CageState) -> bool:
+    block = _slide_block(state)
+    inside = float(np.max(np.abs(block.pos[:2] - state.target[:2]))) <= SLIDE_TARGET_HALF_M
+    on_floor = float(block.pos[2]) - vertical_half_extent(block.quat, block.half_extents) < 0.01
+    return inside and on_floor
+
+
+def slide_progress(state: CageState) -> float:
+    """Approach of the pinch point to the block (0.3) plus the block's closeness to the target (0.7);
+    >= 0.95 on success, below it otherwise."""
+    block = _slide_block(state)
+    value = 0.3 * _approach(state, block.pos) + 0.7 * _clip01(1.0 - slide_distance(state) / SLIDE_SCALE_M)
+    return max(value, 0.95) if slide_success(state) else min(value, 0.94)
+
+
 # --- registry ---------------------------------------------------------------------------------
 
 
@@ -234,4 +270,5 @@ TASKS: dict[str, Task] = {
     "reach": Task("reach", 100, reach_success, reach_progress, REACH_REWARD, terminal_on_success=True),
     "push_button": Task("push_button", 100, push_button_success, push_button_progress, BUTTON_REWARD,
                         terminal_on_success=True),
+    "slide": Task("slide", 100, slide_success, slide_progress, SLIDE_REWARD, terminal_on_success=True),
 }

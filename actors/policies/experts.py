@@ -324,4 +324,56 @@ class PushButtonExpert(_Expert):
         return self._servo(p, cap_top + [0.0, 0.0, tip_below_pinch - 0.01], 0.0, close=True)
 
 
-EXPERTS = {cls.task: cls for cls in (LiftExpert, StackExpert, ClothExpert, ReachExpert, PushButtonExpert)}
+class SlideExpert(_Expert):
+    """Close the fingers, come down behind the block on the far side from the target, push it along the
+    line through its centre, re-aimed every step (a block that turns or drifts off the line is steered
+    back); if the fingers end up beside or ahead of the block, rise and line up again. A sloppy
+    demonstrator misjudges where the target is and pushes the block beside it."""
+
+    task = "slide"
+    sloppy = (0.15, (0.03, 0.05))
+    push_z = 0.022
+    """Pinch height while pushing: the fingertips 1 cm above the floor."""
+    finger_half_m = 0.011
+    """Half the closed finger pair's width: the contact face's distance from the pinch point."""
+
+    def _act(self, p: dict, s: dict) -> np.ndarray:
+        pos = p["pinch_pos"].astype(np.float64)
+        block = s["red_pos"].astype(np.float64)
+        to_target = s["target"][:2].astype(np.float64) + self._bias[:2] - block[:2]
+        distance = float(np.linalg.norm(to_target))
+        direction = to_target / max(distance, 1e-6)
+        reach = self._support(s, -direction)  # the block's extent towards the pusher
+        contact = block[:2] - (reach + self.finger_half_m) * direction
+        rel = pos[:2] - block[:2]
+        along = float(rel @ direction)
+        lateral = float(np.linalg.norm(rel - along * direction))
+        hover_z = max(0.07, float(block[2] + s["red_half_extents"][2]) + 0.045)
+        if self._phase == "approach":
+            behind = contact - 0.02 * direction
+            if np.linalg.norm(pos[:2] - behind) < 0.01 or self._phase_steps > 40:
+                self._goto("descend")
+            return self._servo(p, np.array([*behind, hover_z]), 0.0, close=True)
+        if self._phase == "descend":
+            behind = contact - 0.02 * direction
+            if pos[2] < self.push_z + 0.006 or self._phase_steps > 20:
+                self._goto("push")
+            return self._servo(p, np.array([*behind, self.push_z]), 0.0, close=True)
+        if lateral > 0.015 + 0.5 * reach or along > -0.5 * reach:  # beside or ahead of the block: line up again
+            self._goto("approach")
+            return self._servo(p, np.array([*pos[:2], hover_z]), 0.0, close=True)
+        # a point on the line through the block's centre, ahead of the contact by what is left to go
+        aim = contact + min(0.02, distance) * direction
+        return self._servo(p, np.array([*aim, self.push_z]), 0.0, close=True)
+
+    @staticmethod
+    def _support(s: dict, direction: np.ndarray) -> float:
+        """How far the block's rotated bounding box reaches from its centre along horizontal `direction`."""
+        yaw = float(quat_to_euler(s["red_quat"])[2])
+        local = np.array([math.cos(yaw) * direction[0] + math.sin(yaw) * direction[1],
+                          -math.sin(yaw) * direction[0] + math.cos(yaw) * direction[1]])
+        return float(np.abs(local) @ s["red_half_extents"][:2])
+
+
+EXPERTS = {cls.task: cls for cls in (LiftExpert, StackExpert, ClothExpert, ReachExpert, PushButtonExpert,
+                                     SlideExpert)}

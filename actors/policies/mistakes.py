@@ -52,9 +52,10 @@ class Mistakes:
     """During the lift the fingers open for 3 steps after 1-15 lift steps: the object falls."""
     sloppy_probability: float | None = None
     """The attempt aims off the object (target) by `sloppy_offset_m` horizontally; None: the task expert's
-    own (0.3; reach and push_button 0.2)."""
+    own (0.3; reach and push_button 0.2, slide 0.15)."""
     sloppy_offset_m: tuple[float, float] | None = None
-    """Range of that offset, metres; None: the task expert's own (3-5 cm; reach 5-8, push_button 3.5-6)."""
+    """Range of that offset, metres; None: the task expert's own (3-5 cm; reach 5-8, push_button 3.5-6; slide 3-5, of the
+    target)."""
     max_attempts: int = 1
     """Attempts per episode: a grasp that closes on nothing, or a drop, starts the next one."""
 
