@@ -3,7 +3,11 @@
 Storage feeds every validated message in; the assembler says when an episode is ready to be made
 durable (complete, or an actor's own `aborted` end), when it can never be stored (`EpisodeRejected`:
 storage answers with a `rejected` Ack), and which partial episodes have gone stale or must make room.
-Resends are harmless: a batch is keyed by its index, a repeated start or end replaces an identical one.
+Resends are harmless: a batch is keyed by its index, and a repeated start, batch or end is taken
+only if it is the same bytes as the copy held. The first copy of each message wins: a different start,
+end, or batch where a good one is held (a second sender under the same episode id) is refused alone,
+as a `conflict`. A ready episode carries `content_sha256`, a digest of its messages' bytes in order,
+which is how storage tells a resend (a `duplicate`) from a different episode under a stored id.
 
 A message that does not fit what is held of its episode (a batch against its start, a batch beyond
 its end) is refused alone, with a `WireError`; everything already accepted of the episode stays, so a
@@ -17,9 +21,11 @@ are evicted: storage records them incomplete, and a resend completes them later)
 
 from __future__ import annotations
 
+import hashlib
 import time
 from dataclasses import dataclass, field
 
+from wire import codec
 from wire.errors import WireError
 from wire.messages import EndReason, EpisodeEnd, EpisodeStart, StepBatch, check_batch_matches_start
 
@@ -60,6 +66,7 @@ class Partial:
     end: EpisodeEnd | None = None
     last_seen_s: float = 0.0
     nbytes: int = 0
+    digests: dict[int | str, bytes] = field(default_factory=dict)  # "start", batch index, "end" -> SHA-256 of its bytes
 
     def is_whole(self) -> bool:
         # Every held batch index is < end.num_batches (enforced on arrival), so a count suffices:
@@ -80,6 +87,8 @@ class ReadyEpisode:
     batches: tuple[StepBatch, ...]
     end: EpisodeEnd
     complete: bool  # False for an actor's `aborted` end: stored, but never as complete
+    content_sha256: str = ""
+    """SHA-256 of the SHA-256 digests of the start's, each batch's (in order) and the end's encoded bytes."""
 
 
 class EpisodeAssembler:
@@ -106,17 +115,26 @@ class EpisodeAssembler:
         p.last_seen_s = self._clock()
         return p
 
-    def add(self, actor_id: str, msg: EpisodeStart | StepBatch | EpisodeEnd, nbytes: int = 0) -> ReadyEpisode | None:
-        """Take one message; return the episode if it is now ready.
+    def add(self, actor_id: str, msg: EpisodeStart | StepBatch | EpisodeEnd, nbytes: int = 0,
+            digest: bytes | None = None) -> ReadyEpisode | None:
+        """Take one message (`digest`: SHA-256 of its encoded bytes); return the episode if it is now ready.
 
         Raises WireError if the message is refused (what was held of the episode stays), and
         EpisodeRejected if the episode can never be stored (nothing of it is held any more).
         """
         p = self._partial(msg.episode_id, actor_id)
+        digest = digest if digest is not None else hashlib.sha256(codec.encode(msg)).digest()
+        part = "start" if isinstance(msg, EpisodeStart) else "end" if isinstance(msg, EpisodeEnd) else msg.batch_index
+        held = p.digests.get(part)
+        if held is not None and held != digest and (not isinstance(part, int) or part in p.batches):
+            name = f"batch {part}" if isinstance(part, int) else f"an {part}" if part == "end" else "a start"
+            raise WireError("conflict", f"{name} different from the one held arrived for episode {msg.episode_id}; "
+                            "the first copy stands")
         if isinstance(msg, EpisodeStart):
             if msg.actor_id != actor_id:
                 raise WireError("actor_id", f"start says actor {msg.actor_id}, key says {actor_id}")
             p.start = msg
+            p.digests["start"] = digest
             refused = []
             for index, b in sorted(p.batches.items()):  # batches that came first, checked now
                 try:
@@ -131,8 +149,10 @@ class EpisodeAssembler:
                 self._refused(p, WireError("batch", "; ".join(refused[:MAX_REFUSALS_NAMED])))
         elif isinstance(msg, StepBatch):
             self._add_batch(p, msg, nbytes)
+            p.digests[msg.batch_index] = digest
         else:
             self._add_end(p, msg)
+            p.digests["end"] = digest
         return self._ready(p)
 
     def _add_batch(self, p: Partial, msg: StepBatch, nbytes: int) -> None:
@@ -222,8 +242,10 @@ class EpisodeAssembler:
         if next_step != p.end.num_steps:
             self._reject(p, WireError("num_steps", f"the end says {p.end.num_steps} steps, the batches hold {next_step}"))
         complete = p.end.end_reason != EndReason.ABORTED and (not batches or batches[-1].is_last)
+        content = hashlib.sha256(b"".join([p.digests["start"], *(p.digests[i] for i in range(len(batches))),
+                                           p.digests["end"]])).hexdigest()
         self.discard(p.episode_id)
-        return ReadyEpisode(p.start, batches, p.end, complete)
+        return ReadyEpisode(p.start, batches, p.end, complete, content)
 
     def discard(self, episode_id: str) -> None:
         p = self._partials.pop(episode_id, None)

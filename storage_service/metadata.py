@@ -97,6 +97,7 @@ class EpisodeRow:
     file_bytes: int
     stored_time_ns: int
     policy_config_json: str = "{}"  # the acting policy's settings, a JSON object (schema v4)
+    content_sha256: str | None = None  # digest of the messages stored (assembler's ReadyEpisode; schema v5)
 
     def __post_init__(self) -> None:
         if not isinstance(self.episode_id, str) or not EPISODE_ID_RE.match(self.episode_id):
@@ -114,7 +115,7 @@ class EpisodeRow:
     @classmethod
     def from_messages(
         cls, start: EpisodeStart, end: EpisodeEnd | None, *, file_path: str, file_bytes: int, complete: bool,
-        stored_time_ns: int, num_steps: int | None = None,
+        stored_time_ns: int, num_steps: int | None = None, content_sha256: str | None = None,
     ) -> EpisodeRow:
         """The row for an episode stored from `start` (and `end`, when it arrived).
 
@@ -133,7 +134,7 @@ class EpisodeRow:
             total_reward=end.total_reward if end else None,
             end_reason=str(end.end_reason) if end else None,
             complete=complete, file_path=str(file_path), file_bytes=int(file_bytes), stored_time_ns=int(stored_time_ns),
-            policy_config_json=start.policy_config_json,
+            policy_config_json=start.policy_config_json, content_sha256=content_sha256,
         )
 
 
@@ -330,13 +331,15 @@ class MetadataStore:
     def record_episode(self, row: EpisodeRow) -> bool:
         """Insert `row` durably; True if it was written.
 
-        False, and nothing changes, if a complete row for the episode exists already. An existing
-        incomplete row is replaced (its tags, sketches and annotations are kept).
+        False, and nothing changes, if a row with a file exists for the episode already (complete, or an
+        actor's aborted end): the first episode stored under an id stands. An existing row without a
+        file (a start recorded when its episode went quiet) is replaced; its tags, sketches and
+        annotations are kept.
         """
         columns = ", ".join(EPISODE_COLUMNS)
         updates = ", ".join(f"{c} = excluded.{c}" for c in EPISODE_COLUMNS[1:])
         sql = (f"INSERT INTO episodes ({columns}) VALUES ({', '.join('?' * len(EPISODE_COLUMNS))}) "
-               f"ON CONFLICT (episode_id) DO UPDATE SET {updates} WHERE NOT episodes.complete RETURNING episode_id")
+               f"ON CONFLICT (episode_id) DO UPDATE SET {updates} WHERE episodes.file_path = '' RETURNING episode_id")
         with self._db.transaction() as ex:
             return ex(sql, astuple(row)).fetchone() is not None
 

@@ -146,6 +146,15 @@ ALTER TABLE episodes ADD COLUMN policy_config_json TEXT NOT NULL DEFAULT '{{}}'
 """
 
 
+# The digest of the messages an episode was stored from (storage_service.assembler: SHA-256 over each
+# message's SHA-256, in order), so that a later episode under the same id is told apart from a resend of
+# this one: a resend is a `duplicate`, anything else is `rejected` and the stored episode stands. NULL
+# for rows stored before this step and for rows recorded from a start alone (no file).
+_V5_CONTENT = """
+ALTER TABLE episodes ADD COLUMN content_sha256 TEXT
+"""
+
+
 def _statements(script: str) -> Callable[[Dialect], list[str]]:
     return lambda d: [s.strip().format(blob=d.blob, autoid=d.autoid) for s in script.split(";") if s.strip()]
 
@@ -186,6 +195,7 @@ MIGRATIONS: tuple[Migration, ...] = (
     Migration(3, "annotation summaries (max, final, mean reward) as columns and the reward_latest view",
               _statements(_V3_SUMMARIES), fill_summaries),
     Migration(4, "the acting policy's settings on every episode (policy_config_json)", _statements(_V4_POLICY_CONFIG)),
+    Migration(5, "the digest of the messages each episode was stored from (content_sha256)", _statements(_V5_CONTENT)),
 )
 assert [m.version for m in MIGRATIONS] == list(range(1, len(MIGRATIONS) + 1)), "migrations must be numbered 1..N"
 SCHEMA_VERSION = MIGRATIONS[-1].version

@@ -3,7 +3,9 @@
 For each episode: all of its messages arrive (strictly decoded, checked against their key and their
 episode's start) -> the MCAP file is written under a temporary name, fsynced, renamed -> its metadata
 row is committed -> the Ack goes out. A crash anywhere before the Ack loses nothing the actor still
-needs to resend; a resend of a stored episode only earns a `duplicate` Ack.
+needs to resend. An id, once stored with a file, is never overwritten: a resend of the same messages
+(the same `content_sha256`) earns a `duplicate` Ack, a different episode under that id a `rejected`
+Ack naming the conflict.
 
     with open_session(config.bus) as session:
         StorageService(config, session, open_metadata(config.db_url, config.data_dir)).run(stop)
@@ -12,6 +14,7 @@ needs to resend; a resend of a stored episode only earns a `duplicate` Ack.
 from __future__ import annotations
 
 import collections
+import hashlib
 import json
 import logging
 import os
@@ -54,7 +57,7 @@ log = logging.getLogger(__name__)
 
 PART_TYPES = {"start": EpisodeStart, "steps": StepBatch, "end": EpisodeEnd}
 MAX_QUERY_ROWS = 100_000
-RECENT_IDS = 4096  # episode ids known complete, kept in memory to answer resends without a query
+RECENT_IDS = 4096  # episode ids known stored (with their content digests), to answer resends without a query
 
 
 def episode_path(episodes_dir: Path, episode_id: str) -> Path:
@@ -123,7 +126,7 @@ class StorageService:
         self.stats: collections.Counter[str] = collections.Counter()
         self._stats_lock = threading.Lock()
         self.rejections: collections.Counter[str] = collections.Counter()
-        self._recent: collections.OrderedDict[str, None] = collections.OrderedDict()
+        self._recent: collections.OrderedDict[str, str | None] = collections.OrderedDict()  # id -> content_sha256
         self._record_lock = threading.Lock()
         self._sketch_ids: set[str] = set()
         self._inbox = Inbox(config.queue_size, config.inbox_bytes)
@@ -329,14 +332,8 @@ class StorageService:
             return
         if where.episode_id in self._in_commit:
             return  # a resend of what is being committed now: that commit sends the Ack
-        if self._already_complete(where.episode_id):
-            self.assembler.discard(where.episode_id)
-            if isinstance(msg, EpisodeEnd):
-                self._count("duplicates", 1)
-                self._ack(where.actor_id, msg.episode_id, AckStatus.DUPLICATE)
-            return
         try:
-            ready = self.assembler.add(where.actor_id, msg, len(payload))
+            ready = self.assembler.add(where.actor_id, msg, len(payload), hashlib.sha256(payload).digest())
         except EpisodeRejected as e:  # it can never be stored: the actor is told, and stops resending
             self._reject(key, e, payload, episode_id=where.episode_id)
             self._reject_episode(where.actor_id, where.episode_id, e)
@@ -348,22 +345,45 @@ class StorageService:
             for partial in self.assembler.evicted():  # made room within max_partial_bytes
                 self._count("evicted_partials")
                 self._expire(partial, "evicted to keep partial episodes within max_partial_bytes")
-        if ready is not None:
+        if ready is not None and not self._answer_if_stored(where.actor_id, ready):
             self._in_commit.add(ready.start.episode_id)
             self._commits.put((where.actor_id, ready))
 
-    def _already_complete(self, episode_id: str) -> bool:
+    def _stored_content(self, episode_id: str) -> tuple[bool, str | None]:
+        """(whether the id is stored with a file, its content_sha256: None for rows from before schema v5)."""
         if episode_id in self._recent:
-            return True
-        if episode_id in self.assembler:  # arriving now: the store cannot have it complete
-            return False
-        if self.metadata.has_complete_episode(episode_id):
-            self._remember(episode_id)
-            return True
-        return False
+            return True, self._recent[episode_id]
+        row = self.metadata.get_episode(episode_id)
+        if row is None or not row.file_path:  # unknown, or only a start recorded when it went quiet
+            return False, None
+        self._remember(episode_id, row.content_sha256)
+        return True, row.content_sha256
 
-    def _remember(self, episode_id: str) -> None:
-        self._recent[episode_id] = None
+    def _answer_if_stored(self, actor_id: str, ready: ReadyEpisode) -> bool:
+        """Answer a whole episode whose id is stored already; False if it is not (commit it).
+
+        The first episode stored under an id stands. The same messages again (a resend) earn a
+        `duplicate` Ack; different ones (another sender's episode, made-up data completing an aborted
+        one) a `rejected` Ack naming the conflict, so the sender never deletes a copy storage lacks.
+        """
+        episode_id = ready.start.episode_id
+        stored, content = self._stored_content(episode_id)
+        if not stored:
+            return False
+        if content is None or content == ready.content_sha256:  # None: stored before digests, taken as a resend
+            self._count("duplicates", 1)
+            self._ack(actor_id, episode_id, AckStatus.DUPLICATE)
+        else:
+            self._count("conflicts")
+            error = WireError("conflict", f"episode {episode_id} is stored already from other messages (content "
+                              f"sha256 {content[:16]}..., this copy {ready.content_sha256[:16]}...); the first "
+                              "stored episode stands")
+            self._reject(self.keys.episode_end(actor_id, episode_id), error, b"", episode_id=episode_id)
+            self._reject_episode(actor_id, episode_id, error)
+        return True
+
+    def _remember(self, episode_id: str, content_sha256: str | None) -> None:
+        self._recent[episode_id] = content_sha256
         while len(self._recent) > RECENT_IDS:
             self._recent.popitem(last=False)
 
@@ -388,15 +408,18 @@ class StorageService:
         row = EpisodeRow.from_messages(
             ready.start, ready.end, file_path=str(path.relative_to(self.config.data_dir)),
             file_bytes=path.stat().st_size, complete=ready.complete, stored_time_ns=time.time_ns(),
+            content_sha256=ready.content_sha256,
         )
         inserted = self.metadata.record_episode(row)
         self._fault("after_row")
-        if ready.complete:
-            self._remember(episode_id)
+        if not inserted:  # another writer of this database stored the id first (checked before, in ingest)
+            self._answer_if_stored(actor_id, ready)
+            return
+        self._remember(episode_id, ready.content_sha256)
         self._count("stored" if ready.complete else "stored_incomplete", 1)
         self._count("steps_stored", ready.end.num_steps)
         self._count("bytes_stored", row.file_bytes)
-        self._ack(actor_id, episode_id, AckStatus.STORED if inserted else AckStatus.DUPLICATE)
+        self._ack(actor_id, episode_id, AckStatus.STORED)
 
     def _fault(self, point: str) -> None:
         """Test hook: FLYWHEEL_STORAGE_KILL_AT=<point>:<n> SIGKILLs this process the n-th time it
@@ -439,6 +462,9 @@ class StorageService:
         if partial.start is None:
             log.warning("storage: dropping %d batches of episode %s (%s): its start never arrived",
                         len(partial.batches), partial.episode_id, why)
+            self._count("dropped_partials", 1)
+            return
+        if self._stored_content(partial.episode_id)[0]:  # part of a resend of a stored episode: nothing to record
             self._count("dropped_partials", 1)
             return
         row = EpisodeRow.from_messages(partial.start, None, file_path="", file_bytes=0, complete=False,

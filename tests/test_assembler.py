@@ -121,8 +121,12 @@ def test_batches_beyond_the_end_or_the_cap_are_refused_and_too_many_declared_rej
     a.add("actor-0", samples.end(eid=eid, num_steps=8, num_batches=2))
     with pytest.raises(WireError, match="beyond the end"):
         a.add("actor-0", samples.batch(eid=eid, first_step=8))
-    with pytest.raises(EpisodeRejected, match="declares 9 batches"):
+    with pytest.raises(WireError, match="conflict"):  # a second, different end: refused alone, the first stands
         a.add("actor-0", samples.end(eid=eid, num_steps=36, num_batches=9))
+    other = samples.episode_id(23)
+    a.add("actor-0", samples.start(eid=other))
+    with pytest.raises(EpisodeRejected, match="declares 9 batches"):
+        a.add("actor-0", samples.end(eid=other, num_steps=36, num_batches=9))
 
 
 def test_total_bytes_evict_the_quietest_partial_episodes():

@@ -102,7 +102,7 @@ def row(seed: int = 0, *, complete: bool = True, ended: bool = True, **changes) 
 
 def record_as_before_v4(store, rows) -> None:
     """Insert episode rows as code older than migration 4 did: without the policy_config_json column."""
-    columns = [c for c in EPISODE_COLUMNS if c != "policy_config_json"]
+    columns = [c for c in EPISODE_COLUMNS if c not in ("policy_config_json", "content_sha256")]  # v4 and later
     with store._db.transaction() as ex:
         for r in rows:
             ex(f"INSERT INTO episodes ({', '.join(columns)}) VALUES ({', '.join('?' * len(columns))})",
@@ -145,7 +145,7 @@ def test_row_rejects_bad_fields():
 
 
 def test_incomplete_row_is_replaced_by_complete_one_keeping_tags(store):
-    partial = row(3, complete=False, ended=False, file_bytes=10)
+    partial = row(3, complete=False, ended=False, file_path="", file_bytes=0)  # a start recorded when it went quiet
     assert store.record_episode(partial)
     store.add_tag(partial.episode_id, "hard")
     assert store.record_episode(partial)  # a resent incomplete episode may replace the incomplete row
@@ -154,6 +154,14 @@ def test_incomplete_row_is_replaced_by_complete_one_keeping_tags(store):
     assert store.get_episode(full.episode_id) == full
     assert store.tags(full.episode_id) == ["hard"]
     assert store.count_episodes() == 1
+
+
+def test_a_row_with_a_file_is_never_replaced_even_when_incomplete(store):
+    aborted = row(5, complete=False, file_bytes=10, content_sha256="ab" * 32)  # an actor's aborted end, stored
+    assert store.record_episode(aborted)
+    assert not store.record_episode(row(5, complete=True, file_bytes=20, content_sha256="cd" * 32))
+    assert not store.record_episode(row(5, complete=False, ended=False, file_path="", file_bytes=0))
+    assert store.get_episode(aborted.episode_id) == aborted
 
 
 def test_complete_row_is_never_replaced(store):
