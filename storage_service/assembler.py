@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from wire import codec
 from wire.errors import WireError
 from wire.messages import EndReason, EpisodeEnd, EpisodeStart, StepBatch, check_batch_matches_start
+from wire.signing import UNVERIFIED, Sender
 
 MAX_REFUSALS_NAMED = 4  # refused batches a rejection's reason lists by index
 MAX_REFUSALS = 64  # refused batches one partial episode remembers; beyond, the episode is rejected
@@ -67,6 +68,7 @@ class Partial:
     last_seen_s: float = 0.0
     nbytes: int = 0
     digests: dict[int | str, bytes] = field(default_factory=dict)  # "start", batch index, "end" -> SHA-256 of its bytes
+    sender: Sender | None = None  # who signed its first message; every later one must come from the same certificate
 
     def is_whole(self) -> bool:
         # Every held batch index is < end.num_batches (enforced on arrival), so a count suffices:
@@ -89,6 +91,8 @@ class ReadyEpisode:
     complete: bool  # False for an actor's `aborted` end: stored, but never as complete
     content_sha256: str = ""
     """SHA-256 of the SHA-256 digests of the start's, each batch's (in order) and the end's encoded bytes."""
+    writer_role: str = UNVERIFIED.role
+    """The role of the certificate that signed its messages ("unverified" without certificates)."""
 
 
 class EpisodeAssembler:
@@ -116,13 +120,19 @@ class EpisodeAssembler:
         return p
 
     def add(self, actor_id: str, msg: EpisodeStart | StepBatch | EpisodeEnd, nbytes: int = 0,
-            digest: bytes | None = None) -> ReadyEpisode | None:
-        """Take one message (`digest`: SHA-256 of its encoded bytes); return the episode if it is now ready.
+            digest: bytes | None = None, sender: Sender = UNVERIFIED) -> ReadyEpisode | None:
+        """Take one message (`digest`: SHA-256 of its encoded bytes; `sender`: who signed it); return the
+        episode if it is now ready.
 
         Raises WireError if the message is refused (what was held of the episode stays), and
         EpisodeRejected if the episode can never be stored (nothing of it is held any more).
         """
         p = self._partial(msg.episode_id, actor_id)
+        if p.sender is None:
+            p.sender = sender
+        elif p.sender != sender:  # with certificates: another process putting under this episode's keys
+            raise WireError("sender", f"episode {msg.episode_id} is being sent by another certificate "
+                            f"({sender.role}, not the {p.sender.role} that sent its first message); the first stands")
         digest = digest if digest is not None else hashlib.sha256(codec.encode(msg)).digest()
         part = "start" if isinstance(msg, EpisodeStart) else "end" if isinstance(msg, EpisodeEnd) else msg.batch_index
         held = p.digests.get(part)
@@ -245,7 +255,7 @@ class EpisodeAssembler:
         content = hashlib.sha256(b"".join([p.digests["start"], *(p.digests[i] for i in range(len(batches))),
                                            p.digests["end"]])).hexdigest()
         self.discard(p.episode_id)
-        return ReadyEpisode(p.start, batches, p.end, complete, content)
+        return ReadyEpisode(p.start, batches, p.end, complete, content, p.sender.role)
 
     def discard(self, episode_id: str) -> None:
         p = self._partials.pop(episode_id, None)

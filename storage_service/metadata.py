@@ -98,6 +98,7 @@ class EpisodeRow:
     stored_time_ns: int
     policy_config_json: str = "{}"  # the acting policy's settings, a JSON object (schema v4)
     content_sha256: str | None = None  # digest of the messages stored (assembler's ReadyEpisode; schema v5)
+    writer_role: str = "unverified"  # the role that signed its messages (wire.signing; schema v6)
 
     def __post_init__(self) -> None:
         if not isinstance(self.episode_id, str) or not EPISODE_ID_RE.match(self.episode_id):
@@ -116,6 +117,7 @@ class EpisodeRow:
     def from_messages(
         cls, start: EpisodeStart, end: EpisodeEnd | None, *, file_path: str, file_bytes: int, complete: bool,
         stored_time_ns: int, num_steps: int | None = None, content_sha256: str | None = None,
+        writer_role: str = "unverified",
     ) -> EpisodeRow:
         """The row for an episode stored from `start` (and `end`, when it arrived).
 
@@ -134,7 +136,7 @@ class EpisodeRow:
             total_reward=end.total_reward if end else None,
             end_reason=str(end.end_reason) if end else None,
             complete=complete, file_path=str(file_path), file_bytes=int(file_bytes), stored_time_ns=int(stored_time_ns),
-            policy_config_json=start.policy_config_json, content_sha256=content_sha256,
+            policy_config_json=start.policy_config_json, content_sha256=content_sha256, writer_role=writer_role,
         )
 
 
@@ -399,13 +401,17 @@ class MetadataStore:
 
     # -- reward sketches, models, annotations
 
-    def add_sketch(self, episode_id: str, annotator: str, task: str, values: np.ndarray) -> int:
-        """Store one person's per-step reward sketch (values in [0, 1]); returns its id."""
+    def add_sketch(self, episode_id: str, annotator: str, task: str, values: np.ndarray,
+                   writer_role: str = "unverified") -> int:
+        """Store one person's per-step reward sketch (values in [0, 1]); returns its id.
+
+        `writer_role` (here and in the other add_ methods): the role that signed the request (schema v6)."""
         blob = _pack(values, "sketch values", unit_interval=True)
         with self._db.transaction() as ex:
             self._require_episode(ex, episode_id)
-            cursor = ex("INSERT INTO reward_sketches (episode_id, annotator, task, step_values, created_time_ns) "
-                        "VALUES (?, ?, ?, ?, ?) RETURNING id", (episode_id, annotator, task, blob, time.time_ns()))
+            cursor = ex("INSERT INTO reward_sketches (episode_id, annotator, task, step_values, created_time_ns, "
+                        "writer_role) VALUES (?, ?, ?, ?, ?, ?) RETURNING id",
+                        (episode_id, annotator, task, blob, time.time_ns(), writer_role))
             return int(cursor.fetchone()[0])
 
     def sketches(self, episode_id: str) -> list[SketchRow]:
@@ -414,13 +420,14 @@ class MetadataStore:
                       "WHERE episode_id = ? ORDER BY id", (episode_id,)).fetchall()
         return [SketchRow(r[0], r[1], r[2], r[3], unpack_values(r[4]), r[5]) for r in rows]
 
-    def add_reward_model(self, task: str, version: int, num_sketches: int, metrics: dict) -> bool:
+    def add_reward_model(self, task: str, version: int, num_sketches: int, metrics: dict,
+                         writer_role: str = "unverified") -> bool:
         """Register a trained reward model; False (nothing changes) if (task, version) exists."""
         metrics_json = json.dumps(metrics, sort_keys=True, allow_nan=False)
         with self._db.transaction() as ex:
-            cursor = ex("INSERT INTO reward_models (task, version, num_sketches, metrics_json, created_time_ns) "
-                        "VALUES (?, ?, ?, ?, ?) ON CONFLICT (task, version) DO NOTHING RETURNING version",
-                        (task, int(version), int(num_sketches), metrics_json, time.time_ns()))
+            cursor = ex("INSERT INTO reward_models (task, version, num_sketches, metrics_json, created_time_ns, "
+                        "writer_role) VALUES (?, ?, ?, ?, ?, ?) ON CONFLICT (task, version) DO NOTHING RETURNING version",
+                        (task, int(version), int(num_sketches), metrics_json, time.time_ns(), writer_role))
             return cursor.fetchone() is not None
 
     def latest_reward_model(self, task: str) -> RewardModelRow | None:
@@ -429,7 +436,8 @@ class MetadataStore:
                    "WHERE task = ? ORDER BY version DESC LIMIT 1", (task,)).fetchone()
         return RewardModelRow(r[0], int(r[1]), int(r[2]), json.loads(r[3]), int(r[4])) if r else None
 
-    def add_annotation(self, episode_id: str, task: str, version: int, values: np.ndarray) -> bool:
+    def add_annotation(self, episode_id: str, task: str, version: int, values: np.ndarray,
+                       writer_role: str = "unverified") -> bool:
         """Store a reward model's per-step rewards for an episode; False if that version annotated it already."""
         blob = _pack(values, "annotation values", unit_interval=False)
         with self._db.transaction() as ex:
@@ -437,9 +445,9 @@ class MetadataStore:
             if ex("SELECT 1 FROM reward_models WHERE task = ? AND version = ?", (task, int(version))).fetchone() is None:
                 raise MetadataError(f"no reward model {task!r} version {version} in the store")
             cursor = ex("INSERT INTO reward_annotations (episode_id, task, version, step_values, created_time_ns, "
-                        "max_value, final_value, mean_value) VALUES (?, ?, ?, ?, ?, ?, ?, ?) "
+                        "max_value, final_value, mean_value, writer_role) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?) "
                         "ON CONFLICT (episode_id, task, version) DO NOTHING RETURNING version",
-                        (episode_id, task, int(version), blob, time.time_ns(), *value_summary(blob)))
+                        (episode_id, task, int(version), blob, time.time_ns(), *value_summary(blob), writer_role))
             return cursor.fetchone() is not None
 
     def annotation(self, episode_id: str, task: str, version: int) -> np.ndarray | None:
@@ -458,12 +466,12 @@ class MetadataStore:
 
     # -- policies
 
-    def add_policy(self, name: str, version: int, learner_step: int, sha256: str) -> bool:
+    def add_policy(self, name: str, version: int, learner_step: int, sha256: str, writer_role: str = "unverified") -> bool:
         """Register a policy version; False if it is registered already with the same hash, error if another."""
         with self._db.transaction() as ex:
-            cursor = ex("INSERT INTO policies (name, version, learner_step, sha256, created_time_ns) VALUES (?, ?, ?, ?, ?) "
-                        "ON CONFLICT (name, version) DO NOTHING RETURNING version",
-                        (name, int(version), int(learner_step), sha256, time.time_ns()))
+            cursor = ex("INSERT INTO policies (name, version, learner_step, sha256, created_time_ns, writer_role) "
+                        "VALUES (?, ?, ?, ?, ?, ?) ON CONFLICT (name, version) DO NOTHING RETURNING version",
+                        (name, int(version), int(learner_step), sha256, time.time_ns(), writer_role))
             if cursor.fetchone() is not None:
                 return True
             existing = ex("SELECT sha256 FROM policies WHERE name = ? AND version = ?", (name, int(version))).fetchone()[0]

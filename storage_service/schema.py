@@ -155,6 +155,18 @@ ALTER TABLE episodes ADD COLUMN content_sha256 TEXT
 """
 
 
+# Who wrote each record: the role of the certificate that signed the message it came from (wire.signing),
+# "unverified" where storage runs without certificates, "unknown" for rows stored before this step.
+_V6_WRITER = """
+ALTER TABLE episodes ADD COLUMN writer_role TEXT NOT NULL DEFAULT 'unknown';
+ALTER TABLE reward_sketches ADD COLUMN writer_role TEXT NOT NULL DEFAULT 'unknown';
+ALTER TABLE reward_models ADD COLUMN writer_role TEXT NOT NULL DEFAULT 'unknown';
+ALTER TABLE reward_annotations ADD COLUMN writer_role TEXT NOT NULL DEFAULT 'unknown';
+ALTER TABLE policies ADD COLUMN writer_role TEXT NOT NULL DEFAULT 'unknown';
+CREATE INDEX episodes_writer_role ON episodes (writer_role, start_time_ns)
+"""
+
+
 def _statements(script: str) -> Callable[[Dialect], list[str]]:
     return lambda d: [s.strip().format(blob=d.blob, autoid=d.autoid) for s in script.split(";") if s.strip()]
 
@@ -196,6 +208,8 @@ MIGRATIONS: tuple[Migration, ...] = (
               _statements(_V3_SUMMARIES), fill_summaries),
     Migration(4, "the acting policy's settings on every episode (policy_config_json)", _statements(_V4_POLICY_CONFIG)),
     Migration(5, "the digest of the messages each episode was stored from (content_sha256)", _statements(_V5_CONTENT)),
+    Migration(6, "the writer's role on episodes, sketches, reward models, annotations and policies (writer_role)",
+              _statements(_V6_WRITER)),
 )
 assert [m.version for m in MIGRATIONS] == list(range(1, len(MIGRATIONS) + 1)), "migrations must be numbered 1..N"
 SCHEMA_VERSION = MIGRATIONS[-1].version

@@ -33,7 +33,8 @@ from storage_service.batch_server import BatchServer
 from storage_service.config import StorageConfig
 from storage_service.metadata import EpisodeRow, MetadataStore, open_metadata
 from wire import codec
-from wire.bus import put_data
+from wire.access import roles_allowed
+from wire.bus import attachment_bytes, put_data, sender_of
 from wire.episode_file import EpisodeFileWriter
 from wire.errors import WireError
 from wire.keys import Keys
@@ -51,12 +52,15 @@ from wire.messages import (
     RewardSketch,
     StepBatch,
 )
+from wire.signing import Sender
 from wire.telemetry import Telemetry
 
 log = logging.getLogger(__name__)
 
 PART_TYPES = {"start": EpisodeStart, "steps": StepBatch, "end": EpisodeEnd}
 MAX_QUERY_ROWS = 100_000
+EPISODE_WRITERS = roles_allowed("episodes")  # the signers storage takes episode data from (with certificates)
+RECORD_WRITERS = roles_allowed("nes-record")  # and NES records from
 RECENT_IDS = 4096  # episode ids known stored (with their content digests), to answer resends without a query
 
 
@@ -89,26 +93,27 @@ class Inbox:
 
     def __init__(self, max_items: int, max_bytes: int) -> None:
         self.max_items, self.max_bytes = max_items, max_bytes
-        self._items: collections.deque[tuple[str, bytes]] = collections.deque()
+        self._items: collections.deque[tuple] = collections.deque()  # (key, payload, *extra)
         self.nbytes = 0
         self._changed = threading.Condition()
 
-    def put(self, key: str, payload: bytes) -> None:
+    def put(self, key: str, payload: bytes, *extra) -> None:
+        """`extra`: what travels with the message (its attachment), handed out after key and payload."""
         with self._changed:
             while self._items and (len(self._items) >= self.max_items or self.nbytes + len(payload) > self.max_bytes):
                 self._changed.wait()
-            self._items.append((key, payload))
+            self._items.append((key, payload, *extra))
             self.nbytes += len(payload)
             self._changed.notify_all()
 
-    def get(self, timeout_s: float) -> tuple[str, bytes] | None:
+    def get(self, timeout_s: float) -> tuple | None:
         with self._changed:
             if not self._changed.wait_for(lambda: self._items, timeout=timeout_s):
                 return None
-            key, payload = self._items.popleft()
-            self.nbytes -= len(payload)
+            item = self._items.popleft()
+            self.nbytes -= len(item[1])
             self._changed.notify_all()
-            return key, payload
+            return item
 
     def __len__(self) -> int:
         return len(self._items)
@@ -160,7 +165,7 @@ class StorageService:
     # --- Zenoh threads -------------------------------------------------------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # Blocks when the inbox is full: back-pressure reaches the publishers through BLOCK.
-        self._inbox.put(str(sample.key_expr), sample.payload.to_bytes())
+        self._inbox.put(str(sample.key_expr), sample.payload.to_bytes(), attachment_bytes(sample))
 
     def _on_status(self, query: zenoh.Query) -> None:
         query.reply(self.keys.status("storage", self.config.storage_id), json.dumps(self.status()).encode())  # its own key: who answers a wildcard
@@ -231,18 +236,21 @@ class StorageService:
         try:
             if query.payload is None:
                 raise WireError("message", "empty request")
-            msg = codec.decode(query.payload.to_bytes(), max_bytes=self.config.bus.max_message_bytes)
+            payload = query.payload.to_bytes()
+            writer = self._writer(str(query.key_expr), payload, attachment_bytes(query), RECORD_WRITERS, "NES records").role
+            msg = codec.decode(payload, max_bytes=self.config.bus.max_message_bytes)
             if isinstance(msg, RewardSketch):
-                stored = self._record_sketch(msg)
+                stored = self._record_sketch(msg, writer)
             elif isinstance(msg, RewardModelRecord):
-                stored = self.metadata.add_reward_model(msg.task, msg.version, msg.num_sketches, json.loads(msg.metrics_json))
+                stored = self.metadata.add_reward_model(msg.task, msg.version, msg.num_sketches, json.loads(msg.metrics_json),
+                                                        writer_role=writer)
             elif isinstance(msg, PolicyWeights):  # the policies table: name, version, step, hash (not the bytes)
-                stored = self.metadata.add_policy(msg.name, msg.version, msg.learner_step, msg.sha256)
+                stored = self.metadata.add_policy(msg.name, msg.version, msg.learner_step, msg.sha256, writer_role=writer)
             elif isinstance(msg, RewardAnnotation):
                 row = self.metadata.get_episode(msg.episode_id)
                 if row is not None and row.num_steps is not None and row.num_steps != len(msg.values):
                     raise WireError("values", f"{len(msg.values)} values for an episode of {row.num_steps} steps")
-                stored = self.metadata.add_annotation(msg.episode_id, msg.task, msg.version, msg.values)
+                stored = self.metadata.add_annotation(msg.episode_id, msg.task, msg.version, msg.values, writer_role=writer)
             else:
                 raise WireError("header.kind", f"a {type(msg).__name__} is not a record")
             self._count(f"records_{'stored' if stored else 'duplicate'}")
@@ -251,7 +259,16 @@ class StorageService:
             self._count("records_refused")
             query.reply_err(f"{type(e).__name__}: {e}".encode())
 
-    def _record_sketch(self, sketch: RewardSketch) -> bool:
+    def _writer(self, key: str, payload: bytes, attachment: bytes | None, allowed: tuple[str, ...], what: str) -> Sender:
+        """Who signed a message (UNVERIFIED without certificates); WireError("sender") unless a role in `allowed`."""
+        sender = sender_of(self.session, key, payload, attachment)
+        if isinstance(sender, str):
+            raise WireError("sender", f"{what} are taken only signed by {', '.join(allowed)}: {sender}")
+        if sender.certificate_sha256 and sender.role not in allowed:
+            raise WireError("sender", f"{what} are taken only signed by {', '.join(allowed)}, not {sender.role}")
+        return sender
+
+    def _record_sketch(self, sketch: RewardSketch, writer_role: str) -> bool:
         with self._record_lock:  # check-then-insert must not interleave for one sketch id
             if sketch.sketch_id in self._sketch_ids:
                 return False
@@ -262,7 +279,7 @@ class StorageService:
             if any(s.annotator == sketch.annotator and np.array_equal(s.values, sketch.values) for s in earlier):
                 self._sketch_ids.add(sketch.sketch_id)
                 return False  # a resubmission after a lost reply (ids are not stored; the values are)
-            self.metadata.add_sketch(sketch.episode_id, sketch.annotator, sketch.task, sketch.values)
+            self.metadata.add_sketch(sketch.episode_id, sketch.annotator, sketch.task, sketch.values, writer_role)
             self._sketch_ids.add(sketch.sketch_id)
             return True
 
@@ -316,10 +333,12 @@ class StorageService:
             finally:
                 self._commits.task_done()
 
-    def handle(self, key: str, payload: bytes) -> None:
+    def handle(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
+        """One episode message, with its Zenoh attachment (the sender's signature, wire.signing)."""
         self._count("received", 1)
         try:
             where = self.keys.parse_episode_key(key)
+            sender = self._writer(key, payload, attachment, EPISODE_WRITERS, "episode messages")
             msg = codec.decode(payload, max_bytes=self.config.bus.max_message_bytes)
             if not isinstance(msg, PART_TYPES[where.part]):
                 raise WireError("header.kind", f"a {type(msg).__name__} on a '{where.part}' key")
@@ -333,7 +352,7 @@ class StorageService:
         if where.episode_id in self._in_commit:
             return  # a resend of what is being committed now: that commit sends the Ack
         try:
-            ready = self.assembler.add(where.actor_id, msg, len(payload), hashlib.sha256(payload).digest())
+            ready = self.assembler.add(where.actor_id, msg, len(payload), hashlib.sha256(payload).digest(), sender)
         except EpisodeRejected as e:  # it can never be stored: the actor is told, and stops resending
             self._reject(key, e, payload, episode_id=where.episode_id)
             self._reject_episode(where.actor_id, where.episode_id, e)
@@ -408,7 +427,7 @@ class StorageService:
         row = EpisodeRow.from_messages(
             ready.start, ready.end, file_path=str(path.relative_to(self.config.data_dir)),
             file_bytes=path.stat().st_size, complete=ready.complete, stored_time_ns=time.time_ns(),
-            content_sha256=ready.content_sha256,
+            content_sha256=ready.content_sha256, writer_role=ready.writer_role,
         )
         inserted = self.metadata.record_episode(row)
         self._fault("after_row")
@@ -468,7 +487,8 @@ class StorageService:
             self._count("dropped_partials", 1)
             return
         row = EpisodeRow.from_messages(partial.start, None, file_path="", file_bytes=0, complete=False,
-                                       stored_time_ns=time.time_ns())
+                                       stored_time_ns=time.time_ns(),
+                                       writer_role=partial.sender.role if partial.sender else "unverified")
         self.metadata.record_episode(row)
         self._count("recorded_incomplete", 1)
         log.warning("storage: episode %s %s with %d batches; recorded incomplete",

@@ -176,3 +176,12 @@ def test_made_up_data_never_completes_a_stored_aborted_episode(store):
     ack = acks.nth(eid, 2)
     assert ack.status == AckStatus.REJECTED and "conflict" in ack.detail
     assert _row(running, eid)[:4] == (False, 4, "aborted", content_sha256(aborted))
+
+
+def test_without_certificates_the_writer_is_recorded_unverified(store):
+    running, actor, _, acks = store
+    eid = samples.episode_id(505)
+    for msg in real_episode(eid):
+        actor.put(msg)
+    assert acks.nth(eid, 1).status == AckStatus.STORED
+    assert running.metadata.query("SELECT writer_role FROM episodes").rows == [("unverified",)]

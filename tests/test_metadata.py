@@ -102,7 +102,7 @@ def row(seed: int = 0, *, complete: bool = True, ended: bool = True, **changes) 
 
 def record_as_before_v4(store, rows) -> None:
     """Insert episode rows as code older than migration 4 did: without the policy_config_json column."""
-    columns = [c for c in EPISODE_COLUMNS if c not in ("policy_config_json", "content_sha256")]  # v4 and later
+    columns = [c for c in EPISODE_COLUMNS if c not in ("policy_config_json", "content_sha256", "writer_role")]  # v4 on
     with store._db.transaction() as ex:
         for r in rows:
             ex(f"INSERT INTO episodes ({', '.join(columns)}) VALUES ({', '.join('?' * len(columns))})",
@@ -264,8 +264,9 @@ def test_annotation_summaries_slice_episodes_by_reward(db_url, tmp_path):
     early, late = np.array([0.1, 0.7, 0.4]), np.array([0.0, 0.2, 0.95, 0.9])
     with open_metadata(db_url, tmp_path, migrations=MIGRATIONS[:2]) as s:
         record_as_before_v4(s, [row(i) for i in range(3)])
-        s.add_reward_model("lift_green", 1, 10, {})
         with s._db.transaction() as ex:  # as the code before migration 3 stored them: no summary columns
+            ex("INSERT INTO reward_models (task, version, num_sketches, metrics_json, created_time_ns) "
+               "VALUES (?, ?, ?, ?, ?)", ("lift_green", 1, 10, "{}", 1))
             for seed, values in ((0, early), (1, late)):
                 ex("INSERT INTO reward_annotations (episode_id, task, version, step_values, created_time_ns) "
                    "VALUES (?, ?, ?, ?, ?)", (samples.episode_id(seed), "lift_green", 1, values.astype("<f4").tobytes(), 1))

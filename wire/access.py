@@ -43,6 +43,15 @@ GUARDS: tuple[tuple[str, tuple[str, ...], str, tuple[str, ...]], ...] = (
 )
 
 
+def roles_allowed(rule_id: str) -> tuple[str, ...]:
+    """The roles a guard of `GUARDS` allows (e.g. "episodes": who may put episode data); storage applies
+    the same rules to the signer of what it stores (wire.signing), above Zenoh's access control."""
+    for guard_id, _, _, allowed in GUARDS:
+        if guard_id == rule_id:
+            return allowed
+    raise KeyError(rule_id)
+
+
 def access_control_config(namespace: str, *, by_certificate: bool, by_username: bool) -> dict:
     """Zenoh's `access_control` section for a hub serving `namespace`.
 

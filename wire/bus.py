@@ -1,8 +1,9 @@
 """One typed bus configuration that becomes a `zenoh.Config`, and the publishing rules.
 
 With certificates (docs/SECURITY.md) a session speaks mutual TLS, and what it puts on the signed key
-families (acks, policy) carries a signature by its certificate in the Zenoh attachment (wire.signing);
-`sender_problem` is the receiver's check.
+families (acks, policy, episodes) or asks on a signed request key (nes/record) carries a signature by
+its certificate in the Zenoh attachment (wire.signing); `sender_problem` and `sender_of` are the
+receiver's checks.
 
 Zenoh's default congestion control is DROP, which loses messages even on loopback; every data and
 weights publisher here is reliable with `CongestionControl.BLOCK`. Under BLOCK a consumer stalled
@@ -27,7 +28,7 @@ import zenoh
 
 from wire.access import access_control_config
 from wire.errors import WireError
-from wire.signing import SenderCheck, Signer, is_signed_key
+from wire.signing import UNVERIFIED, Sender, SenderCheck, Signer, is_signed_key
 from wire.keys import NAMESPACE_RE
 
 MODES = ("peer", "client", "router")
@@ -291,9 +292,30 @@ def sender_problem(session: zenoh.Session, sample: zenoh.Sample, role: str, payl
     senders = _SENDERS.get(str(session.info.zid())) if _SENDERS else None
     if senders is None:
         return None
-    attachment = sample.attachment.to_bytes() if sample.attachment is not None else None
+    attachment = attachment_bytes(sample)
     data = sample.payload.to_bytes() if payload is None else payload
     return senders[1].problem(str(sample.key_expr), data, attachment, role)
+
+
+def sender_of(session: zenoh.Session, key: str, payload: bytes, attachment: bytes | None) -> Sender | str:
+    """Who signed a message received on `key` (a sample's or a query's), or why no one of the cluster did.
+
+    A session opened without certificates checks nothing: every message is `UNVERIFIED`'s.
+    """
+    senders = _SENDERS.get(str(session.info.zid())) if _SENDERS else None
+    if senders is None:
+        return UNVERIFIED
+    return senders[1].sender(key, payload, attachment)
+
+
+def attachment_bytes(entity: zenoh.Sample | zenoh.Query) -> bytes | None:
+    return entity.attachment.to_bytes() if entity.attachment is not None else None
+
+
+def get_signed(session: zenoh.Session, key: str, payload: bytes, timeout_s: float):
+    """`session.get` with `payload`, signed (wire.signing) when `key` is a signed request of a session with
+    certificates; returns the replies, as `session.get` does."""
+    return session.get(key, payload=payload, attachment=_attachment(session, key, payload), timeout=timeout_s)
 
 
 class SignedPublisher:
@@ -330,7 +352,7 @@ def declare_data_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher 
 def put_data(session: zenoh.Session, key: str, payload: bytes) -> None:
     """One reliable, blocking put, for keys that change every message (episode steps, acks).
 
-    On a signed key family (acks) of a session with certificates, the put is signed.
+    On a signed key family (acks, episodes) of a session with certificates, the put is signed.
     """
     session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK,
                 attachment=_attachment(session, key, payload))

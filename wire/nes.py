@@ -6,7 +6,8 @@
     nes.record(RewardSketch(...))                             # -> "stored" | "duplicate"
 
 Request/reply formats are in docs/PROTOCOL.md (section 2). Every call has a timeout; a refusal or
-an unreachable store raises NesError with storage's reason.
+an unreachable store raises NesError with storage's reason. With certificates, `record` requests
+are signed, and storage records the signer's role with what it stores.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from dataclasses import dataclass
 import zenoh
 
 from wire import codec
-from wire.bus import BusConfig, open_session
+from wire.bus import BusConfig, get_signed, open_session
 from wire.episode_file import EpisodeData, read_episode_file
 from wire.keys import Keys
 from wire.messages import EPISODE_ID_RE, PolicyWeights, RewardAnnotation, RewardModelRecord, RewardSketch
@@ -71,7 +72,8 @@ class NesClient:
         self.timeout_s = timeout_s
 
     def _ask(self, key: str, payload: bytes) -> bytes:
-        for reply in self.session.get(key, payload=payload, timeout=self.timeout_s):
+        # signed with this session's certificate where the key is a signed request (nes/record)
+        for reply in get_signed(self.session, key, payload, self.timeout_s):
             if reply.ok is not None:
                 return reply.ok.payload.to_bytes()
             raise NesError(reply.err.payload.to_string())

@@ -1,22 +1,25 @@
-"""Acks and weights bound to their sender (issue 15, item 2): signed with the sender's certificate key.
+"""Messages bound to their sender (issue 15, item 2): signed with the sender's certificate key.
 
 Access control (wire.access) decides at the hub who may put on a key. This is the check above Zenoh:
 a receiver refuses an ack that storage did not sign, or weights the learner did not sign, even when
-they come from a process that reached the bus, or through a hub that lets everything pass.
+they come from a process that reached the bus, or through a hub that lets everything pass; storage
+learns who wrote each episode and NES record (the signer's role) and records it.
 
-With certificates, wire.bus signs what a process sends on the signed key families (acks, policy: see
-`SIGNED_KINDS`) through `put_data`, `declare_data_publisher` and `reply_latest`. The signature rides in
-the Zenoh attachment, so the payload's format is unchanged, and a receiver that does not check just
-ignores it:
+With certificates, wire.bus signs what a process sends on the signed key families (acks, policy,
+episodes, and the `nes/record` request: see `SIGNED_KINDS`, `is_signed_key`) through `put_data`,
+`declare_data_publisher`, `reply_latest` and `get_signed`. The signature rides in the Zenoh attachment
+(of the put, the reply or the query), so the payload's format is unchanged, and a receiver that does
+not check just ignores it:
 
     attachment = b"FWS1" | certificate length (u16, big-endian) | certificate (DER) | signature (DER)
     signed     = b"flywheel-sender/1\\0" | key expression (UTF-8) | b"\\0" | SHA-256(payload)
 
 The signature is ECDSA P-256 with SHA-256, made with the key of the certificate that `flywheel certs`
 issued the sender. A receiver accepts it when that certificate was signed by the receiver's own CA, is
-valid now, and names the role expected (CN = `storage` for acks, `learner` for weights), and the
+valid now, and names the role expected (CN = `storage` for acks, `learner` for weights; storage takes
+`actor` or `teleop` for episode data and the recording roles of wire.access for `nes/record`), and the
 signature covers this key and this payload. Signing the key binds an ack to its actor and episode
-(`acks/<actor>/<episode>`) and weights to their policy name.
+(`acks/<actor>/<episode>`), weights to their policy name, a batch to its episode and index.
 """
 
 from __future__ import annotations
@@ -24,19 +27,37 @@ from __future__ import annotations
 import datetime
 import hashlib
 import struct
+from dataclasses import dataclass
 
 MAGIC = b"FWS1"
 CONTEXT = b"flywheel-sender/1\x00"
-SIGNED_KINDS = ("acks", "policy")
+SIGNED_KINDS = ("acks", "policy", "episodes")
 """Key families (the segment after `flywheel/<ns>/`) whose messages are signed: storage's acks, the
-learner's weights and its latest-weights replies."""
+learner's weights and its latest-weights replies, actors' episode data."""
+SIGNED_REQUESTS = ("nes/record",)
+"""Keys (after `flywheel/<ns>/`) whose query payloads are signed: requests that write NES records."""
 MAX_CERTIFICATE_BYTES = 4096
 
 
 def is_signed_key(key: str) -> bool:
-    """Whether `key` is in a signed family (`flywheel/<ns>/acks/...`, `flywheel/<ns>/policy/...`)."""
-    parts = str(key).split("/", 3)
-    return len(parts) == 4 and parts[0] == "flywheel" and parts[2] in SIGNED_KINDS
+    """Whether `key` is in a signed family (`flywheel/<ns>/acks/...`, `.../policy/...`, `.../episodes/...`)
+    or is a signed request (`flywheel/<ns>/nes/record`)."""
+    parts = str(key).split("/", 2)
+    if len(parts) != 3 or parts[0] != "flywheel":
+        return False
+    return parts[2].split("/", 1)[0] in SIGNED_KINDS and "/" in parts[2] or parts[2] in SIGNED_REQUESTS
+
+
+@dataclass(frozen=True)
+class Sender:
+    """Who signed a message: the role its certificate names, and that certificate (SHA-256 of its DER)."""
+
+    role: str
+    certificate_sha256: str = ""
+
+
+UNVERIFIED = Sender("unverified")
+"""The sender of every message to a process without certificates: nothing can be checked."""
 
 
 def signed_bytes(key: str, payload: bytes) -> bytes:
@@ -95,6 +116,13 @@ class SenderCheck:
 
     def problem(self, key: str, payload: bytes, attachment: bytes | None, role: str) -> str | None:
         """Why this message is not `role`'s, signed for this key and payload; None when it is."""
+        sender = self.sender(key, payload, attachment)
+        if isinstance(sender, str):
+            return sender
+        return None if sender.role == role else f"signed by {sender.role}, not {role}"
+
+    def sender(self, key: str, payload: bytes, attachment: bytes | None) -> Sender | str:
+        """Who signed this message for this key and payload, or why no one of this cluster did."""
         from cryptography.exceptions import InvalidSignature
         from cryptography.hazmat.primitives import hashes
         from cryptography.hazmat.primitives.asymmetric import ec
@@ -115,8 +143,8 @@ class SenderCheck:
         if not cert.not_valid_before_utc <= now <= cert.not_valid_after_utc:
             return "certificate expired or not yet valid"
         names = [a.value for a in cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)]
-        if names != [role]:
-            return f"signed by {', '.join(map(str, names)) or 'no role'}, not {role}"
+        if len(names) != 1 or not isinstance(names[0], str):
+            return f"signed by {', '.join(map(str, names)) or 'no role'}, not one role"
         public_key = cert.public_key()
         if not isinstance(public_key, ec.EllipticCurvePublicKey):
             return "not an ECDSA certificate"
@@ -124,4 +152,4 @@ class SenderCheck:
             public_key.verify(signature, signed_bytes(key, payload), ec.ECDSA(hashes.SHA256()))
         except InvalidSignature:
             return "signature does not match this key and payload"
-        return None
+        return Sender(names[0], hashlib.sha256(der).hexdigest())

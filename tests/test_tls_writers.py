@@ -1,0 +1,148 @@
+"""NES records carry who wrote them (issue 15, item 2): the signer's role, checked by storage above Zenoh.
+
+A real storage service on a thread over `tls/127.0.0.1` and client sessions holding each role's
+certificate (no access control at the hub, so what is tested is storage's own check). Every episode
+message and `nes/record` request is signed by its session (wire.bus); storage records the signer's
+role with what it stores, refuses a signer whose role may not write it, and binds an episode to the
+certificate that sent its first message. `pytest -k tls` selects these.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import threading
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from deploy.certs import write_certs
+from storage_service.config import StorageConfig
+from storage_service.query_cli import query_main
+from storage_service.service import StorageService, open_store
+from tests import samples
+from tests.cluster import wait_for
+from tests.test_episode_conflicts import content_sha256, real_episode
+from tests.test_tls import tls_bus
+from wire import codec
+from wire.access import ROLES
+from wire.bus import open_session, put_data
+from wire.keys import Keys
+from wire.messages import AckStatus, EpisodeStart, StepBatch
+from wire.nes import NesClient, NesError
+
+NS = "writers"
+KEYS = Keys(NS)
+ACTOR = "actor-0"
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory) -> Path:
+    """One CA; every role's certificate for localhost, and a second actor certificate (another host's)."""
+    out = tmp_path_factory.mktemp("certs")
+    write_certs(out, ROLES, ("localhost",))
+    write_certs(out, ("actor",), ("127.0.0.1",))
+    return out
+
+
+def episode_key(msg) -> str:
+    if isinstance(msg, EpisodeStart):
+        return KEYS.episode_start(ACTOR, msg.episode_id)
+    if isinstance(msg, StepBatch):
+        return KEYS.episode_steps(ACTOR, msg.episode_id, msg.batch_index)
+    return KEYS.episode_end(ACTOR, msg.episode_id)
+
+
+@contextmanager
+def tls_storage(certs: Path, port: int, data_dir: Path):
+    config = StorageConfig(bus=tls_bus(certs / "localhost", "storage", port, listen=True, namespace=NS), data_dir=data_dir)
+    stop = threading.Event()
+    with open_session(config.bus) as session:
+        metadata = open_store(config)
+        service = StorageService(config, session, metadata)
+        thread = threading.Thread(target=service.run, args=(stop,))
+        thread.start()
+        try:
+            yield service
+        finally:
+            stop.set()
+            thread.join(timeout=30)
+            service.close()
+            metadata.close()
+
+
+def client(certs: Path, role: str, port: int, host: str = "localhost"):
+    return open_session(tls_bus(certs / host, role, port, listen=False, namespace=NS))
+
+
+def wait_visible(session: zenoh.Session) -> None:
+    wait_for(lambda: any(r.ok is not None for r in session.liveliness().get(f"{KEYS.prefix}/alive/storage/*", timeout=1.0)),
+             20, "storage to be visible")
+
+
+def acks(session: zenoh.Session) -> zenoh.Subscriber:
+    return session.declare_subscriber(KEYS.acks_for(ACTOR), zenoh.handlers.FifoChannel(64))
+
+
+def next_ack(sub, timeout_s: float = 15.0):
+    sample = wait_for(sub.try_recv, timeout_s, "an ack", interval_s=0.01)
+    return codec.decode(sample.payload.to_bytes())
+
+
+def rows(service: StorageService, sql: str) -> list[tuple]:
+    return service.metadata.query(sql).rows
+
+
+def test_tls_the_signers_role_is_recorded_and_flywheel_query_selects_by_it(certs, port, tmp_path):
+    eid = samples.episode_id(600)
+    with tls_storage(certs, port, tmp_path / "nes") as service, client(certs, "actor", port) as actor, \
+            client(certs, "reward", port) as reward, client(certs, "reader", port) as reader:
+        for session in (actor, reward, reader):
+            wait_visible(session)
+        sub = acks(actor)
+        for msg in real_episode(eid):
+            put_data(actor, episode_key(msg), codec.encode(msg))  # signed with the actor's certificate
+        assert next_ack(sub).status == AckStatus.STORED
+        assert NesClient(reward, KEYS).record(samples.reward_model(version=2)) == "stored"
+        assert NesClient(reward, KEYS).record(samples.annotation(episode_id=eid, version=2)) == "stored"
+        assert NesClient(reader, KEYS).record(samples.sketch(episode_id=eid)) == "stored"  # the sketch UI's role
+        with pytest.raises(NesError, match="not actor"):  # an actor's identity recording a reward model v999
+            NesClient(actor, KEYS).record(samples.reward_model(version=999))
+        assert rows(service, "SELECT writer_role FROM episodes") == [("actor",)]
+        assert rows(service, "SELECT version, writer_role FROM reward_models") == [(2, "reward")]
+        assert rows(service, "SELECT writer_role FROM reward_annotations") == [("reward",)]
+        assert rows(service, "SELECT annotator, writer_role FROM reward_sketches") == [("ann-1", "reader")]
+        out = io.StringIO()
+        args = argparse.Namespace(sql="SELECT episode_id, writer_role FROM episodes WHERE writer_role = 'actor'",
+                                  data_dir=str(tmp_path / "nes"), db=None, format="csv", max_rows=10, max_bytes=1 << 20)
+        assert query_main(args, out) == 0
+        assert out.getvalue().splitlines() == ["episode_id,writer_role", f"{eid},actor"]
+
+
+def test_tls_another_certificate_cannot_finish_an_actors_episode(certs, port, tmp_path):
+    """The real actor's start and batch 0, then a peer with another actor certificate (and then unsigned)
+    sends a short last batch and an end: both refused as `sender`; the real episode is stored whole."""
+    eid = samples.episode_id(601)
+    real = real_episode(eid)
+    forged = [samples.batch(eid=eid, first_step=4, n=2, last=True, seed=99),
+              samples.end(eid=eid, num_steps=6, num_batches=2, total_reward=100.0)]
+    with tls_storage(certs, port, tmp_path / "nes") as service, client(certs, "actor", port) as actor, \
+            client(certs, "actor", port, host="127.0.0.1") as forger:
+        for session in (actor, forger):
+            wait_visible(session)
+        sub = acks(actor)
+        for msg in real[:2]:
+            put_data(actor, episode_key(msg), codec.encode(msg))
+        wait_for(lambda: service.status()["partial_episodes"] == 1, 10, "the real start and batch 0 held")
+        for msg in forged:
+            put_data(forger, episode_key(msg), codec.encode(msg))  # signed, but by another certificate
+            forger.put(episode_key(msg), codec.encode(msg))  # not signed at all
+        wait_for(lambda: service.status()["rejected_by_reason"].get("sender", 0) == 4, 10, "4 forged messages refused")
+        for msg in real[2:]:
+            put_data(actor, episode_key(msg), codec.encode(msg))
+        ack = next_ack(sub)
+        assert ack.status == AckStatus.STORED
+        assert rows(service, "SELECT num_steps, content_sha256, writer_role FROM episodes") == [
+            (12, content_sha256(real), "actor")]
