@@ -2,7 +2,9 @@
 
 Delivery is certain: each message is appended to the spool before it is published, an episode
 leaves the spool only when storage acknowledges it, and unacknowledged episodes are resent whole —
-when storage (re)appears on the bus, after `resend_after_s` without an answer, and on restart.
+when storage (re)appears on the bus, after `resend_after_s` without an answer, and on restart. An
+episode storage rejects (a `rejected` Ack: it can never be stored from these bytes) is moved aside
+to the spool's dead letters, kept, logged once and counted, and no longer resent.
 
     with open_session(config.bus) as session:
         ActorService(config, session).run(stop_event)
@@ -25,7 +27,7 @@ from actors.config import ActorConfig
 from actors.policies import BUS_PREFIXES, INTERVENE_PREFIX, bus_policy, make_policy
 from actors.runner import run_episode, type_by_who_acted
 from actors.sinks import McapDirectorySink
-from actors.spool import Spool
+from actors.spool import DEAD_LETTERS, Spool
 from wire import codec
 from wire.bus import put_data, sender_problem
 from wire.errors import WireError
@@ -49,7 +51,8 @@ class ActorService:
         self.acked = 0
         self.resent = 0
         self.forged_acks = 0  # acks not signed by storage (with certificates): ignored, the episode kept
-        self._acks: queue.SimpleQueue[str] = queue.SimpleQueue()
+        self.dead_letters = 0  # episodes storage rejected, moved aside by this run
+        self._acks: queue.SimpleQueue[tuple[str, str | None]] = queue.SimpleQueue()  # (episode id, rejection or None)
         self._storage_appeared = threading.Event()
         self._last_sent: dict[str, float] = {}  # episode id -> monotonic time of its last (re)send
         self._ack_sub = session.declare_subscriber(self.keys.acks_for(config.actor_id), self._on_ack)
@@ -98,7 +101,7 @@ class ActorService:
         return {"actor_id": self.config.actor_id, "policy": self.config.policy, "task": self.config.task,
                 "episodes": self.episodes_done, "acknowledged": self.acked, "in_spool": len(self.spool),
                 "successes": sum(self.successes), "steps": self.steps, "steps_per_s": self.steps / elapsed,
-                "forged_acks": self.forged_acks,
+                "forged_acks": self.forged_acks, "dead_letters": len(self.spool.dead_letters()),
                 "policy_version": self.policy_version, "pid": os.getpid()}
 
     # --- bus callbacks (Zenoh threads): hand over to the actor loop ---------------------------
@@ -118,9 +121,9 @@ class ActorService:
             log.warning("actor %s: bad ack on %s: %s", self.config.actor_id, sample.key_expr, e)
             return
         if isinstance(ack, Ack) and ack.status in (AckStatus.STORED, AckStatus.DUPLICATE):
-            self._acks.put(ack.episode_id)
-        elif isinstance(ack, Ack):
-            log.error("actor %s: storage rejected episode %s: %s", self.config.actor_id, ack.episode_id, ack.detail)
+            self._acks.put((ack.episode_id, None))
+        elif isinstance(ack, Ack):  # the actor loop moves it aside (and logs it, once)
+            self._acks.put((ack.episode_id, ack.detail or "rejected"))
 
     def _on_storage_liveliness(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
@@ -147,11 +150,16 @@ class ActorService:
         """Apply acknowledgements; resend what storage has not confirmed."""
         while True:
             try:
-                episode_id = self._acks.get_nowait()
+                episode_id, rejection = self._acks.get_nowait()
             except queue.Empty:
                 break
-            if self.spool.acknowledge(episode_id):
-                self.acked += 1
+            if rejection is None:
+                if self.spool.acknowledge(episode_id):
+                    self.acked += 1
+            elif self.spool.dead_letter(episode_id, rejection):
+                self.dead_letters += 1
+                log.error("actor %s: storage rejected episode %s: %s; kept in %s, not resent", self.config.actor_id,
+                          episode_id, rejection, self.spool.directory / DEAD_LETTERS)
             self._last_sent.pop(episode_id, None)
         resend_all = self._storage_appeared.is_set()
         self._storage_appeared.clear()
@@ -213,8 +221,9 @@ class ActorService:
                 break
         drained = self.drain(self.config.stop_drain_timeout_s if stop.is_set() else self.config.drain_timeout_s)
         left = len(self.spool)
-        log.info("actor %s: %d episodes, %d acknowledged, %d resends, %d left in spool%s", self.config.actor_id,
-                 self.episodes_done, self.acked, self.resent, left, "" if drained else " (storage did not confirm)")
+        log.info("actor %s: %d episodes, %d acknowledged, %d rejected (dead letters), %d resends, %d left in spool%s",
+                 self.config.actor_id, self.episodes_done, self.acked, self.dead_letters, self.resent, left,
+                 "" if drained else " (storage did not confirm)")
         return left
 
     def close(self) -> None:

@@ -3,6 +3,8 @@
 Layout under the spool directory:
   <episode_id>.part   the episode being produced: length-prefixed encoded messages, appended
   <episode_id>.ep     a finished episode (start, batches, end), fsynced, renamed from .part
+  dead/<episode_id>.ep      a finished episode storage rejected (a `rejected` Ack): moved aside, kept,
+  dead/<episode_id>.reason  never resent, never deleted by Flywheel; .reason holds the Ack's detail
 Each frame is a u32 little-endian length followed by one wire message. A `.part` left by a crash
 is closed on the next start with an `aborted` EpisodeEnd covering the steps it holds, so storage can
 record it as incomplete; it is never passed off as complete.
@@ -26,6 +28,7 @@ log = logging.getLogger(__name__)
 
 FRAME = struct.Struct("<I")
 PART, DONE = ".part", ".ep"
+DEAD_LETTERS = "dead"
 
 
 def read_frames(path: Path) -> Iterator[bytes]:
@@ -95,6 +98,29 @@ class Spool:
             return True
         except FileNotFoundError:
             return False
+
+    def dead_letter(self, episode_id: str, reason: str) -> bool:
+        """Storage rejected this finished episode: move it to dead/ with its reason, where it stays (a
+        person decides what to do with it) and is not resent. False if it is not a pending episode (the
+        one in progress, one acknowledged, or one moved already)."""
+        dead = self.directory / DEAD_LETTERS
+        dead.mkdir(exist_ok=True)
+        try:
+            os.replace(self.directory / f"{episode_id}{DONE}", dead / f"{episode_id}{DONE}")
+        except FileNotFoundError:
+            return False
+        with open(dead / f"{episode_id}.reason", "w") as f:
+            f.write(reason.rstrip() + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        fsync_dir(dead)
+        fsync_dir(self.directory)
+        return True
+
+    def dead_letters(self) -> list[str]:
+        """Episode ids moved aside as dead letters, oldest first."""
+        files = sorted((self.directory / DEAD_LETTERS).glob(f"*{DONE}"), key=lambda p: p.stat().st_mtime_ns)
+        return [p.stem for p in files]
 
     def __len__(self) -> int:
         return len(self.pending())
