@@ -14,7 +14,7 @@ def build_parser() -> argparse.ArgumentParser:
     from actors import bench, episodes, evaluate
     from actors import main as actor_main
     from actors.teleop import main as teleop_main
-    from deploy import bench_telemetry, certs, rerun_screenshot, up
+    from deploy import bench_soak, bench_telemetry, certs, rerun_screenshot, up
     from learner.d4pg import bench as bench_learner
     from learner.d4pg import bench_broadcast
     from learner.d4pg import main as learner_main
@@ -52,6 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench_broadcast.add_parser(which)
     bench_online.add_parser(which)
     bench_telemetry.add_parser(which)
+    bench_soak.add_parser(which)
     return parser
 
 
