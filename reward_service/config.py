@@ -24,11 +24,13 @@ class RewardServiceConfig:
     """Train a task's first model once it has this many sketches."""
     retrain_every: int = 50
     """Train a new version once this many sketches arrived after the latest one."""
-    train_steps: int = 1500
+    train_steps: int = 4000
     """Gradient steps per training."""
-    mu_s: float = 0.2
-    """Sketch margin of L_rank: pairs sketched further apart than this must be ordered (the paper: 0.2)."""
-    mu_r: float = 0.1
+    mu_s: float = 0.02
+    """Sketch margin of L_rank: pairs sketched further apart than this must be ordered. The paper's 0.2
+    leaves a lift's approach and a random watcher's whole episode unordered; 0.02 was chosen by the
+    held-out metrics (docs/REWARD.md, "The margins")."""
+    mu_r: float = 0.01
     """Reward margin of L_rank: by at least this much (the paper: 0.1)."""
     annotate_batch: int = 32
     """Episodes annotated per round and task (a round also checks for training)."""
