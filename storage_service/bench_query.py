@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import tempfile
+import threading
 import time
 import uuid
 from contextlib import contextmanager
@@ -21,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from storage_service.metadata import EpisodeRow, MetadataStore, open_metadata, with_search_path
+from storage_service.sampler import _candidates_sql
 from wire.messages import EndReason, EpisodeType
 
 TASKS = ("lift_green", "lift_red", "lift_blue", "stack_green_on_red", "stack_blue_on_green", "stack_red_on_blue",
@@ -43,10 +46,34 @@ QUERIES = {
     "by_tag": ("SELECT e.episode_id, e.task, e.num_steps FROM tags t JOIN episodes e ON e.episode_id = t.episode_id "
                "WHERE t.tag = ?"),
     "task_type_success": "SELECT episode_id, file_path FROM episodes WHERE task = ? AND episode_type = ? AND env_success = ?",
-    "count_per_task": ("SELECT task, count(*) AS episodes, sum(CASE WHEN env_success THEN 1 ELSE 0 END) AS successes "
-                       "FROM episodes GROUP BY task ORDER BY task"),
+    # From the counts the store keeps (schema v7), not a scan: see SCANS for the GROUP BY over episodes.
+    "count_per_task": ("SELECT task, sum(episodes) AS episodes, sum(successes) AS successes FROM episode_counts "
+                       "GROUP BY task HAVING sum(episodes) > 0 ORDER BY task"),
     "by_id": "SELECT * FROM episodes WHERE episode_id = ?",
 }
+# The shapes the project's services issue (not in the headline p99: timed and reported on their own).
+SERVICE_QUERIES = {
+    # storage_service.sampler._candidates_sql for task_filter "task = ? AND complete", reward env: the sampler
+    # reads every candidate (up to 1M) once per refresh; timed here are the first 10,000 (query()'s max_rows).
+    "sampler_task": _candidates_sql("task = ? AND complete", "env", None)[0],
+    # learner.online.service.NEW_EPISODES_SQL: what arrived since the learner's watermark (the last hour here)
+    "learner_new": ("SELECT episode_id, episode_type, policy_version, stored_time_ns FROM episodes "
+                    "WHERE task = ? AND complete AND file_path <> '' AND stored_time_ns >= ? "
+                    "AND (episode_type = 'scripted' OR (episode_type = 'agent' AND policy_name = ?)) "
+                    "ORDER BY stored_time_ns, episode_id"),
+    # reward_service.main.UNSKETCHED_SQL: the next episodes to sketch for a task
+    "reward_unsketched": ("SELECT e.episode_id FROM episodes e WHERE e.task = ? AND e.complete AND e.file_path <> '' "
+                          "AND NOT EXISTS (SELECT 1 FROM reward_sketches s WHERE s.episode_id = e.episode_id "
+                          "AND s.task = ?) AND (? = '' OR e.episode_type = ?) AND (? = '' OR e.policy_name = ?) "
+                          "ORDER BY e.start_time_ns LIMIT ?"),
+}
+# Whole-store aggregates: they read every row however it is indexed, so they grow with the store; run
+# reps // 10 times and reported apart.
+SCANS = {
+    "count_per_task_scan": ("SELECT task, count(*) AS episodes, sum(CASE WHEN env_success THEN 1 ELSE 0 END) AS successes "
+                            "FROM episodes GROUP BY task ORDER BY task"),
+}
+ALL_QUERIES = {**QUERIES, **SERVICE_QUERIES, **SCANS}
 BASELINE_SQL = "SELECT 1"
 
 
@@ -105,37 +132,79 @@ def _params(name: str, rng: np.random.Generator, ids: list[str]) -> tuple:
         return (TASKS[rng.integers(len(TASKS))], EPISODE_TYPES[rng.integers(len(EPISODE_TYPES))], True)
     if name == "by_id":
         return (ids[rng.integers(len(ids))],)
+    if name == "sampler_task":
+        return (TASKS[rng.integers(len(TASKS))],)
+    if name == "learner_new":
+        task = TASKS[rng.integers(len(TASKS))]
+        return (task, T0_NS + SPAN_NS - int(rng.integers(0, 3600)) * 10**9, f"{task}_sac")
+    if name == "reward_unsketched":
+        task = TASKS[rng.integers(len(TASKS))]
+        return (task, task, "", "", "", "", 100)
     return ()
 
 
-def measure(store: MetadataStore, reps: int, ids: list[str], seed: int = 0) -> dict[str, dict]:
-    """Per query: p50/p99 latency in ms and mean rows; interleaved so noise hits every query alike."""
+def _stats(times: list[float], rows: list[int]) -> dict:
+    return {"p50_ms": float(np.percentile(times, 50)), "p99_ms": float(np.percentile(times, 99)),
+            "rows": float(np.mean(rows)), "samples": times}
+
+
+def measure(store: MetadataStore, reps: int, ids: list[str], seed: int = 0, names: tuple[str, ...] | None = None,
+            scan_reps: int = 0) -> dict[str, dict]:
+    """Per query: p50/p99 latency in ms and mean rows; interleaved so noise hits every query alike.
+
+    Each round runs the baseline and every query of `names` (default: the slicing and service queries);
+    every `reps // scan_reps`-th round also runs the whole-store SCANS.
+    """
     rng = np.random.default_rng(seed)
-    names = ["baseline", *QUERIES]
-    times: dict[str, list[float]] = {k: [] for k in names}
-    rows: dict[str, list[int]] = {k: [] for k in names}
-    for name in names:  # warm-up: page cache, prepared statements
-        store.query(QUERIES.get(name, BASELINE_SQL), _params(name, rng, ids))
-    for _ in range(reps):
-        for name in names:
-            sql, params = QUERIES.get(name, BASELINE_SQL), _params(name, rng, ids)
+    names = ("baseline", *(names or (*QUERIES, *SERVICE_QUERIES)))
+    scans = tuple(SCANS) if scan_reps else ()
+    times: dict[str, list[float]] = {k: [] for k in (*names, *scans)}
+    rows: dict[str, list[int]] = {k: [] for k in times}
+    for name in times:  # warm-up: page cache, prepared statements
+        store.query(ALL_QUERIES.get(name, BASELINE_SQL), _params(name, rng, ids))
+    for i in range(reps):
+        for name in names + (scans if scans and i % max(1, reps // scan_reps) == 0 else ()):
+            sql, params = ALL_QUERIES.get(name, BASELINE_SQL), _params(name, rng, ids)
             began = time.perf_counter()
             result = store.query(sql, params)
             times[name].append((time.perf_counter() - began) * 1e3)
             rows[name].append(len(result.rows))
-    return {
-        name: {"p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99)), "rows": float(np.mean(rows[name])),
-               "samples": t}
-        for name, t in times.items()
-    }
+    return {name: _stats(t, rows[name]) for name, t in times.items()}
+
+
+def measure_concurrent(store: MetadataStore, readers: int, reps: int, ids: list[str], seed: int = 0) -> dict:
+    """`readers` threads at once, each running the slicing queries round-robin `reps` times: p50/p99 over all."""
+    times: list[list[float]] = [[] for _ in range(readers)]
+    start = threading.Barrier(readers)
+
+    def reader(k: int) -> None:
+        rng = np.random.default_rng(seed + 100 + k)
+        start.wait(timeout=60)
+        for _ in range(reps):
+            for name, sql in QUERIES.items():
+                params = _params(name, rng, ids)
+                began = time.perf_counter()
+                store.query(sql, params)
+                times[k].append((time.perf_counter() - began) * 1e3)
+
+    threads = [threading.Thread(target=reader, args=(k,), name=f"bench-reader-{k}") for k in range(readers)]
+    began = time.perf_counter()
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    wall_s = time.perf_counter() - began
+    every = np.concatenate(times)
+    return {"readers": readers, "p50_ms": float(np.percentile(every, 50)), "p99_ms": float(np.percentile(every, 99)),
+            "queries_per_s": len(every) / wall_s}
 
 
 @contextmanager
-def _scratch_store(db: str | None):
+def _scratch_store(db: str | None, readers: int = 4):
     """A fresh, empty store that is deleted afterwards: SQLite in a temp dir, or a temp PostgreSQL schema."""
     if db is None:
         with tempfile.TemporaryDirectory(prefix="nes-bench-") as tmp:
-            with open_metadata(None, Path(tmp)) as store:
+            with open_metadata(None, Path(tmp), query_readers=readers) as store:
                 yield store
         return
     import psycopg
@@ -144,7 +213,7 @@ def _scratch_store(db: str | None):
     with psycopg.connect(db, autocommit=True) as admin:
         admin.execute(f"CREATE SCHEMA {schema}")
     try:
-        with open_metadata(with_search_path(db, schema), Path(tempfile.gettempdir())) as store:
+        with open_metadata(with_search_path(db, schema), Path(tempfile.gettempdir()), query_readers=readers) as store:
             yield store
     finally:
         with psycopg.connect(db, autocommit=True) as admin:
@@ -153,28 +222,55 @@ def _scratch_store(db: str | None):
 
 def add_parser(bench_subparsers) -> None:
     p = bench_subparsers.add_parser("query", help="NES slicing-query latency over N synthetic episodes vs a SELECT 1 baseline")
-    p.add_argument("--episodes", type=int, default=100_000, help="synthetic episode rows (default 100000)")
+    p.add_argument("--episodes", type=int, default=100_000,
+                   help="synthetic episode rows (default 100000, about a minute; 1000000 takes 5-10 minutes, "
+                        "most of it loading)")
     p.add_argument("--db", default=None, help="postgresql://... to measure PostgreSQL (a temp schema); default SQLite")
     p.add_argument("--reps", type=int, default=200, help="repetitions of each query (default 200)")
+    p.add_argument("--readers", type=int, default=4, help="concurrent readers in the concurrency round (default 4)")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=bench_query)
 
 
+def _figures(s: dict) -> dict:
+    return {k: round(s[k], 3) for k in ("p50_ms", "p99_ms", "rows")}
+
+
+def _row(name: str, s: dict, base_p99: float) -> str:
+    return f"{name:<22}{s['p50_ms']:>9.2f}{s['p99_ms']:>9.2f}{s['p99_ms'] / base_p99:>9.0f}{s['rows']:>9.0f}"
+
+
 def bench_query(args: argparse.Namespace) -> int:
-    with _scratch_store(args.db) as store:
+    if args.episodes >= 500_000:
+        print(f"loading {args.episodes} episodes: this takes several minutes", flush=True)
+    with _scratch_store(args.db, max(4, args.readers)) as store:
         backend = store.dialect.name
         load_s = load(store, args.episodes, args.seed)
         ids = [r[0] for r in store.query("SELECT episode_id FROM episodes", max_rows=5000).rows]
-        stats = measure(store, args.reps, ids, args.seed)
-    print(f"{backend}: {args.episodes} episodes loaded in {sum(load_s.values()):.1f} s "
-          f"(insert {load_s['insert_s']:.1f} s, tags {load_s['tag_s']:.1f} s, analyze {load_s['analyze_s']:.1f} s)")
-    print(f"{'query':<20}{'p50 ms':>10}{'p99 ms':>10}{'rows':>10}")
-    for name, s in stats.items():
-        print(f"{name:<20}{s['p50_ms']:>10.2f}{s['p99_ms']:>10.2f}{s['rows']:>10.0f}")
-    slicing = np.concatenate([s["samples"] for name, s in stats.items() if name != "baseline"])
-    p50, p99 = float(np.percentile(slicing, 50)), float(np.percentile(slicing, 99))
+        stats = measure(store, args.reps, ids, args.seed, scan_reps=max(1, args.reps // 10))
+        one = measure_concurrent(store, 1, max(1, args.reps // 4), ids, args.seed)
+        many = measure_concurrent(store, args.readers, max(1, args.reps // 4), ids, args.seed)
     base_p99 = stats["baseline"]["p99_ms"]
-    print(f"all slicing queries: p50 {p50:.2f} ms, p99 {p99:.2f} ms; SELECT 1 p99 {base_p99:.3f} ms")
+    print(f"{backend}: {args.episodes} episodes loaded in {sum(load_s.values()):.1f} s "
+          f"(generate {load_s['generate_s']:.1f} s, insert {load_s['insert_s']:.1f} s, tags {load_s['tag_s']:.1f} s, "
+          f"analyze {load_s['analyze_s']:.1f} s)")
+    print(f"{'query':<22}{'p50 ms':>9}{'p99 ms':>9}{'p99/base':>9}{'rows':>9}")
+    groups = {"slicing": QUERIES, "service": SERVICE_QUERIES, "scan": SCANS}
+    for group, names in groups.items():
+        print(f"-- {group}")
+        for name in names:
+            print(_row(name, stats[name], base_p99))
+    print(_row("baseline (SELECT 1)", stats["baseline"], base_p99))
+    summary = {}
+    for group, names in groups.items():
+        samples = np.concatenate([stats[n]["samples"] for n in names])
+        summary[group] = {"p50_ms": float(np.percentile(samples, 50)), "p99_ms": float(np.percentile(samples, 99))}
+    p50, p99 = summary["slicing"]["p50_ms"], summary["slicing"]["p99_ms"]
+    print(f"slicing queries: p50 {p50:.2f} ms, p99 {p99:.2f} ms = {p99 / base_p99:.0f} x SELECT 1 p99 {base_p99:.3f} ms; "
+          f"service queries p99 {summary['service']['p99_ms']:.2f} ms")
+    print(f"concurrent: 1 reader p99 {one['p99_ms']:.2f} ms ({one['queries_per_s']:.0f} queries/s), "
+          f"{many['readers']} readers p99 {many['p99_ms']:.2f} ms ({many['queries_per_s']:.0f} queries/s), "
+          f"ratio {many['p99_ms'] / one['p99_ms']:.2f}")
     result = {
         "name": "query",
         "backend": backend,
@@ -182,10 +278,17 @@ def bench_query(args: argparse.Namespace) -> int:
         "reps": args.reps,
         "p50_ms": round(p50, 3),
         "p99_ms": round(p99, 3),
-        "queries": {n: {k: round(s[k], 3) for k in ("p50_ms", "p99_ms", "rows")} for n, s in stats.items() if n != "baseline"},
+        "queries": {n: _figures(stats[n]) for n in QUERIES},
+        "service": {**{k: round(v, 3) for k, v in summary["service"].items()},
+                    "queries": {n: _figures(stats[n]) for n in SERVICE_QUERIES}},
+        "scans": {n: _figures(stats[n]) for n in SCANS},
         "baseline": {"sql": BASELINE_SQL, "p50_ms": round(stats["baseline"]["p50_ms"], 4), "p99_ms": round(base_p99, 4)},
         "ratio": round(p99 / base_p99, 1),
+        "concurrent": {"readers": many["readers"], "p99_ms": round(many["p99_ms"], 3), "one_reader_p99_ms": round(one["p99_ms"], 3),
+                       "ratio": round(many["p99_ms"] / one["p99_ms"], 2),
+                       "queries_per_s": round(many["queries_per_s"], 1), "one_reader_queries_per_s": round(one["queries_per_s"], 1)},
         "load_s": {k: round(v, 2) for k, v in load_s.items()},
+        "load_average": [round(x, 2) for x in os.getloadavg()],
     }
     print(json.dumps(result))
     return 0

@@ -16,6 +16,7 @@ stored as little-endian float32 blobs (`step_values`; VALUES is a reserved word 
 from __future__ import annotations
 
 import json
+import operator
 import sqlite3
 import threading
 import time
@@ -34,6 +35,7 @@ from storage_service.readonly import (
     QueryResult,
     QueryTimeout,
     ReadOnlyViolation,
+    SQLITE_MMAP_BYTES,
     SqliteReader,
     check_query,
 )
@@ -141,6 +143,7 @@ class EpisodeRow:
 
 
 EPISODE_COLUMNS = tuple(f.name for f in fields(EpisodeRow))
+_EPISODE_VALUES = operator.attrgetter(*EPISODE_COLUMNS)  # a row's values in column order; astuple deep-copies
 
 
 @dataclass(frozen=True, eq=False)
@@ -200,6 +203,9 @@ class _SqliteBackend:
             raise MetadataError(f"cannot put {path} in WAL mode")
         self.conn.execute("PRAGMA synchronous = FULL")  # fsync the WAL on every commit
         self.conn.execute("PRAGMA foreign_keys = ON")
+        # A bulk insert into the random-keyed indexes (episode ids) of a large store thrashes the 2 MiB default.
+        self.conn.execute("PRAGMA cache_size = -65536")  # KiB: 64 MiB
+        self.conn.execute(f"PRAGMA mmap_size = {SQLITE_MMAP_BYTES}")
         self.lock = threading.Lock()
         # Their own connections: queries do not hold up episode commits, nor each other.
         self.readers = ReaderPool(lambda: SqliteReader(path, query_timeout_s, busy_timeout_ms), readers, reader_wait_s)
@@ -348,7 +354,7 @@ class MetadataStore:
     def record_episodes(self, rows: Iterable[EpisodeRow]) -> None:
         """Bulk insert of new episodes in one transaction (imports, benchmarks); any existing id is an error."""
         sql = f"INSERT INTO episodes ({', '.join(EPISODE_COLUMNS)}) VALUES ({', '.join('?' * len(EPISODE_COLUMNS))})"
-        self._db.executemany(sql, [astuple(r) for r in rows])
+        self._db.executemany(sql, [_EPISODE_VALUES(r) for r in rows])
 
     def get_episode(self, episode_id: str) -> EpisodeRow | None:
         with self._db.reading() as ex:

@@ -133,7 +133,7 @@ def _plain(value: object) -> object:
     return value
 
 
-FETCH_CHUNK_ROWS = 256
+FETCH_CHUNK_ROWS = 1024
 
 
 def value_bytes(value: object) -> int:
@@ -145,9 +145,10 @@ def value_bytes(value: object) -> int:
     return 24
 
 
-def _result(cursor, max_rows: int, began: float, max_bytes: int | None = None) -> QueryResult:
+def _result(cursor, max_rows: int, began: float, max_bytes: int | None = None, plain: bool = False) -> QueryResult:
     """At most `max_rows` rows, and no more than about `max_bytes` of them: fetched a chunk at a
-    time, so a query's result is never held whole before it is cut."""
+    time, so a query's result is never held whole before it is cut. `plain`: the driver's values are
+    already backend-neutral (as `_plain` would make them), so rows are kept as fetched."""
     columns = [d[0] for d in cursor.description] if cursor.description else []
     rows: list[tuple] = []
     truncated, size = False, 2
@@ -155,6 +156,10 @@ def _result(cursor, max_rows: int, began: float, max_bytes: int | None = None) -
         chunk = cursor.fetchmany(min(FETCH_CHUNK_ROWS, max_rows + 1 - len(rows)))
         if not chunk:
             break
+        if plain and max_bytes is None:  # the common case, without a Python step per value
+            truncated = len(rows) + len(chunk) > max_rows
+            rows.extend(chunk[:max_rows - len(rows)])
+            continue
         for r in chunk:
             row = tuple(_plain(v) for v in r)
             if max_bytes is not None:
@@ -177,6 +182,13 @@ _SQLITE_ACTION_NAMES = {getattr(sqlite3, n): n.removeprefix("SQLITE_") for n in 
 _SQLITE_DENIED_FUNCTIONS = frozenset({"load_extension", "readfile", "writefile", "edit", "fts3_tokenizer"})
 
 
+# Readers map the file (pages come from the OS page cache every connection shares, without a read() per
+# page) and keep a larger private cache of decoded pages; sorts stay in memory.
+SQLITE_MMAP_BYTES = 1 << 30
+SQLITE_READER_PRAGMAS = (f"PRAGMA mmap_size = {SQLITE_MMAP_BYTES}", "PRAGMA cache_size = -32768",  # KiB: 32 MiB
+                         "PRAGMA temp_store = MEMORY")
+
+
 class SqliteReader:
     """A read-only connection to the SQLite file at `path` (which must exist)."""
 
@@ -185,6 +197,8 @@ class SqliteReader:
         self.conn = sqlite3.connect(uri, uri=True, isolation_level=None, check_same_thread=False, timeout=busy_timeout_ms / 1e3)
         self.conn.execute("PRAGMA query_only = ON")
         self.conn.execute("PRAGMA trusted_schema = OFF")
+        for pragma in SQLITE_READER_PRAGMAS:
+            self.conn.execute(pragma)
         self.timeout_s = timeout_s
         self._denied: str | None = None
         self._deadline = 0.0
@@ -214,7 +228,7 @@ class SqliteReader:
         cursor = self.conn.cursor()
         try:
             cursor.execute(sql, tuple(params))
-            return _result(cursor, max_rows, began, max_bytes)
+            return _result(cursor, max_rows, began, max_bytes, plain=True)
         except (sqlite3.Warning, sqlite3.DatabaseError) as e:
             if "one statement" in str(e):
                 raise ReadOnlyViolation("read-only query: only one statement is allowed") from None
@@ -252,11 +266,16 @@ class PostgresReader:
 
     def connect(self):
         import psycopg
+        from psycopg.types.numeric import FloatLoader
 
         if self.conn is None or self.conn.closed or self.conn.broken:
             conn = psycopg.connect(self.url, autocommit=True, connect_timeout=max(1, round(self.connect_timeout_s)))
             conn.execute("SET default_transaction_read_only = on")
             conn.execute(f"SET statement_timeout = {max(1, int(self.timeout_s * 1000))}")
+            # JIT-compiling a query the planner thinks costly (a million-row aggregate) takes tens of ms,
+            # more than these queries run; numeric (sum, avg of integers) comes back as float, as from SQLite.
+            conn.execute("SET jit = off")
+            conn.adapters.register_loader("numeric", FloatLoader)
             conn.autocommit = False
             conn.read_only = True  # psycopg begins every transaction READ ONLY
             self.conn = conn
@@ -274,7 +293,7 @@ class PostgresReader:
             with conn.cursor() as cursor:
                 # prepare=True: the extended protocol, where the server refuses a second statement.
                 cursor.execute(to_pyformat(sql) if params else sql, tuple(params) if params else None, prepare=True)
-                return _result(cursor, max_rows, began, max_bytes)
+                return _result(cursor, max_rows, began, max_bytes, plain=True)
         except psycopg.errors.QueryCanceled:
             raise QueryTimeout(f"query ran past {self.timeout_s:g} s and was cancelled") from None
         except psycopg.Error as e:

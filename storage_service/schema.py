@@ -167,6 +167,63 @@ CREATE INDEX episodes_writer_role ON episodes (writer_role, start_time_ns)
 """
 
 
+# For a store of a million episodes and more (`flywheel bench query --episodes 1000000`): each index is
+# named by what it serves. A join from tags, sketches or annotations to `episodes` by id reads the usual
+# columns from episodes_id_summary alone, in id order (SQLite's primary key index holds only the rowid,
+# so without it each joined row costs a second, random lookup in the table). The two partial indexes
+# hold only what samplers and learners draw from (complete, with a file). `episode_counts` keeps, per
+# task and type, how many episodes there are, how many complete and successful, up to date by triggers
+# in the writing transaction, so counting the store does not scan it.
+_V7_SCALE = """
+CREATE INDEX episodes_id_summary ON episodes
+    (episode_id, task, episode_type, start_time_ns, num_steps, env_success, complete);
+CREATE INDEX episodes_ready_task ON episodes (task, episode_id, num_steps) WHERE complete AND file_path <> '';
+CREATE INDEX episodes_ready_task_stored ON episodes (task, stored_time_ns) WHERE complete AND file_path <> '';
+CREATE INDEX reward_sketches_episode_task ON reward_sketches (episode_id, task);
+CREATE TABLE episode_counts (
+    task TEXT NOT NULL,
+    episode_type TEXT NOT NULL,
+    episodes BIGINT NOT NULL,
+    complete_episodes BIGINT NOT NULL,
+    successes BIGINT NOT NULL,
+    PRIMARY KEY (task, episode_type)
+);
+INSERT INTO episode_counts (task, episode_type, episodes, complete_episodes, successes)
+SELECT task, episode_type, count(*), sum(CASE WHEN complete THEN 1 ELSE 0 END),
+       sum(CASE WHEN env_success THEN 1 ELSE 0 END) FROM episodes GROUP BY task, episode_type
+"""
+# One row's change to the counts, as SQL over {row} (NEW or OLD) with {sign} +1 or -1.
+_COUNT_ADD = ("INSERT INTO episode_counts (task, episode_type, episodes, complete_episodes, successes) "
+              "VALUES ({row}.task, {row}.episode_type, 1, CASE WHEN {row}.complete THEN 1 ELSE 0 END, "
+              "CASE WHEN {row}.env_success THEN 1 ELSE 0 END) ON CONFLICT (task, episode_type) DO UPDATE SET "
+              "episodes = episode_counts.episodes + 1, "
+              "complete_episodes = episode_counts.complete_episodes + excluded.complete_episodes, "
+              "successes = episode_counts.successes + excluded.successes")
+_COUNT_REMOVE = ("UPDATE episode_counts SET episodes = episodes - 1, "
+                 "complete_episodes = complete_episodes - CASE WHEN OLD.complete THEN 1 ELSE 0 END, "
+                 "successes = successes - CASE WHEN OLD.env_success THEN 1 ELSE 0 END "
+                 "WHERE task = OLD.task AND episode_type = OLD.episode_type")
+_COUNTED = "task, episode_type, complete, env_success"  # the columns an UPDATE must change to move a count
+
+
+def _v7_statements(d: Dialect) -> list[str]:
+    statements = _statements(_V7_SCALE)(d)
+    add_new = _COUNT_ADD.format(row="NEW")
+    if d.name == "sqlite":
+        return [*statements,
+                f"CREATE TRIGGER episode_counts_insert AFTER INSERT ON episodes BEGIN {add_new}; END",
+                f"CREATE TRIGGER episode_counts_update AFTER UPDATE OF {_COUNTED} ON episodes "
+                f"BEGIN {_COUNT_REMOVE}; {add_new}; END",
+                f"CREATE TRIGGER episode_counts_delete AFTER DELETE ON episodes BEGIN {_COUNT_REMOVE}; END"]
+    # PostgreSQL: one row-level trigger function; names in it resolve by the writer's search_path.
+    return [*statements,
+            "CREATE FUNCTION episode_counts_apply() RETURNS trigger LANGUAGE plpgsql AS $$ BEGIN "
+            f"IF TG_OP IN ('UPDATE', 'DELETE') THEN {_COUNT_REMOVE}; END IF; "
+            f"IF TG_OP IN ('INSERT', 'UPDATE') THEN {add_new}; END IF; RETURN NULL; END $$",
+            f"CREATE TRIGGER episode_counts_change AFTER INSERT OR DELETE OR UPDATE OF {_COUNTED} ON episodes "
+            "FOR EACH ROW EXECUTE FUNCTION episode_counts_apply()"]
+
+
 def _statements(script: str) -> Callable[[Dialect], list[str]]:
     return lambda d: [s.strip().format(blob=d.blob, autoid=d.autoid) for s in script.split(";") if s.strip()]
 
@@ -210,6 +267,8 @@ MIGRATIONS: tuple[Migration, ...] = (
     Migration(5, "the digest of the messages each episode was stored from (content_sha256)", _statements(_V5_CONTENT)),
     Migration(6, "the writer's role on episodes, sketches, reward models, annotations and policies (writer_role)",
               _statements(_V6_WRITER)),
+    Migration(7, "indexes for a million episodes and more (joins by id, what samplers and learners draw) and "
+                 "episode_counts kept by triggers", _v7_statements),
 )
 assert [m.version for m in MIGRATIONS] == list(range(1, len(MIGRATIONS) + 1)), "migrations must be numbered 1..N"
 SCHEMA_VERSION = MIGRATIONS[-1].version

@@ -117,4 +117,6 @@ def test_bench_query_prints_json_last(backend, capsys):
     last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert last["name"] == "query" and last["episodes"] == 300 and last["backend"] == backend
     assert set(last["queries"]) == set(bench_query.QUERIES)
+    assert set(last["service"]["queries"]) == set(bench_query.SERVICE_QUERIES) and set(last["scans"]) == set(bench_query.SCANS)
+    assert last["concurrent"]["readers"] == 4 and last["concurrent"]["p99_ms"] > 0
     assert last["p99_ms"] >= last["p50_ms"] > 0 and last["baseline"]["p99_ms"] > 0 and last["ratio"] > 0
