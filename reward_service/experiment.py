@@ -7,8 +7,9 @@ random_watcher; state only for the state variant, with cameras for the pixel var
 with oracle annotators, trains a reward model (90/10 split by episode inside), evaluates on
 `--test-episodes` further episodes from disjoint seeds, and writes to `--out`:
   metrics.json   figures, settings and timings
-  plot.png       4 test episodes: oracle sketch (blue), predicted reward (red), true progress (grey),
-                 env success (green bar at the bottom), tau_s 0.85 (green dashes) and tau_r1 0.9 (red dashes)
+  plot.png       4 test episodes against the env step: oracle sketch (blue), predicted reward (red), true
+                 progress (grey), env success (green shading), tau_s 0.85 (green dashes) and tau_r1 0.9
+                 (red dashes), with a legend (matplotlib, reward_service.plots)
   model/         weights.safetensors + config.json
 
 This is a script, not library code: it imports actors/ to run the cage.
@@ -22,10 +23,8 @@ import logging
 import math
 import os
 import platform
-import struct
 import sys
 import time
-import zlib
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -36,6 +35,7 @@ from reward_service.losses import SketchLossConstants
 from reward_service.metrics import evaluate, metrics_from_predictions
 from reward_service.networks import RewardModelConfig, predict_rewards
 from reward_service.oracle import oracle_sketch
+from reward_service.plots import EpisodeCurves, episodes_figure, save_png
 from reward_service.training import RewardExample, TrainConfig, save_reward_model, train_reward_model
 from wire.episode_file import EpisodeData, concat_batches
 from wire.messages import EpisodeEnd, EpisodeStart, StepBatch
@@ -95,101 +95,20 @@ def sketch_episodes(episodes: Sequence[EpisodeData], annotators: int, per_episod
 
 
 # ---------------------------------------------------------------------------------------------
-# a tiny plot renderer (matplotlib is not installed): numpy canvas + zlib PNG writer
+# the plot
 
 
-Colour = tuple[int, int, int]
-
-
-def new_canvas(height: int, width: int, colour: Colour = (255, 255, 255)) -> np.ndarray:
-    """A uint8 (H, W, 3) image filled with `colour`."""
-    canvas = np.empty((height, width, 3), np.uint8)
-    canvas[:] = colour
-    return canvas
-
-
-def _dot(canvas: np.ndarray, y: np.ndarray, x: np.ndarray, colour: Colour, radius: int) -> None:
-    h, w, _ = canvas.shape
-    for dy in range(-radius, radius + 1):
-        for dx in range(-radius, radius + 1):
-            yy, xx = np.clip(y + dy, 0, h - 1), np.clip(x + dx, 0, w - 1)
-            canvas[yy, xx] = colour
-
-
-def draw_polyline(canvas: np.ndarray, ys: np.ndarray, xs: np.ndarray, colour: Colour, radius: int = 1) -> None:
-    """Pixel coordinates (N,) each; segments are sampled densely enough to leave no gaps."""
-    ys, xs = np.asarray(ys, np.float64), np.asarray(xs, np.float64)
-    for i in range(len(ys) - 1):
-        n = int(max(abs(ys[i + 1] - ys[i]), abs(xs[i + 1] - xs[i]))) + 2
-        t = np.linspace(0.0, 1.0, n)
-        _dot(canvas, np.rint(ys[i] + t * (ys[i + 1] - ys[i])).astype(int),
-             np.rint(xs[i] + t * (xs[i + 1] - xs[i])).astype(int), colour, radius)
-
-
-def draw_panel(
-    canvas: np.ndarray,
-    box: tuple[int, int, int, int],
-    series: Sequence[tuple[np.ndarray, Colour]],
-    hlines: Sequence[tuple[float, Colour]] = (),
-) -> None:
-    """Plot series of values in [0, 1] into box = (top, left, height, width) pixels, framed in black.
-
-    hlines: dashed horizontal lines at the given values (e.g. thresholds).
-    """
-    top, left, height, width = box
-    canvas[top, left : left + width] = 0
-    canvas[top + height - 1, left : left + width] = 0
-    canvas[top : top + height, left] = 0
-    canvas[top : top + height, left + width - 1] = 0
-    to_y = lambda v: top + (height - 1) * (1.0 - np.clip(np.asarray(v, np.float64), 0.0, 1.0))  # noqa: E731
-    for value, colour in hlines:
-        y = int(round(float(to_y(value))))
-        for x0 in range(left, left + width, 8):  # dashes of 4 pixels every 8
-            canvas[y, x0 : min(x0 + 4, left + width)] = colour
-    for values, colour in series:
-        values = np.asarray(values, np.float64)
-        xs = left + (width - 1) * np.arange(len(values)) / max(1, len(values) - 1)
-        draw_polyline(canvas, to_y(values), xs, colour)
-
-
-def png_bytes(image: np.ndarray) -> bytes:
-    """An 8-bit RGB PNG of a uint8 (H, W, 3) image."""
-    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-        raise ValueError("need a uint8 (H, W, 3) image")
-    h, w, _ = image.shape
-
-    def chunk(kind: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
-
-    # each scanline starts with filter type 0 (none)
-    raw = np.concatenate((np.zeros((h, 1), np.uint8), image.reshape(h, w * 3)), axis=1).tobytes()
-    header = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)  # 8-bit depth, colour type 2 (RGB)
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b"")
-
-
-def write_png(path: str | os.PathLike, image: np.ndarray) -> None:
-    with open(path, "wb") as f:
-        f.write(png_bytes(image))
-
-
-def plot_episodes(path: Path, model, episodes: Sequence[EpisodeData]) -> None:
-    """One panel per episode, side by side (colours as in the module docstring)."""
-    panel_h, panel_w, pad = 220, 360, 12
-    canvas = new_canvas(panel_h + 2 * pad, len(episodes) * (panel_w + pad) + pad)
-    for i, ep in enumerate(episodes):
+def plot_episodes(path: Path, model, episodes: Sequence[EpisodeData], title: str = "") -> None:
+    """One panel per episode, side by side (`reward_service.plots.episodes_figure`)."""
+    curves = []
+    for ep in episodes:
         steps = ep.steps
-        box = (pad, pad + i * (panel_w + pad), panel_h, panel_w)
-        sketch = oracle_sketch(steps.progress, ep.start.episode_id, "oracle-0", steps.env_success)
-        success_bar = np.where(steps.env_success > 0, 0.01, np.nan)
-        series = [(steps.progress, (150, 150, 150)), (sketch, (30, 60, 230)),
-                  (predict_rewards(model, steps.observations), (220, 30, 30))]
-        draw_panel(canvas, box, series, hlines=[(0.85, (0, 160, 0)), (0.9, (220, 30, 30))])
-        top, left, h, w = box
-        xs = left + (w - 1) * np.arange(len(success_bar)) / max(1, len(success_bar) - 1)
-        for x, v in zip(xs, success_bar):
-            if np.isfinite(v):
-                canvas[top + h - 6 : top + h - 1, int(x)] = (0, 170, 0)
-    write_png(path, canvas)
+        outcome = "success" if ep.end.env_success else "failure"
+        curves.append(EpisodeCurves(
+            title=f"{ep.start.policy_name}, {outcome}", progress=steps.progress,
+            sketch=oracle_sketch(steps.progress, ep.start.episode_id, "oracle-0", steps.env_success),
+            predicted=predict_rewards(model, steps.observations), env_success=steps.env_success))
+    save_png(episodes_figure(curves, title), path)
 
 
 def pick_plot_episodes(episodes: Sequence[EpisodeData]) -> list[EpisodeData]:
@@ -272,7 +191,8 @@ def run_experiment(args: argparse.Namespace) -> dict:
     }
     timings["evaluate_s"] = time.perf_counter() - began
     save_reward_model(model, out / "model")
-    plot_episodes(out / "plot.png", model, pick_plot_episodes(test_episodes))
+    plot_episodes(out / "plot.png", model, pick_plot_episodes(test_episodes),
+                  f"{args.task}, {args.variant} reward model (mu_s {args.mu_s:g}, mu_r {args.mu_r:g}): test episodes")
 
     summary = {
         "command": " ".join(["python -m reward_service.experiment", *sys.argv[1:]]),

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import json
-import struct
 
 import numpy as np
 import pytest
 import torch
+from PIL import Image
 
 from learner.experiments import d4pg as experiment
 from learner.experiments.d4pg import RunSettings, agent_config_for, sampler_config_for, subset_filters, summarise_runs
@@ -144,21 +144,26 @@ def test_mean_metrics():
     assert experiment.mean_metrics([{"q_mean": 1.0, "steps": 1.0}, {"q_mean": 3.0, "steps": 2.0}]) == {"q_mean": 2.0}
 
 
-def test_curve_image_puts_points_where_they_belong():
-    curve = [{"step": 0, "normal": 0.0, "q_mean": 0.0, "q_policy_mean": 0.0},
+def test_d4pg_curves_figure_labels_its_axes_and_draws_each_runs_series():
+    from learner.experiments.plots import d4pg_curves_figure
+
+    curve = [{"step": 0, "normal": 0.0},  # the untrained point: no learner metrics, so no Q
+             {"step": 50, "normal": 0.4, "q_mean": 30.0, "q_policy_mean": 20.0},
              {"step": 100, "normal": 1.0, "q_mean": 100.0, "q_policy_mean": 50.0}]
-    image = experiment.curve_image([curve], max_step=100, v_max=100.0)
-    assert image.dtype == np.uint8 and image.shape == (268, 2 * 434 + 14, 3)
-    pad, h, w = 14, 240, 420
-    # success panel: (0, 0) at the bottom-left corner, (100, 1.0) at the top-right corner, in black
-    assert (image[pad + h - 2, pad + 1] == 0).all() and (image[pad + 1, pad + w - 2] == 0).all()
-    # Q panel: data Q reaches v_max (top) in the curve's colour; policy Q ends at half height, lighter
-    q_left = pad + w + pad
-    assert (image[pad + 1, q_left + w - 2] == 0).all()
-    mid = image[pad + (h - 1) // 2, q_left + w - 3]
-    assert mid.min() > 0 and mid.max() < 255  # the light shade of black
-    blank = experiment.curve_image([[]], max_step=100, with_q=False)
-    assert (blank[pad + h // 3, pad + w // 3] == 255).all()
+    fig = d4pg_curves_figure([curve, curve[:2], []], ["full s0", "task_only s0", "empty"], max_step=100,
+                             v_max=100.0, title="D4PG offline, lift_green")
+    success, q = fig.axes
+    assert success.get_xlabel() == "learner updates" and "success rate" in success.get_ylabel()
+    assert q.get_xlabel() == "learner updates" and "Q" in q.get_ylabel() and q.get_ylim() == (0.0, 100.0)
+    assert fig.get_suptitle() == "D4PG offline, lift_green"
+    # two runs with points, then the 0.8 and 0.5 reference lines; Q: data and policy of each run
+    assert len(success.lines) == 4 and [line.get_ydata()[0] for line in success.lines[2:]] == [0.8, 0.5]
+    assert len(q.lines) == 4
+    assert [t.get_text() for t in success.get_legend().get_texts()] == ["full s0", "task_only s0"]
+    np.testing.assert_array_equal(success.lines[0].get_xdata(), [0, 50, 100])
+    np.testing.assert_array_equal(q.lines[0].get_xdata(), [50, 100])  # Q from the first trained point on
+    np.testing.assert_array_equal(q.lines[1].get_ydata(), [20.0, 50.0])
+    assert success.get_xlim() == (0.0, 100.0)
 
 
 def test_train_smoke_writes_metrics_curve_and_checkpoint(store, tmp_path):
@@ -173,8 +178,8 @@ def test_train_smoke_writes_metrics_curve_and_checkpoint(store, tmp_path):
     assert {"critic_loss", "q_mean", "q_policy_mean"} <= set(saved["curve"][1])
     assert saved["settings"]["ablation"] == "full" and summary["sampler_config"]["all_filter"] == "complete"
     assert saved["store"]["sampler_stats"]["batches"] == 2
-    png = (tmp_path / "run" / "curve.png").read_bytes()
-    assert png.startswith(b"\x89PNG") and struct.unpack(">II", png[16:24]) == (2 * 434 + 14, 268)  # IHDR width, height
+    with Image.open(tmp_path / "run" / "curve.png") as png:  # 11 x 4 inches at 120 dpi
+        assert png.format == "PNG" and png.size == (1320, 480)
     assert (tmp_path / "run" / "checkpoint").is_dir()
     assert experiment.main(["table", str(tmp_path / "run")]) == 0
     # the policy file runs where any policy runs, and names its config (the BC weight included)

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from learner.online.loop import OnlineLoop
 from learner.online.config import method_config
@@ -101,6 +102,24 @@ def test_report_merges_an_earlier_results_json(tmp_path):
     assert new["reach"]["sac-fd"]["seeds_reaching_90"] == 1
     text = results_json(new)
     assert json.loads(text) == new and '"curve": [[0,0.0],[100,0.9]]' in text
-    missing = plot_task(tmp_path / "c.png", new["reach"])
-    assert missing == [("sac-r2", 0)] and (tmp_path / "c.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert plot_task(tmp_path / "none.png", {"sac-r2": earlier["reach"]["sac-r2"]}) and not (tmp_path / "none.png").exists()
+    missing = plot_task(tmp_path / "c.png", "reach", new["reach"])
+    assert missing == [("sac-r2", 0)]
+    with Image.open(tmp_path / "c.png") as png:  # 7 x 4 inches at 120 dpi
+        assert png.format == "PNG" and png.size == (840, 480)
+    assert plot_task(tmp_path / "none.png", "reach", {"sac-r2": earlier["reach"]["sac-r2"]})
+    assert not (tmp_path / "none.png").exists()
+
+
+def test_online_curves_figure_one_line_per_method_and_the_threshold():
+    from learner.experiments.plots import online_curves_figure
+
+    grid = np.linspace(0, 12000, 5)
+    means = {"sac-fd": (np.array([0, 0.2, 0.5, 0.9, 1.0]), 3), "sac-r2-nodemo": (np.zeros(5), 1)}
+    fig = online_curves_figure("reach", grid, means, threshold=0.9)
+    (ax,) = fig.axes
+    assert ax.get_xlabel() == "learner updates" and "rolling 100 episodes" in ax.get_ylabel()
+    assert ax.get_title() == "reach: mean over seeds" and ax.get_xlim() == (0.0, 12000.0)
+    assert len(ax.lines) == 3  # two methods and the 90% line
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == [
+        "SAC-fD (3 seeds)", "SAC-R2, no demonstrations (1 seed)", "90% success"]
+    assert [t for t in ax.get_xticks() if 0 <= t <= 12000] == [0, 5000, 10000]

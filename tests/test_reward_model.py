@@ -268,23 +268,45 @@ def test_tiny_training_lowers_the_loss_and_raises_spearman():
 # --- the experiment script -------------------------------------------------------------------
 
 
-def test_png_writer_round_trips():
-    import struct
-    import zlib
+def test_episodes_figure_draws_each_episodes_curves_with_labelled_axes():
+    from reward_service.plots import EpisodeCurves, episodes_figure
 
-    from reward_service.experiment import draw_panel, new_canvas, png_bytes
+    t = np.linspace(0.0, 1.0, 11)
+    success = (t > 0.8).astype(np.float64)
+    episodes = [EpisodeCurves(f"expert {i}", t, t * 0.9, t * 0.8, success) for i in range(3)]
+    fig = episodes_figure(episodes, "lift_green, state reward model")
+    assert len(fig.axes) == 3 and fig.get_suptitle() == "lift_green, state reward model"
+    for ax, ep in zip(fig.axes, episodes):
+        assert ax.get_title() == ep.title and "env step" in ax.get_xlabel() and "reward" in ax.get_ylabel()
+        # progress, sketch, prediction, then the tau_s and tau_r1 lines
+        assert len(ax.lines) == 5 and [line.get_ydata()[0] for line in ax.lines[3:]] == [0.85, 0.9]
+        np.testing.assert_array_equal(ax.lines[2].get_ydata(), ep.predicted)
+        assert len(ax.collections) == 1  # the env-success shading
+    legend = [t.get_text() for t in fig.axes[-1].get_legend().get_texts()]
+    assert legend == ["true progress", "oracle sketch", "predicted reward", "env success", "tau_s 0.85", "tau_r1 0.9"]
 
-    canvas = new_canvas(30, 40)
-    draw_panel(canvas, (2, 2, 26, 36), [(np.linspace(0, 1, 10), (255, 0, 0))], hlines=[(0.5, (0, 0, 255))])
-    data = png_bytes(canvas)
-    assert data[:8] == b"\x89PNG\r\n\x1a\n"
-    width, height = struct.unpack(">II", data[16:24])
-    assert (width, height) == (40, 30)
-    idat_len = struct.unpack(">I", data[33:37])[0]  # IHDR chunk is 8 + 13 + 4 bytes after the signature
-    raw = np.frombuffer(zlib.decompress(data[41 : 41 + idat_len]), np.uint8).reshape(30, 1 + 40 * 3)
-    assert (raw[:, 0] == 0).all()  # filter byte "none" on every scanline
-    np.testing.assert_array_equal(raw[:, 1:].reshape(30, 40, 3), canvas)
-    assert (canvas == (255, 0, 0)).all(axis=-1).any() and (canvas[3:12, 2] == 0).all()  # the line, the frame
+
+def test_margins_figure_from_the_committed_study(tmp_path):
+    from PIL import Image
+
+    from reward_service.plots import main, margins_figure
+
+    study = json.loads(open("docs/results/reward_margins_counterfactual_store.json").read())
+    fig = margins_figure(study["runs"], train_steps=4000)
+    assert len(fig.axes) == 4  # 2 tasks x (pair accuracy, Spearman)
+    lift_pairs = fig.axes[0]
+    assert [t.get_text() for t in lift_pairs.get_xticklabels()] == ["0.2:0.1", "0.05:0.02", "0.02:0.01"]
+    assert lift_pairs.get_xlabel() == "margins mu_s:mu_r" and "pair accuracy" in lift_pairs.get_ylabel()
+    assert [t.get_text() for t in fig.legends[0].get_texts()] == ["scripted episodes (mean)",
+                                                                  "random_watcher episodes (mean)"]
+    # REWARD.md's table: lift_green scripted pair accuracy 0.894 (paper margins), 0.970 (0.02:0.01), means of 3 seeds
+    scripted_bars = lift_pairs.containers[0]
+    assert [round(b.get_height(), 3) for b in scripted_bars] == [0.894, 0.970, 0.970]
+    assert "3 seeds" in fig.get_suptitle()
+    out = tmp_path / "margins.png"
+    assert main(["margins", "docs/results/reward_margins_counterfactual_store.json", "--out", str(out)]) == 0
+    with Image.open(out) as png:  # 10 x 6.4 inches at 120 dpi
+        assert png.format == "PNG" and png.size == (1200, 768)
 
 
 def test_experiment_smoke(tmp_path):
@@ -295,5 +317,8 @@ def test_experiment_smoke(tmp_path):
     summary = json.loads((tmp_path / "metrics.json").read_text())
     assert summary["episodes"]["train"] == 3 and summary["training"]["steps"] == 20
     assert set(summary["metrics"]) == {"test", "validation_split", "oracle_sketches_as_rewards_test"}
-    assert (tmp_path / "plot.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    from PIL import Image
+
+    with Image.open(tmp_path / "plot.png") as png:  # 2 test episodes: 2 x 3.2 x 3 inches at 120 dpi
+        assert png.format == "PNG" and png.size == (768, 360)
     assert load_reward_model(tmp_path / "model").config.variant == "state"

@@ -14,7 +14,8 @@ the cage: its weights go through the same safetensors bytes and checks as an `ag
 (`actors.policies.agent.policy_from_weights`), and act through `AgentPolicy.act`, on the evaluation
 sets' 10 fixed conditions each (in process, not streamed to NES). Writes to `--out`:
   metrics.json   settings, store contents, the learning curve, final success per set, timings
-  curve.png      success on the normal set (black) and Q of the data (blue) and of the policy (red) / v_max
+  curve.png      success on the normal set and Q of the data and of the policy against learner updates
+                 (learner.experiments.plots, with axes and a legend)
   checkpoint/    the final learner checkpoint (learner.d4pg.checkpoint)
   policy.safetensors  the final policy as the learner broadcasts it (its config, BC weight included, in
                  the metadata): `flywheel run-episodes --policy file:<run>/policy.safetensors` runs it
@@ -23,8 +24,8 @@ Ablations (Table II, docs/LEARNER.md): `full` (75% all of NES / 25% the task's e
 critic), `task_only` (only the task's own non-random_watcher episodes), `no_random_watcher` (every task,
 no random_watcher episodes), `scalar_critic` (the non-distributional critic).
 
-This is a script, not library code: it imports storage_service/ (the sampler), actors/ (the cage and
-the agent policy) and the reward experiment's PNG writer.
+This is a script, not library code: it imports storage_service/ (the sampler) and actors/ (the cage and
+the agent policy); its figures come from learner.experiments.plots.
 """
 
 from __future__ import annotations
@@ -55,8 +56,6 @@ log = logging.getLogger("learner.experiments.d4pg")
 ABLATIONS = ("full", "task_only", "no_random_watcher", "scalar_critic")
 EVAL_SETS = ("normal", "hard", "unseen")
 NO_RANDOM_WATCHER = "episode_type <> 'random_watcher'"
-CURVE_COLOURS = ((0, 0, 0), (30, 60, 230), (220, 30, 30), (0, 150, 0), (200, 120, 0), (140, 0, 170),
-                 (0, 160, 170), (120, 120, 120))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -241,45 +240,21 @@ def mean_metrics(history: Sequence[Mapping[str, float]]) -> dict[str, float]:
     return {k: float(np.mean([h[k] for h in history])) for k in history[0] if k != "steps"}
 
 
-def curve_image(curves: Sequence[Sequence[Mapping[str, float]]], max_step: int, v_max: float = 100.0,
-                with_q: bool = True) -> np.ndarray:
-    """A uint8 (H, W, 3) plot: left, normal-set success of each curve (colour i = CURVE_COLOURS[i]);
-    right (with_q), Q of the data (solid) and of the policy (light) / v_max. x: learner step 0 .. max_step.
-    Dashed: 0.8 (green) and 0.5 (grey).
+def run_label(run: Mapping) -> str:
+    """How a run is named in a plot's legend: its ablation and seed ('full s0')."""
+    return f"{run['settings']['ablation']} s{run['settings']['seed']}"
 
-    Each curve is a list of points {"step", "normal", "q_mean", "q_policy_mean"}; a point at step s
-    is drawn at x = s / max_step of the panel width.
-    """
-    from reward_service.experiment import draw_panel, draw_polyline, new_canvas
 
-    panel_h, panel_w, pad = 240, 420, 14
-    panels = 2 if with_q else 1
-    canvas = new_canvas(panel_h + 2 * pad, panels * (panel_w + pad) + pad)
-    boxes = [(pad, pad + i * (panel_w + pad), panel_h, panel_w) for i in range(panels)]
-    for box in boxes:
-        draw_panel(canvas, box, [], hlines=[(0.8, (0, 160, 0)), (0.5, (200, 200, 200))])
+def plot_runs(path: Path, runs: Sequence[Mapping], labels: Sequence[str] | None = None) -> None:
+    """The learning curves of metrics.json dicts in one PNG (`learner.experiments.plots.d4pg_curves_figure`)."""
+    from learner.experiments.plots import d4pg_curves_figure
+    from reward_service.plots import save_png
 
-    def xs_of(points, box):
-        top, left, h, w = box
-        return left + (w - 1) * np.array([p["step"] for p in points], np.float64) / max(1, max_step)
-
-    def ys_of(values, box):
-        top, left, h, w = box
-        return top + (h - 1) * (1.0 - np.clip(np.asarray(values, np.float64), 0.0, 1.0))
-
-    for i, points in enumerate(curves):
-        if not points:
-            continue
-        colour = CURVE_COLOURS[i % len(CURVE_COLOURS)]
-        light = tuple(int(c + (255 - c) * 0.55) for c in colour)
-        draw_polyline(canvas, ys_of([p["normal"] for p in points], boxes[0]), xs_of(points, boxes[0]), colour, radius=1)
-        if with_q:
-            for key, shade in (("q_mean", colour), ("q_policy_mean", light)):
-                have = [p for p in points if key in p]  # the untrained point has no learner metrics
-                if have:
-                    draw_polyline(canvas, ys_of([p[key] / v_max for p in have], boxes[1]), xs_of(have, boxes[1]),
-                                  shade, radius=1)
-    return canvas
+    labels = list(labels) if labels is not None else [run_label(r) for r in runs]
+    task = ", ".join(sorted({r["settings"]["task"] for r in runs}))
+    fig = d4pg_curves_figure([r["curve"] for r in runs], labels, max(r["settings"]["steps"] for r in runs),
+                             runs[0]["settings"]["v_max"], title=f"D4PG offline, {task}")
+    save_png(fig, path)
 
 
 def summarise_runs(runs: Sequence[Mapping]) -> list[dict]:
@@ -343,7 +318,6 @@ def store_contents(metadata) -> list[list]:
 def train(s: RunSettings, data_dir: Path, out: Path, eval_every: int, eval_repeats: int = 1,
           eval_conditions: int = 10) -> dict:
     """Train offline from the store, evaluating as it goes; writes metrics.json, curve.png, checkpoint/."""
-    from reward_service.experiment import write_png
     from storage_service.metadata import open_metadata
     from storage_service.sampler import FixedRatioSampler
 
@@ -384,7 +358,6 @@ def train(s: RunSettings, data_dir: Path, out: Path, eval_every: int, eval_repea
     timings["eval"] += time.perf_counter() - t
     save_checkpoint(out / "checkpoint", learner, keep=1)
     (out / "policy.safetensors").write_bytes(policy_to_safetensors(learner))
-    write_png(out / "curve.png", curve_image([curve], s.steps, s.v_max))
     summary = {
         "command": " ".join(["python -m learner.experiments.d4pg", *sys.argv[1:]]),
         "settings": asdict(s),
@@ -400,6 +373,7 @@ def train(s: RunSettings, data_dir: Path, out: Path, eval_every: int, eval_repea
                     "python": platform.python_version(), "torch": torch.__version__},
     }
     (out / "metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
+    plot_runs(out / "curve.png", [summary])
     return summary
 
 
@@ -501,9 +475,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
             kind = {"int": int, "float": float, "str": str}[f.type if isinstance(f.type, str) else f.type.__name__]
             t.add_argument(flag, type=kind, default=getattr(defaults, f.name),
                            choices=ABLATIONS if f.name == "ablation" else None)
-    pl = sub.add_parser("plot", help="learning curves of several runs in one PNG (colours in run order)")
+    pl = sub.add_parser("plot", help="learning curves of several runs in one PNG (a legend names each run)")
     pl.add_argument("--out", type=Path, required=True)
-    pl.add_argument("runs", nargs="+", type=Path, help="run directories (with metrics.json)")
+    pl.add_argument("runs", nargs="+", type=Path, help="run directories (with metrics.json) or metrics JSON files")
     tb = sub.add_parser("table", help="a Markdown table like Table II from run directories")
     tb.add_argument("runs", nargs="+", type=Path)
     ro = sub.add_parser("rollout", help="print what a trained policy does on one evaluation condition")
@@ -519,8 +493,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def _load_runs(dirs: Sequence[Path]) -> list[dict]:
-    return [json.loads((d / "metrics.json").read_text()) for d in dirs]
+def _load_runs(paths: Sequence[Path]) -> list[dict]:
+    """metrics.json of each run directory, or the file itself (a copy such as docs/results/d4pg_*/<run>.json)."""
+    return [json.loads((p if p.is_file() else p / "metrics.json").read_text()) for p in paths]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -533,14 +508,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(json.dumps({"final": {k: v["success"] for k, v in summary["final"].items()},
                           "timings_s": summary["timings_s"]}))
     elif args.command == "plot":
-        from reward_service.experiment import write_png
-
         runs = _load_runs(args.runs)
-        max_step = max(r["settings"]["steps"] for r in runs)
-        write_png(args.out, curve_image([r["curve"] for r in runs], max_step, runs[0]["settings"]["v_max"]))
-        for i, (d, r) in enumerate(zip(args.runs, runs)):
-            print(f"colour {CURVE_COLOURS[i % len(CURVE_COLOURS)]}: {d} ({r['settings']['ablation']}, seed "
-                  f"{r['settings']['seed']})")
+        names = [p.stem if p.is_file() else p.name for p in args.runs]
+        plot_runs(args.out, runs, [f"{run_label(r)} ({name})" for name, r in zip(names, runs)])
+        print(args.out)
     elif args.command == "table":
         print(table_markdown(summarise_runs(_load_runs(args.runs))))
     elif args.command == "action-gap":

@@ -9,10 +9,11 @@ env steps, success, rolling success rate, R2 bonus, wall time), and the compute 
 reads every run in `<out>` (and, with `--include`, the seeds of earlier `results.json` files) and
 writes `results.json` (per task and method: final training success over the last 100 episodes,
 updates and env steps to reach 90%, wall time, seeds, each seed's curve) and one learning curve PNG
-per task (rolling success rate against updates, the mean over seeds, one colour per method),
+per task (rolling success rate against updates, the mean over seeds, one colour per method, a legend),
 and prints the table in the layout of the thesis's Table 5.1.
 
-This is a script, not library code: it imports actors/ to run the cage and reward_service's PNG writer.
+This is a script, not library code: it imports actors/ to run the cage; its figures come from
+learner.experiments.plots.
 State features: the robot's pose, velocities and gripper (18 of proprio's 24) and the task's target
 position (3), as the thesis's 19 + x.
 """
@@ -34,13 +35,12 @@ import torch
 from learner.online.cage import cage_task
 from learner.online.loop import OnlineLoop
 from learner.online.main import add_run_parsers, method_config_from_args
-from reward_service.experiment import draw_panel, new_canvas, write_png
+from learner.experiments.plots import online_curves_figure
+from reward_service.plots import save_png
 
 log = logging.getLogger(__name__)
 
 THRESHOLD = 0.9
-COLOURS = {"demo": (90, 90, 90), "bc": (230, 150, 0), "sail": (150, 80, 200), "fd": (0, 150, 220),
-           "r2": (220, 40, 40), "stir2": (20, 160, 60)}
 THESIS_TABLE = {  # Table 5.1 (RLBench), final training success / iterations to converge
     "reach": {"demo": "1.0 / 95k", "bc": "1.0 / 95k", "sail": "1.0 / 90k", "fd": "1.0 / 70k", "r2": "1.0 / 70k",
               "stir2": "1.0 / 50k"},
@@ -176,12 +176,11 @@ def results_json(results: dict) -> str:
     return text
 
 
-def plot_task(path: Path, methods: dict) -> list[tuple]:
-    """Rolling success (y, 0-1) against updates (x, 0 to the longest run, ticks every 1000, long every
-    5000); the mean over seeds per method in COLOURS (paler: without demonstrations); dashed: 90%.
-    `methods`: one task's results (method -> entry); seeds without a `curve` (earlier results.json
-    files that did not store one) are left out and returned as (method, seed). Nothing is written
-    if no seed has a curve."""
+def plot_task(path: Path, task: str, methods: dict) -> list[tuple]:
+    """Rolling success (0-1) against updates (0 to the longest run), the mean over seeds per method
+    (`learner.experiments.plots.online_curves_figure`); dashed: 90%. `methods`: one task's results
+    (method -> entry); seeds without a `curve` (earlier results.json files that did not store one) are
+    left out and returned as (method, seed). Nothing is written if no seed has a curve."""
     missing = [(m, s["seed"]) for m, e in sorted(methods.items()) for s in e["seeds"] if not s.get("curve")]
     with_curve = {m: [s for s in e["seeds"] if s.get("curve")] for m, e in methods.items()}
     with_curve = {m: seeds for m, seeds in with_curve.items() if seeds}
@@ -189,23 +188,12 @@ def plot_task(path: Path, methods: dict) -> list[tuple]:
         return missing
     max_updates = max(s["updates"] for seeds in with_curve.values() for s in seeds)
     grid = np.linspace(0, max_updates, 300)
-    canvas = new_canvas(262, 520)
-    series = []
+    means = {}
     for method, seeds in sorted(with_curve.items()):
         curves = [curve_on_grid([{"updates": u, "success_rate": r} for u, r in s["curve"]], grid) for s in seeds]
         # before a run's first episode (pre-training) it has had no success: 0
-        values = np.nan_to_num(np.vstack(curves), nan=0.0).mean(axis=0)
-        component = method.split("-", 1)[1].replace("-nodemo", "")
-        colour = COLOURS.get(component, (0, 0, 0))
-        if method.endswith("-nodemo"):  # the no-demonstrations runs: the method's colour, paler
-            colour = tuple((c + 2 * 255) // 3 for c in colour)
-        series.append((values, colour))
-    top, left, height, width = 10, 10, 240, 500
-    draw_panel(canvas, (top, left, height, width), series, hlines=[(THRESHOLD, (180, 180, 180))])
-    for tick in range(0, int(max_updates) + 1, 1000):  # a tick every 1000 updates, a long one every 5000
-        x = left + int(round((width - 1) * tick / max(1, max_updates)))
-        canvas[top + height: top + height + (8 if tick % 5000 == 0 else 4), x] = 0
-    write_png(path, canvas)
+        means[method] = (np.nan_to_num(np.vstack(curves), nan=0.0).mean(axis=0), len(seeds))
+    save_png(online_curves_figure(task, grid, means, THRESHOLD), path)
     return missing
 
 
@@ -255,7 +243,7 @@ def report(args: argparse.Namespace) -> dict:
         for task, method, seed in merge_results(results, json.loads(Path(earlier).read_text())):
             print(f"{earlier}: {task} {method} seed {seed} is also in {out}, kept the run in {out}", file=sys.stderr)
     for task, methods in sorted(results.items()):
-        missing = plot_task(out / f"curves_{task}.png", methods)
+        missing = plot_task(out / f"curves_{task}.png", task, methods)
         if missing:
             print(f"curves_{task}.png: no stored curve for " + ", ".join(f"{m} s{s}" for m, s in missing)
                   + " (left out)", file=sys.stderr)
