@@ -17,6 +17,8 @@ ROOT = "flywheel"
 NAMESPACE_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,62}$")
 ROLE_RE = re.compile(r"^[a-z][a-z0-9_]{0,31}$")
 EPISODE_PARTS = ("start", "steps", "end")
+BATCH_NUMBER_RE = re.compile(r"[0-9]{1,7}")
+"""The `<n>` of `steps/<n>`: ASCII digits only (str.isdigit also takes "²", which int() refuses, and "٣")."""
 
 
 def _segment(name: str, value: str, pattern: re.Pattern = IDENTIFIER_RE) -> str:
@@ -80,7 +82,7 @@ class Keys:
         episode = _segment("key.episode_id", parts[1], EPISODE_ID_RE)
         batch = None
         if len(parts) == 4:
-            if not parts[3].isdigit() or len(parts[3]) > 7:
+            if not BATCH_NUMBER_RE.fullmatch(parts[3]):
                 raise WireError("key.batch_index", f"{parts[3]!r} is not a batch number")
             batch = int(parts[3])
         return EpisodeKey(actor, episode, parts[2], batch)

@@ -468,7 +468,7 @@ class PolicyWeights:
 class Error:
     """A reply or report that something was refused: which message, which field, why."""
 
-    code: str  # e.g. "decode", "validation", "duplicate", "internal"
+    code: str  # any identifier; storage sends "validation" for every refused message (docs/PROTOCOL.md, Error)
     message: str
     field: str = ""
     key: str = ""
