@@ -21,7 +21,9 @@ Ctrl-C reaches only `up`, which orders the shutdown) and get SIGTERM if `up` its
 
 Everything the run writes goes under --data-dir: the store, spools, logs/, learner/, reward_models/,
 up-status.json (what the status line shows, machine-readable) and run.rrd (the Rerun recording).
-A TOML file (--config) can set everything; flags override it. See docs/CLUSTER.md.
+A TOML file (--config) can set everything; flags override it. See docs/CLUSTER.md. A file that lists
+[[hosts]] describes a cluster on several machines (deploy.hosts): `--host NAME` runs that host's share,
+with storage the hub at its address and every process holding that host's certificates.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 from actors.policies.mistakes import parse_mistakes
+from deploy.hosts import Host, check_placement, host_from_table, host_named, host_of
 from deploy.supervisor import ProcessSpec, StopStage, Supervisor
 from wire.bus import BusConfig, open_session
 from wire.keys import Keys
@@ -70,8 +73,11 @@ class ActorGroup:
     count: int = 1
     task: str | None = None  # None: the cluster's task
     mistakes: str | None = None  # scripted policies: `flywheel actor --mistakes` (None: DEFAULT_MISTAKES)
+    host: str | None = None  # with [[hosts]]: the host these actors run on (deploy.hosts)
+    args: tuple[str, ...] = ()  # more flags for each actor's command line, verbatim (e.g. --record DIR)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "args", tuple(str(a) for a in self.args))
         if self.mistakes is not None:
             if self.policy not in SCRIPTED and self.policy.partition(":")[0] != "intervene":
                 raise ValueError(f"actors: mistakes are for {', '.join(SCRIPTED)} and intervene, not {self.policy!r}")
@@ -136,14 +142,27 @@ class SecuritySettings:
 
     certs: str | None = None
     """A folder made by `flywheel certs` for this host (`certs/<host>/`): ca.pem and <role>.pem/.key."""
+    """With [[hosts]], the `flywheel certs --out` folder: each host uses <certs>/<its address>/ (or its own)."""
     access_control: bool = True
     """With certs: storage, the hub, enforces the role rules of wire.access on what it routes."""
+    users_file: str | None = None
+    """Zenoh user/password on top of TLS: storage's `--users-file` (`<role>:<password>` lines)."""
+    password_dir: str | None = None
+    """With users_file: a folder of `<role>.password` files; each process logs in as its role with its file."""
 
     def __post_init__(self) -> None:
         if self.certs is not None and (not isinstance(self.certs, str) or not self.certs):
             raise ValueError("[security]: certs must be a folder made by `flywheel certs`")
         if not isinstance(self.access_control, bool):
             raise ValueError("[security]: access_control must be true or false")
+        for name in ("users_file", "password_dir"):
+            value = getattr(self, name)
+            if value is not None and (not isinstance(value, str) or not value):
+                raise ValueError(f"[security]: {name} must be a path")
+        if (self.users_file is None) != (self.password_dir is None):
+            raise ValueError("[security]: users_file (storage's) and password_dir (everyone's) go together")
+        if self.users_file is not None and self.certs is None:
+            raise ValueError("[security]: user/password rides on TLS: give certs too")
 
     @property
     def enabled(self) -> bool:
@@ -156,6 +175,10 @@ class SecuritySettings:
         folder = Path(self.certs)
         args = ("--tls-ca", str(folder / "ca.pem"), "--tls-cert", str(folder / f"{role}.pem"),
                 "--tls-key", str(folder / f"{role}.key"))
+        if self.password_dir is not None:
+            args += ("--user", role, "--password-file", str(Path(self.password_dir) / f"{role}.password"))
+        if role == "storage" and self.users_file is not None:
+            args += ("--users-file", self.users_file)
         return args + (("--access-control",) if role == "storage" and self.access_control else ())
 
     def bus_config(self, role: str, **values) -> BusConfig:
@@ -163,6 +186,10 @@ class SecuritySettings:
         if self.certs is None:
             return BusConfig(**values)
         folder = Path(self.certs)
+        if self.password_dir is not None:
+            from wire.cli import read_password
+
+            values.update(user=role, password=read_password(str(Path(self.password_dir) / f"{role}.password")))
         return BusConfig(tls_ca=str(folder / "ca.pem"), tls_cert=str(folder / f"{role}.pem"),
                          tls_key=str(folder / f"{role}.key"), **values)
 
@@ -188,15 +215,36 @@ class ClusterConfig:
     sketcher: SketcherSettings = field(default_factory=SketcherSettings)
     learner: LearnerSettings = field(default_factory=LearnerSettings)
     security: SecuritySettings = field(default_factory=SecuritySettings)
+    db: str | None = None  # storage's metadata URL (`flywheel storage --db`; None: SQLite in the data dir)
+    hosts: tuple[Host, ...] = ()  # several hosts (deploy.hosts); () runs everything on this machine, on loopback
+    host: str | None = None  # with hosts: the one this `up` runs (`--host`); None plans them all
 
     @property
     def endpoint(self) -> str:
-        """Storage's endpoint, which every other process connects to: tls/ when the cluster has certificates."""
-        return f"{'tls' if self.security.enabled else 'tcp'}/127.0.0.1:{self.port}"
+        """Storage's endpoint, which every other process connects to: tls/ when the cluster has certificates;
+        on loopback, or with [[hosts]] at the storage host's address."""
+        storage = host_of(self.hosts, "storage")
+        address = "127.0.0.1" if storage is None else storage.url_address
+        return f"{'tls' if self.security.enabled else 'tcp'}/{address}:{self.port}"
+
+    def placed_here(self, service: str) -> bool:
+        """Whether this `up` runs `service` (always on one machine)."""
+        return self.host is None or getattr(host_of(self.hosts, service), "name", None) == self.host
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "hosts", tuple(self.hosts))
         if not self.actors:
             raise ValueError("a cluster needs at least one actor")
+        if self.hosts:
+            check_placement(self.hosts, {"storage": True, "sketcher": self.sketcher.enabled,
+                                         "reward": self.reward.enabled, "learner": self.learner.enabled},
+                            [g.host for g in self.actors])
+            if self.host is not None:
+                host_named(self.hosts, self.host)
+        elif self.host is not None:
+            raise ValueError("--host names one of the config's [[hosts]], and this config has none")
+        elif any(g.host is not None for g in self.actors):
+            raise ValueError("[[actors]]: host names one of the [[hosts]], and this config has none")
         for group in self.actors:
             if group.count < 1:
                 raise ValueError(f"actors: count must be at least 1, got {group.count}")
@@ -250,11 +298,28 @@ def config_from_toml(text: str) -> ClusterConfig:
             kwargs[key] = _section(sections[key], value, key)
         elif key == "actors":
             kwargs["actors"] = tuple(_actor_group(a) for a in value)
+        elif key == "hosts":
+            kwargs["hosts"] = tuple(host_from_table(h) for h in value)
         elif key in {f.name for f in fields(ClusterConfig)}:
             kwargs[key] = value
         else:
             raise ValueError(f"unknown setting {key!r}")
+    if kwargs.get("host") is not None:
+        raise ValueError("host is chosen with `flywheel up --host NAME`, not in the file")
     return ClusterConfig(**kwargs)
+
+
+def for_host(config: ClusterConfig, name: str) -> ClusterConfig:
+    """One host's share of a config with [[hosts]]: `plan` then keeps only its processes, and every
+    process holds this host's certificates (<certs>/<address>/ unless the host names its own folder)."""
+    if not config.hosts:
+        raise ValueError("--host names one of the config's [[hosts]], and this config has none")
+    host = host_named(config.hosts, name)
+    security = config.security
+    if security.enabled:
+        folder = host.certs or str(Path(security.certs) / host.address)
+        security = replace(security, certs=folder)
+    return replace(config, host=name, security=security)
 
 
 def _actor_group(table: dict) -> ActorGroup:
@@ -283,8 +348,9 @@ def plan(config: ClusterConfig, data_dir: Path) -> list[ProcessSpec]:
     """The processes of the cluster, in start order."""
     endpoint = config.endpoint
     client = ("--connect", endpoint, "--namespace", config.namespace)
+    db = ("--db", config.db) if config.db else ()
     specs = [ProcessSpec("storage", "storage", ("storage", "--data-dir", str(data_dir), "--listen", endpoint,
-                                                "--namespace", config.namespace), False)]
+                                                "--namespace", config.namespace, *db), False)]
     if config.sketcher.enabled:
         specs.append(ProcessSpec("sketcher", "sketcher", (
             "oracle-sketch", "--follow", "--task", config.task, "--annotators", str(config.sketcher.annotators),
@@ -308,16 +374,23 @@ def plan(config: ClusterConfig, data_dir: Path) -> list[ProcessSpec]:
             "--checkpoint-dir", str(data_dir / "learner"), "--publish-every", str(lc.publish_every),
             "--steps", "forever" if lc.steps is None else str(lc.steps), "--batch-size", str(lc.batch_size),
             "--sequence-length", str(lc.sequence_length), *lc.args, *client), lc.steps is not None))
-    i = 0
+    i = 0  # actor ids and seeds numbered over every host: each host's share plans the same ones
     for group in config.actors:
         for _ in range(group.count):
             policy = config.policy_of(group)
+            if config.host is not None and group.host != config.host:
+                i += 1
+                continue
             specs.append(ProcessSpec(f"actor-{i}", "actor", (
                 "actor", "--actor-id", f"actor-{i}", "--policy", policy, "--task", group.task or config.task,
                 "--episodes", "forever" if group.episodes is None else str(group.episodes), "--seed", str(1000 * i),
-                "--cameras", config.cameras, "--spool-dir", str(data_dir / "spool"), *group.mistakes_arg, *client),
+                "--cameras", config.cameras, "--spool-dir", str(data_dir / "spool"), *group.mistakes_arg, *group.args, *client),
                 group.episodes is not None))
             i += 1
+    if config.host is not None:  # one host's share: its services (actors were chosen above)
+        specs = [s for s in specs if s.role == "actor" or config.placed_here(s.name)]
+        if not specs:
+            raise ValueError(f"host {config.host!r} runs nothing: no service and no actor group is placed on it")
     if config.security.enabled:  # each process holds its role's certificate
         specs = [replace(s, argv=(*s.argv, *config.security.bus_args(PROCESS_ROLES[s.role]))) for s in specs]
     return specs
@@ -330,12 +403,13 @@ def plan(config: ClusterConfig, data_dir: Path) -> list[ProcessSpec]:
 class StatusBoard:
     """Every process's status queryable (flywheel/<ns>/status/<role>/<id>), read over one client session."""
 
-    def __init__(self, endpoint: str, namespace: str, security: SecuritySettings | None = None) -> None:
+    def __init__(self, endpoint: str, namespace: str, security: SecuritySettings | None = None, *,
+                 wait_s: float = 60.0) -> None:
         from wire.nes import NesClient
 
         self.keys = Keys(namespace)
         bus = (security or SecuritySettings()).bus_config("reader", namespace=namespace, mode="client", connect=(endpoint,))
-        self.session = open_session(bus)
+        self.session = open_session(bus, wait_s=wait_s)
         self.nes = NesClient(self.session, self.keys, timeout_s=5.0)
 
     def read(self, timeout_s: float = 1.0) -> dict[str, dict]:
@@ -439,6 +513,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--certs", metavar="DIR", help="run the bus over mutual TLS with access control, each process "
                                                   "holding its role's certificate from DIR (`flywheel certs --out certs`: "
                                                   "certs/localhost); docs/SECURITY.md")
+    p.add_argument("--host", metavar="NAME", help="with a config that lists [[hosts]]: run only the processes placed "
+                                                  "on this host (docs/CLUSTER.md, 'Several hosts')")
+    p.add_argument("--db", metavar="URL", help="storage's metadata database, e.g. postgresql://nes@db1/nes "
+                                               "(default SQLite in the data dir)")
     p.set_defaults(func=main)
 
 
@@ -457,8 +535,8 @@ def _count_arg(text: str) -> int | str:
 
 def config_from_args(args: argparse.Namespace) -> ClusterConfig:
     config = config_from_toml(Path(args.config).read_text()) if args.config else ClusterConfig()
-    changes = {k: getattr(args, k) for k in ("task", "cameras", "port", "namespace", "status_every_s")
-               if getattr(args, k) is not None}
+    changes = {k: getattr(args, k) for k in ("task", "cameras", "port", "namespace", "status_every_s", "db")
+               if getattr(args, k, None) is not None}
     config = replace(config, **changes)
     if args.actors is not None or args.episodes is not None:
         episodes = {None: 2, "forever": None}.get(args.episodes, args.episodes)
@@ -480,6 +558,11 @@ def config_from_args(args: argparse.Namespace) -> ClusterConfig:
     if args.learner_steps is not None:
         steps = None if args.learner_steps == "forever" else args.learner_steps
         config = replace(config, learner=replace(config.learner, steps=steps))
+    if getattr(args, "host", None) is not None:
+        config = for_host(config, args.host)
+    elif config.hosts:
+        raise ValueError(f"the config places processes on hosts ({', '.join(h.name for h in config.hosts)}): "
+                         "say which one this is with --host NAME")
     return config
 
 
@@ -503,7 +586,11 @@ def main(args: argparse.Namespace) -> int:
     logs = data_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     endpoint = config.endpoint
-    specs = plan(config, data_dir)
+    try:
+        specs = plan(config, data_dir)
+    except ValueError as e:
+        print(f"flywheel up: bad config: {e}", file=sys.stderr)
+        return 2
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     hub = None
     if config.rerun:
@@ -512,7 +599,12 @@ def main(args: argparse.Namespace) -> int:
             env.update(hub.env)
     supervisor = Supervisor(specs, logs, env, logs / "events.log", command=COMMAND, stop_stages=STOP_STAGES)
     print(f"flywheel up: {', '.join(s.name + ('' if s.role != 'actor' else ' ' + s.argv[4]) for s in specs)}; "
-          f"task {config.task}; data in {data_dir}; logs in {logs}", flush=True)
+          f"task {config.task}; data in {data_dir}; logs in {logs}"
+          + (f"; host {config.host}, storage at {endpoint}" if config.host else ""), flush=True)
+    local_storage = any(s.name == "storage" for s in specs)
+    # with several hosts, a host's share may start before the storage host's: wait longer for it
+    storage_wait_s = 60.0 if local_storage else 600.0
+    waits_for_annotations = config.reward.enabled and config.placed_here("reward")
     # SIGTERM stops the cluster like Ctrl-C; SIGINT explicitly too (a background job inherits it ignored)
     previous = {s: signal.signal(s, _interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
     board: StatusBoard | None = None
@@ -521,13 +613,15 @@ def main(args: argparse.Namespace) -> int:
     statuses: dict[str, dict] = {}
     policies: dict = {}
     try:
-        supervisor.start(["storage"])
-        board = StatusBoard(endpoint, config.namespace, config.security)
-        deadline = time.monotonic() + 60
+        if local_storage:
+            supervisor.start(["storage"])
+        board = StatusBoard(endpoint, config.namespace, config.security, wait_s=storage_wait_s)
+        deadline = time.monotonic() + storage_wait_s
         while "storage" not in (statuses := board.read(0.5)):
             supervisor.poll()
             if time.monotonic() > deadline:
-                print(f"flywheel up: storage did not start; see {logs / 'storage.log'}", file=sys.stderr)
+                where = f"see {logs / 'storage.log'}" if local_storage else f"nothing answered at {endpoint}"
+                print(f"flywheel up: storage did not start; {where}", file=sys.stderr)
                 return 1
         supervisor.start([s.name for s in specs if s.name != "storage"])
         next_status = time.monotonic()
@@ -545,8 +639,8 @@ def main(args: argparse.Namespace) -> int:
                 next_status = time.monotonic() + config.status_every_s
             if supervisor.finite_work_done() and now >= next_backlog_check:
                 if settle_deadline is None:
-                    settle_deadline = now + (config.settle_s if config.reward.enabled else 0.0)
-                backlog = annotation_backlog(board, config.task) if config.reward.enabled else 0
+                    settle_deadline = now + (config.settle_s if waits_for_annotations else 0.0)
+                backlog = annotation_backlog(board, config.task) if waits_for_annotations else 0
                 next_backlog_check = now + 1.0  # two SQL queries over the bus: once a second is plenty
                 if backlog == 0 or now >= settle_deadline:
                     if backlog:
