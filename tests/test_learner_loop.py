@@ -113,3 +113,38 @@ def test_the_iterate_script_runs_one_turn_of_the_loop(tmp_path):
     for blob, _, *summary in rated:
         values = np.frombuffer(blob, dtype="<f4").astype(np.float64)
         assert summary == pytest.approx([values.max(), values[-1], values.mean()], rel=1e-6)
+
+
+@pytest.mark.timeout(600)
+def test_the_reannotate_script_relearns_the_rewards_with_other_margins(tmp_path):
+    """learner/experiments/reannotate.sh: sketch one more episode, train the next reward model with the flags given,
+    annotate every episode with it; the earlier model and its annotations stay."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from tests.cluster import ROOT
+
+    c = Cluster(tmp_path)
+    try:
+        c.storage()
+        wait_ready(c)
+        assert wait_exit(c.actor("e0", 3, task="lift_green", policy="expert"), 120, c, "e0") == 0
+        assert c.run_cli("oracle-sketch", "--task", "lift_green", "--annotators", "2", "--limit", "2").returncode == 0
+        c.reward("--min-sketches", "4", "--train-steps", "20")
+        wait_for(lambda: c.rows("SELECT count(*) FROM reward_annotations")[0][0] == 3, 120, "the 3 episodes annotated")
+    finally:
+        c.stop_all()
+    env = {**os.environ, "FW": str(Path(sys.executable).parent / "flywheel"), "PORT": str(c.port), "NS": "re",
+           "SKETCH": "1", "EPISODE_TYPE": "scripted"}
+    done = subprocess.run(["bash", "learner/experiments/reannotate.sh", str(c.data_dir), "--mu-s", "0.05", "--mu-r",
+                           "0.02", "--train-steps", "20"], cwd=ROOT, env=env, capture_output=True, text=True,
+                          timeout=540)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert "lift_green reward model v2, 6 sketches; every episode annotated" in done.stdout
+    models = c.rows("SELECT version, num_sketches, metrics_json FROM reward_models ORDER BY version")
+    assert [(v, n) for v, n, _ in models] == [(1, 4), (2, 6)]
+    assert {k: json.loads(models[1][2])[k] for k in ("mu_s", "mu_r")} == {"mu_s": 0.05, "mu_r": 0.02}
+    assert json.loads(models[0][2])["mu_s"] == 0.02  # the service's default, as v1 was trained
+    assert c.rows("SELECT version, count(*) FROM reward_annotations GROUP BY 1 ORDER BY 1") == [(1, 3), (2, 3)]
