@@ -14,10 +14,10 @@ import sys
 
 from actors.cage import TASKS, CageEnv
 from actors.config import ActorConfig
-from actors.main import policy_name
+from actors.main import policy_name, progress_line
 from actors.policies import FILE_PREFIX, make_policy
 from actors.service import ActorService
-from wire.cli import add_bus_arguments, bus_config, stop_event_on_signals
+from wire.cli import UserError, add_bus_arguments, bus_config, positive_int, stop_event_on_signals
 from wire.bus import open_session
 from wire.policy_weights import WeightsError
 from wire.telemetry import Telemetry
@@ -32,7 +32,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--policy", type=policy_name, required=True, help="expert | random_watcher | agent:<name> | file:<path> (a D4PG policy file)")
     p.add_argument("--task", choices=sorted(TASKS), default="lift_green")
     p.add_argument("--sets", default=",".join(SETS), help="comma-separated evaluation sets (default all three)")
-    p.add_argument("--repeats", type=int, default=1, help="runs of each of a set's 10 conditions (default 1)")
+    p.add_argument("--repeats", type=positive_int, default=1, help="runs of each of a set's 10 conditions (default 1)")
     p.add_argument("--actor-id", default="eval-0")
     p.add_argument("--spool-dir", default="data/spool")
     p.add_argument("--json", action="store_true")
@@ -43,8 +43,8 @@ def add_parser(subparsers) -> None:
 def main(args: argparse.Namespace) -> int:
     sets = [s for s in args.sets.split(",") if s]
     unknown = set(sets) - set(SETS)
-    if unknown:
-        raise SystemExit(f"unknown evaluation sets {sorted(unknown)}; choose from {SETS}")
+    if unknown or not sets:
+        raise UserError(f"--sets {args.sets!r}: choose a comma-separated list of {', '.join(SETS)}")
     if args.policy.startswith(FILE_PREFIX):  # refused here, before any bus or episode, if it is not a policy
         try:
             make_policy(args.policy, args.task, env=CageEnv(task=args.task, cameras=()))
@@ -52,15 +52,24 @@ def main(args: argparse.Namespace) -> int:
             print(f"flywheel eval: {args.policy}: {e}", file=sys.stderr)
             return 2
     bus = bus_config(args)
+
+    def config_for(condition: str) -> ActorConfig:
+        return ActorConfig(bus=bus, actor_id=args.actor_id, task=args.task, policy=args.policy,
+                           episodes=10 * args.repeats, cameras=(), condition=condition,
+                           episode_type="evaluation", spool_dir=args.spool_dir)
+
+    try:
+        config_for(sets[0])  # a bad value is refused before the bus is opened
+    except ValueError as e:
+        raise UserError(f"bad settings: {e}") from None
     stop = stop_event_on_signals()
     rates, versions, left = {}, set(), 0
     telemetry = Telemetry.from_env(args.actor_id)
     with open_session(bus, stop=stop) as session:
         for condition in sets:
-            config = ActorConfig(bus=bus, actor_id=args.actor_id, task=args.task, policy=args.policy,
-                                 episodes=10 * args.repeats, cameras=(), condition=condition,
-                                 episode_type="evaluation", spool_dir=args.spool_dir)
-            service = ActorService(config, session, telemetry)
+            service = ActorService(config_for(condition), session, telemetry)
+            service.on_episode = lambda service, end, label=f"eval {condition}": print(
+                progress_line(service, end, label), flush=True)
             try:
                 left += service.run(stop)
                 rates[condition] = sum(service.successes) / max(1, len(service.successes))

@@ -13,9 +13,9 @@ from actors.episodes import CONDITIONS, add_labels_argument, add_mistakes_argume
 from actors.cage import CageEnv
 from actors.policies import BUS_PREFIXES, FILE_PREFIX, POLICY_NAMES, make_policy
 from actors.service import ActorService
-from wire.cli import add_bus_arguments, bus_config, stop_event_on_signals
+from wire.cli import add_bus_arguments, bus_config, count_or_forever, stop_event_on_signals
 from wire.bus import open_session
-from wire.messages import IDENTIFIER_RE
+from wire.messages import IDENTIFIER_RE, EpisodeEnd
 from wire.policy_weights import WeightsError
 
 log = logging.getLogger(__name__)
@@ -46,7 +46,8 @@ def add_parser(subparsers) -> None:
                    help="agent:<name> and intervene:<name>: add N(0, SIGMA^2) to the agent's actions, clipped "
                         "(D4PG's exploration; default 0)")
     add_mistakes_argument(p)
-    p.add_argument("--episodes", default="forever", help="number of episodes, or 'forever' (default)")
+    p.add_argument("--episodes", type=count_or_forever, default=None, metavar="N|forever",
+                   help="number of episodes, or 'forever' (default)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--set", dest="condition", choices=CONDITIONS, default="train")
     p.add_argument("--cameras", type=parse_cameras, default=parse_cameras("all"))
@@ -59,8 +60,21 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=main)
 
 
+def progress_line(service: ActorService, end: EpisodeEnd, label: str | None = None) -> str:
+    """One finished episode, as `flywheel actor` and `flywheel eval` print it."""
+    total = service.config.episodes
+    of = f"/{total}" if total is not None else ""
+    return (f"{label or 'actor ' + service.config.actor_id}: episode {service.episodes_done}{of} {end.episode_id[:8]} "
+            f"steps={end.num_steps} success={int(end.env_success)} successes={sum(service.successes)}/"
+            f"{len(service.successes)} acknowledged={service.acked} in_spool={len(service.spool)}")
+
+
+def print_progress(service: ActorService, end: EpisodeEnd) -> None:
+    print(progress_line(service, end), flush=True)
+
+
 def main(args: argparse.Namespace) -> int:
-    episodes = None if args.episodes == "forever" else int(args.episodes)
+    episodes = args.episodes
     try:
         config = ActorConfig(
             bus=bus_config(args), actor_id=args.actor_id, task=args.task, policy=args.policy, episodes=episodes,
@@ -80,6 +94,7 @@ def main(args: argparse.Namespace) -> int:
     stop = stop_event_on_signals()
     with open_session(config.bus, stop=stop) as session:
         service = ActorService(config, session)
+        service.on_episode = print_progress
         try:
             left = service.run(stop)
         finally:

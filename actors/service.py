@@ -18,7 +18,7 @@ import os
 import queue
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import zenoh
 
@@ -66,6 +66,8 @@ class ActorService:
         self._env = self.make_env()
         self._policy = self.make_policy()
         self._copy = McapDirectorySink(config.record_dir) if config.record_dir else None
+        self.on_episode: Callable[[ActorService, EpisodeEnd], None] | None = None
+        """Called after each finished episode (the command line prints a progress line from it)."""
 
     # --- what a variant of the actor may change (actors.teleop wraps both) ---------------------
     def make_env(self):
@@ -191,6 +193,7 @@ class ActorService:
             if isinstance(msg, EpisodeEnd):
                 self._last_sent[msg.episode_id] = time.monotonic()
                 self.successes.append(msg.env_success)
+                end = msg
             else:
                 self.service_spool()
             if stop.is_set() and not isinstance(msg, EpisodeEnd):
@@ -200,6 +203,9 @@ class ActorService:
                 self.spool.recover()
                 return False
         self.episodes_done += 1
+        if self.on_episode is not None:
+            self.service_spool()  # the acknowledgements so far, so the progress line counts them
+            self.on_episode(self, end)
         return True
 
     def drain(self, timeout_s: float) -> bool:

@@ -7,7 +7,7 @@ import logging
 import os
 import sys
 
-from wire.bus import BusSecurityError
+from wire.cli import USER_ERRORS
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -62,8 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         return args.func(args) or 0
-    except BusSecurityError as e:  # plaintext beyond loopback, a missing certificate: one line, not a traceback
-        print(f"flywheel {args.command}: {e}", file=sys.stderr)
+    except USER_ERRORS as e:  # a bad value, no storage, plaintext beyond loopback: one line, not a traceback
+        print(f"flywheel {args.command}: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
 
 

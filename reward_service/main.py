@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 import uuid
 
-from wire.cli import add_bus_arguments, bus_config, stop_event_on_signals
+from wire.cli import UserError, positive_int, add_bus_arguments, bus_config, stop_event_on_signals
 from reward_service.config import VARIANTS, RewardServiceConfig
 from wire.bus import open_session
 from wire.keys import Keys
@@ -47,8 +48,8 @@ def add_parsers(subparsers) -> None:
     o = subparsers.add_parser("oracle-sketch", help="sketch stored episodes from their privileged progress "
                                                     "(simulated annotators, for experiments and tests)")
     o.add_argument("--task", required=True)
-    o.add_argument("--annotators", type=int, default=2, help="simulated annotators per episode (default 2)")
-    o.add_argument("--limit", type=int, default=1000, help="episodes to sketch at most (default 1000; per round with --follow)")
+    o.add_argument("--annotators", type=positive_int, default=2, help="simulated annotators per episode (default 2)")
+    o.add_argument("--limit", type=positive_int, default=1000, help="episodes to sketch at most (default 1000; per round with --follow)")
     o.add_argument("--episode-type", default="", choices=["", *(t.value for t in EpisodeType)],
                    help="only episodes of this type, e.g. agent (default: every type)")
     o.add_argument("--policy-name", default="", metavar="NAME",
@@ -63,11 +64,15 @@ def add_parsers(subparsers) -> None:
 def main(args: argparse.Namespace) -> int:
     from reward_service.service import RewardService  # torch: imported only by the commands that need it
 
-    config = RewardServiceConfig(
-        bus=bus_config(args), tasks=tuple(t for t in args.tasks.split(",") if t), model_dir=args.model_dir,
-        variant=args.variant, min_sketches=args.min_sketches, retrain_every=args.retrain_every,
-        train_steps=args.train_steps, mu_s=args.mu_s, mu_r=args.mu_r, annotate_batch=args.annotate_batch, poll_interval_s=args.poll_interval_s, service_id=args.service_id,
-    )
+    try:
+        config = RewardServiceConfig(
+            bus=bus_config(args), tasks=tuple(t for t in args.tasks.split(",") if t), model_dir=args.model_dir,
+            variant=args.variant, min_sketches=args.min_sketches, retrain_every=args.retrain_every,
+            train_steps=args.train_steps, mu_s=args.mu_s, mu_r=args.mu_r, annotate_batch=args.annotate_batch,
+            poll_interval_s=args.poll_interval_s, service_id=args.service_id,
+        )
+    except ValueError as e:
+        raise UserError(f"bad settings: {e}") from None
     stop = stop_event_on_signals()
     with open_session(config.bus, stop=stop) as session:
         service = RewardService(config, session)
@@ -91,7 +96,11 @@ def sketch_with_oracle(nes: NesClient, task: str, annotators: int, limit: int, e
     for (episode_id,) in nes.query(UNSKETCHED_SQL, params).rows:
         steps = nes.fetch_episode(episode_id).steps
         for a in range(annotators):
-            values = oracle_sketch(steps.progress, episode_id, f"oracle-{a}", success=steps.env_success)
+            try:
+                values = oracle_sketch(steps.progress, episode_id, f"oracle-{a}", success=steps.env_success)
+            except ValueError as e:  # no usable progress: this task has no measure the oracle can sketch from
+                raise UserError(f"episode {episode_id} of task {task!r}: {e}; the oracle sketcher needs a task "
+                                "with a progress measure") from None
             nes.record(RewardSketch(uuid.uuid4().hex, episode_id, f"oracle-{a}", task, values))
             count += 1
     return count
@@ -107,7 +116,7 @@ def oracle_main(args: argparse.Namespace) -> int:
                 n = sketch_with_oracle(nes, args.task, args.annotators, args.limit, args.episode_type, args.policy_name)
             except NesError as e:
                 if not args.follow:
-                    raise
+                    raise UserError(f"storage did not answer: {e}") from None
                 log.warning("oracle-sketch: storage did not answer (%s); trying again", e)
                 n = 0
             total += n
@@ -115,5 +124,10 @@ def oracle_main(args: argparse.Namespace) -> int:
                 print(f"oracle-sketch: {n} sketches stored for {args.task} ({total} in all)", flush=True)
             if not args.follow or stop.wait(args.poll_interval_s):
                 break
+        if not total and not args.follow and not nes.query("SELECT 1 FROM episodes WHERE task = ? LIMIT 1",
+                                                            [args.task]).rows:
+            known = [t for (t,) in nes.query("SELECT DISTINCT task FROM episodes ORDER BY task").rows]
+            print(f"oracle-sketch: NES has no episodes of task {args.task!r} (it has: {', '.join(known) or 'none'})",
+                  file=sys.stderr)
     print(f"oracle-sketch: {total} sketches stored for {args.task}")
     return 0

@@ -18,13 +18,14 @@ import json
 import math
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from reward_service.metrics import RewardMetrics, metrics_from_predictions
-from reward_service.networks import predict_rewards
-from reward_service.training import load_reward_model
 from storage_service.client import NesReader
+
+if TYPE_CHECKING:
+    from reward_service.metrics import RewardMetrics
 
 TARGETS = {"pair_accuracy_mean": 0.95, "spearman_before_success_mean": 0.85, "success_precision": 0.95,
            "success_recall": 0.95}
@@ -41,6 +42,10 @@ HELD_OUT_SQL = (  # the newest `limit` held-out episodes of each type: a loop's 
 def held_out_report(nes: NesReader, model_dir: Path, task: str, version: int | None = None, where: str = "",
                     limit: int = 1000) -> dict:
     """{"task", "version", "by_type": {type: metrics dict}, "all": metrics dict, "targets", "met"}."""
+    from reward_service.metrics import metrics_from_predictions  # torch: only when a report runs, not for
+    from reward_service.networks import predict_rewards           # every `flywheel` command's parser
+    from reward_service.training import load_reward_model
+
     if version is None:
         rows = nes.query("SELECT max(version) FROM reward_models WHERE task = ?", [task]).rows
         version = rows[0][0] if rows and rows[0][0] is not None else None

@@ -2,7 +2,7 @@
 
     flywheel query "SELECT task, count(*) FROM episodes GROUP BY task" --data-dir data --format csv
     flywheel tag add 0123...cdef hard --data-dir data
-    flywheel tag list 0123...cdef
+    flywheel tag list 0123abcd           # a unique prefix of 8 or more hex characters, as run-episodes prints
 
 Errors (bad SQL, a write attempt, an unknown episode) print one line to stderr and exit 1; a
 missing SQLite database exits 2.
@@ -14,15 +14,18 @@ import argparse
 import csv
 import json
 import os
+import re
 import sys
 from pathlib import Path
 from typing import TextIO
 
-from storage_service.metadata import SQLITE_FILENAME, MetadataError, MetadataStore, QueryResult, open_metadata
+from storage_service.metadata import (SQLITE_FILENAME, MetadataError, MetadataStore, QueryResult, UnknownEpisodeError,
+                                      open_metadata)
 
 DB_ENV = "FLYWHEEL_NES_DB"  # default for --db
 FORMATS = ("table", "csv", "json")
 DEFAULT_MAX_BYTES = 64 << 20
+EPISODE_ID_CHARS = 32
 
 
 def _add_store_arguments(p: argparse.ArgumentParser) -> None:
@@ -67,6 +70,31 @@ def _open(args: argparse.Namespace) -> MetadataStore:
     return open_metadata(args.db, Path(args.data_dir))
 
 
+MIN_PREFIX_CHARS = 8
+"""The shortest episode id prefix accepted (what `flywheel run-episodes` prints)."""
+HEX_RE = re.compile(r"^[0-9a-f]+$")
+
+
+def resolve_episode_id(store: MetadataStore, text: str) -> str:
+    """The full id of the one episode whose id is `text` or starts with it (at least 8 hex characters);
+    UnknownEpisodeError if none does, MetadataError if several do or `text` cannot be an id."""
+    prefix = text.strip().lower()
+    if not HEX_RE.match(prefix) or not MIN_PREFIX_CHARS <= len(prefix) <= EPISODE_ID_CHARS:
+        raise MetadataError(f"{text!r} is not an episode id: give its 32 hex characters or a unique prefix of "
+                            f"at least {MIN_PREFIX_CHARS}")
+    if len(prefix) == EPISODE_ID_CHARS:
+        return prefix
+    # a range, not LIKE: every id starting with the prefix sorts in [prefix, prefix + "g")
+    rows = store.query("SELECT episode_id FROM episodes WHERE episode_id >= ? AND episode_id < ? ORDER BY episode_id",
+                       (prefix, prefix + "g"), max_rows=3).rows
+    if not rows:
+        raise UnknownEpisodeError(f"no episode id starts with {prefix!r} in the store")
+    if len(rows) > 1:
+        shown = ", ".join(r[0] for r in rows[:2]) + (", ..." if len(rows) > 2 else "")
+        raise MetadataError(f"{prefix!r} is ambiguous: {shown} start with it; give more characters")
+    return rows[0][0]
+
+
 def _fail(message: str, code: int = 1) -> int:
     print(f"error: {message}", file=sys.stderr)
     return code
@@ -93,6 +121,7 @@ def tag_main(args: argparse.Namespace, out: TextIO | None = None) -> int:
     out = out or sys.stdout
     try:
         with _open(args) as store:
+            args.episode_id = resolve_episode_id(store, args.episode_id)
             if args.tag_action == "add":
                 changed = store.add_tag(args.episode_id, args.tag)
                 print(f"tagged {args.episode_id} {args.tag!r}" + ("" if changed else " (already)"), file=out)

@@ -86,7 +86,8 @@ def test_four_actors_every_episode_stored_once_bit_for_bit(tmp_path):
 def test_storage_sigkill_at_every_commit_stage_loses_nothing(tmp_path):
     c = Cluster(tmp_path)
     try:
-        actors = {f"a{i}": c.actor(f"a{i}", 5, seed=10 * i) for i in range(3)}
+        # started before storage: they wait for it longer than a command line's default
+        actors = {f"a{i}": c.actor(f"a{i}", 5, "--wait-for-storage-s", "120", seed=10 * i) for i in range(3)}
         # Storage dies at each stage of the commit protocol in turn, then once at a moment of our choosing.
         for point in ("mid_write", "after_file", "after_row"):
             storage = c.storage(env={"FLYWHEEL_STORAGE_KILL_AT": f"{point}:2"})

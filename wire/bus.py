@@ -65,6 +65,27 @@ def is_loopback_endpoint(endpoint: str) -> bool:
         return False
 
 
+class BusUnreachableError(WireError):
+    """A client's router (in a Flywheel cluster: storage, the hub) did not answer within the wait."""
+
+    def __init__(self, endpoints: tuple[str, ...], waited_s: float) -> None:
+        self.endpoints, self.waited_s = endpoints, waited_s
+        super().__init__("bus.connect", f"no storage answered at {', '.join(endpoints)} within {waited_s:g} s; "
+                                        f"{start_hint(endpoints)}")
+
+    def __str__(self) -> str:  # the command line's one line: the problem, without the field's name
+        return self.problem
+
+
+def start_hint(endpoints: tuple[str, ...]) -> str:
+    """How to start the hub a client waits for (storage is the cluster's router, docs/CLUSTER.md)."""
+    return f"start it with `flywheel storage --listen {endpoints[0]}`, or point --connect at a running one"
+
+
+NOTICE_AFTER_S = 2.0
+"""A client still waiting for its router after this long says so, once (then keeps trying until its wait)."""
+
+
 class BusSecurityError(WireError):
     """A bus config that would carry the cluster's traffic in the clear beyond this machine, or whose
     TLS, user/password or access control settings do not fit together."""
@@ -108,6 +129,9 @@ class BusConfig:
     """Enforce wire.access's role rules on what this process receives (the hub's job): needs TLS or users_file."""
     insecure_plaintext: bool = False
     """Allow plain tcp/udp/ws endpoints beyond loopback (off: such a config is refused when the session opens)."""
+    connect_wait_s: float = 60.0
+    """How long a client retries its first connection to a router that is not up yet before `open_session`
+    gives up with BusUnreachableError (the command line's `--wait-for-storage-s`, default 10 there)."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.namespace, str) or not NAMESPACE_RE.match(self.namespace):
@@ -127,6 +151,9 @@ class BusConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
                 raise WireError(f"bus.{name}", f"must be an integer in [{lo}, {hi}], got {value!r}")
+        if isinstance(self.connect_wait_s, bool) or not isinstance(self.connect_wait_s, (int, float)) \
+                or not 0 <= self.connect_wait_s <= 86_400:
+            raise WireError("bus.connect_wait_s", f"must be a number of seconds in [0, 86400], got {self.connect_wait_s!r}")
         for name in ("multicast_scouting", "shared_memory", "tls_verify_name", "access_control", "insecure_plaintext"):
             if not isinstance(getattr(self, name), bool):
                 raise WireError(f"bus.{name}", "must be true or false")
@@ -231,12 +258,14 @@ class BusConfig:
         return conf
 
 
-def open_session(config: BusConfig, *, wait_s: float = 60.0, stop: threading.Event | None = None) -> zenoh.Session:
+def open_session(config: BusConfig, *, wait_s: float | None = None, stop: threading.Event | None = None) -> zenoh.Session:
     """Open a Zenoh session for `config` (use as a context manager: `with open_session(c) as s:`).
 
     A client needs its router to be up to open at all; this retries for up to `wait_s` seconds
-    (or until `stop` is set), so a client may start before the router. Peers and routers open at once.
-    A config that would carry the bus in the clear beyond loopback raises BusSecurityError first.
+    (default `config.connect_wait_s`; or until `stop` is set), so a client may start before the router,
+    logs a warning naming the endpoint once it has waited `NOTICE_AFTER_S`, and then raises
+    BusUnreachableError (one line: the endpoint and how to start storage there). Peers and routers open
+    at once. A config that would carry the bus in the clear beyond loopback raises BusSecurityError first.
     """
     config.check_transport_security()
     for name in ("tls_ca", "tls_cert", "tls_key", "users_file"):
@@ -248,7 +277,9 @@ def open_session(config: BusConfig, *, wait_s: float = 60.0, stop: threading.Eve
     except (ValueError, TypeError, OSError) as e:  # not PEM, a key that is not the certificate's kind, unreadable
         raise BusSecurityError("bus.tls_cert", f"cannot use {config.tls_cert} / {config.tls_key} / {config.tls_ca}: "
                                f"{' '.join(str(e).split())}") from None
-    deadline = time.monotonic() + wait_s
+    wait_s = config.connect_wait_s if wait_s is None else wait_s
+    began = time.monotonic()
+    noticed = False
     while True:
         try:
             session = zenoh.open(config.to_zenoh())
@@ -256,10 +287,17 @@ def open_session(config: BusConfig, *, wait_s: float = 60.0, stop: threading.Eve
                 _SENDERS[str(session.info.zid())] = senders
             return session
         except zenoh.ZError as e:
-            if config.mode != "client" or time.monotonic() > deadline or (stop is not None and stop.is_set()):
+            if config.mode != "client":
                 raise
+            waited_s = time.monotonic() - began
+            if waited_s >= wait_s or (stop is not None and stop.is_set()):
+                raise BusUnreachableError(config.connect, wait_s) from None
+            if not noticed and waited_s >= min(NOTICE_AFTER_S, wait_s / 2):
+                log.warning("waiting up to %g s for storage at %s (%s)", wait_s, ", ".join(config.connect),
+                            start_hint(config.connect))
+                noticed = True
             log.info("bus: %s; retrying", e)
-            (stop or threading.Event()).wait(0.5)
+            (stop or threading.Event()).wait(min(0.5, max(0.0, wait_s - waited_s)))
 
 
 # --- acks and weights bound to their sender (wire.signing) ----------------------------------------

@@ -12,6 +12,10 @@ with the protocol, below every service.
     add_bus_arguments(parser, listen_by_default=False)   # a client of the hub
     session = open_session(bus_config(args))
     stop = stop_event_on_signals()
+
+A user's mistake (a bad value, a missing directory, a service that is not running) is raised as
+`UserError` (or, from the wire, `BusSecurityError` / `BusUnreachableError`); `flywheel`'s `main` prints
+it as one line on stderr and exits with code 2, never a traceback.
 """
 
 from __future__ import annotations
@@ -21,9 +25,48 @@ import signal
 import threading
 
 from wire.bus import BusConfig
+from wire.errors import WireError
+
+DEFAULT_WAIT_FOR_STORAGE_S = 5.0
+"""How long a client command waits for storage (the hub) to answer before it gives up, by default: short,
+so that a command run without storage says so within seconds (`flywheel up` starts storage and waits
+for it to answer before it starts anything else)."""
 
 DEFAULT_PORT = 7447
 """The hub's (storage's) loopback port when no endpoint is given."""
+
+
+class UserError(Exception):
+    """A mistake the user can fix (a bad value, a missing file or service): `flywheel` prints it as one
+    line on stderr, `flywheel <command>: <message>`, and exits with code 2."""
+
+
+USER_ERRORS = (UserError, WireError)
+"""What `flywheel`'s main reports as a user error (WireError: a bad config value, an unreachable hub,
+an insecure bus)."""
+
+
+def count_or_forever(text: str) -> int | None:
+    """An argparse type for `--episodes N|forever` style flags: a count >= 0, or None for 'forever'."""
+    if text == "forever":
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: give a whole number >= 0 or 'forever'")
+    return value
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: give a whole number >= 1")
+    return value
 
 
 def add_bus_arguments(p: argparse.ArgumentParser, *, listen_by_default: bool) -> None:
@@ -42,6 +85,11 @@ def add_bus_arguments(p: argparse.ArgumentParser, *, listen_by_default: bool) ->
     g.add_argument("--multicast-scouting", action="store_true", help="find peers by multicast (off by default)")
     g.add_argument("--max-message-bytes", type=int, default=64 * 1024 * 1024,
                    help="largest message accepted (default 64 MiB)")
+    if not listen_by_default:
+        g.add_argument("--wait-for-storage-s", type=float, default=DEFAULT_WAIT_FOR_STORAGE_S, metavar="S",
+                       help=f"how long to wait for storage (the hub) to answer at start before exiting with "
+                            f"code 2 (default {DEFAULT_WAIT_FOR_STORAGE_S:g}; a deploy that starts it later "
+                            "may wait longer)")
     s = p.add_argument_group("bus security (docs/SECURITY.md; `flywheel certs` makes the files)")
     s.add_argument("--tls-ca", metavar="PEM", help="CA certificate every peer's certificate must be signed by")
     s.add_argument("--tls-cert", metavar="PEM", help="this process's certificate (CN = its role); with --tls-key and "
@@ -79,7 +127,8 @@ def bus_config(args: argparse.Namespace) -> BusConfig:
                        tls_ca=args.tls_ca, tls_cert=args.tls_cert, tls_key=args.tls_key,
                        tls_verify_name=args.tls_verify_name, user=args.user, password=read_password(args.password_file),
                        users_file=args.users_file, access_control=args.access_control,
-                       insecure_plaintext=args.insecure_plaintext)
+                       insecure_plaintext=args.insecure_plaintext,
+                       connect_wait_s=getattr(args, "wait_for_storage_s", BusConfig.connect_wait_s))
     config.check_transport_security()  # refused at start, in one line, before anything else is opened
     return config
 

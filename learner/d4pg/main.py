@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from wire.cli import add_bus_arguments, bus_config, stop_event_on_signals
+from wire.cli import UserError, add_bus_arguments, bus_config, count_or_forever, positive_int, stop_event_on_signals
 from wire.bus import open_session
 
 
@@ -18,7 +18,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--task-share", type=float, default=0.25)
     p.add_argument("--checkpoint-dir", default="data/learner")
     p.add_argument("--publish-every", type=int, default=50, help="updates between checkpoint + broadcast")
-    p.add_argument("--steps", default="forever", help="total learner steps, or 'forever'")
+    p.add_argument("--steps", type=count_or_forever, default=None, metavar="N|forever",
+                   help="total learner steps, or 'forever' (default)")
+    p.add_argument("--log-every", type=positive_int, default=100, metavar="N",
+                   help="print the losses every N updates (default 100)")
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--sequence-length", type=int, default=20)
     p.add_argument("--recurrent", action="store_true", help="the LSTM agent (default feed-forward)")
@@ -63,30 +66,42 @@ def agent_config(args: argparse.Namespace):
                        policy_head_init_scale=args.policy_head_init_scale)
 
 
+def loss_line(step: int, metrics: dict[str, float]) -> str:
+    """The learner's periodic progress line: its step and the last update's losses and statistics."""
+    return f"learner: step {step} " + " ".join(f"{k}={float(v):.4g}" for k, v in sorted(metrics.items()))
+
+
 def main(args: argparse.Namespace) -> int:
     from learner.rate_limiter import RateLimit
     from learner.d4pg.service import LearnerConfig, LearnerService  # torch: only when the learner runs
 
+    from storage_service.sampler import REWARD_SOURCE_RE  # what storage will accept, checked before the bus opens
+
+    if not REWARD_SOURCE_RE.match(args.reward_source):
+        raise UserError(f"bad settings: --reward-source {args.reward_source!r}: give env, sketch:<annotator|any> "
+                        "or annotation:<task>:<version|latest>")
     try:
         agent = agent_config(args)
+        config = LearnerConfig(bus=bus_config(args), policy_name=args.policy_name, task=args.task,
+                               reward_source=args.reward_source, task_share=args.task_share, agent=agent,
+                               checkpoint_dir=args.checkpoint_dir, publish_every=args.publish_every,
+                               max_steps=args.steps, seed=args.seed, linger=args.linger,
+                               rate_limit=None if args.samples_per_insert is None else RateLimit(
+                                   args.samples_per_insert, args.min_steps_to_sample,
+                                   2 * args.batch_size if args.rate_tolerance is None else args.rate_tolerance))
     except ValueError as e:
         print(f"flywheel learner: bad settings: {e}", file=sys.stderr)
         return 2
-    config = LearnerConfig(bus=bus_config(args), policy_name=args.policy_name, task=args.task,
-                           reward_source=args.reward_source, task_share=args.task_share, agent=agent,
-                           checkpoint_dir=args.checkpoint_dir, publish_every=args.publish_every,
-                           max_steps=None if args.steps == "forever" else int(args.steps), seed=args.seed,
-                           linger=args.linger,
-                           rate_limit=None if args.samples_per_insert is None else RateLimit(
-                               args.samples_per_insert, args.min_steps_to_sample,
-                               2 * args.batch_size if args.rate_tolerance is None else args.rate_tolerance))
     stop = stop_event_on_signals()
     with open_session(config.bus, stop=stop) as session:
         service = LearnerService(config, session)
         print(f"learner: run {service.learner.run_id} at step {service.learner.steps}, policy {config.policy_name}",
               flush=True)
         try:
-            service.run(stop)
+            while not stop.is_set() and not service.done():  # service.run's loop, with a line every --log-every
+                if service.step() and service.learner.steps % args.log_every == 0:
+                    print(loss_line(service.learner.steps, service.metrics), flush=True)
+            service.run(stop)  # the last publish, and --linger
         finally:
             service.close()
     print(f"learner: stopped at step {service.learner.steps}, {service.published} versions published", flush=True)

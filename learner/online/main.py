@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 from learner.online.config import METHODS, TASKS, config_override, method_config
-from wire.cli import add_bus_arguments, bus_config, stop_event_on_signals
+from wire.cli import UserError, add_bus_arguments, bus_config, count_or_forever, stop_event_on_signals
 
 SERVE_TASKS = ("reach", "push_button")
 """Tasks of the distributed learner: their stored env rewards are already sparse (lift_green's are dense)."""
@@ -43,7 +43,8 @@ def _add_serve_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", type=config_override, action="append", metavar="FIELD=VALUE",
                    help="override an OnlineConfig field, e.g. --set bc_q_filter=false (repeatable)")
     p.add_argument("--publish-every", type=int, default=100, help="updates between broadcasts")
-    p.add_argument("--updates", default="forever", help="total updates, or 'forever'")
+    p.add_argument("--updates", type=count_or_forever, default=None, metavar="N|forever",
+                   help="total updates, or 'forever' (default)")
     p.add_argument("--learner-id", default="online-0")
     p.add_argument("--checkpoint-dir", type=Path, default=None,
                    help="save a checkpoint before every broadcast and resume from the newest at start "
@@ -60,11 +61,13 @@ def serve_main(args: argparse.Namespace) -> int:
 
     extra = {k: v for k, v in (("num_initial_demos", args.demos), ("random_interactions", args.random_steps),
                                 ("replay_ratio", args.replay_ratio), ("demo_buffer", args.demo_buffer)) if v is not None}
-    config = OnlineServiceConfig(
-        bus=bus_config(args), online=method_config_from_args(args, **extra), features=state_features,
-        policy_name=args.policy_name, task=args.task, publish_every=args.publish_every,
-        max_updates=None if args.updates == "forever" else int(args.updates), learner_id=args.learner_id,
-        checkpoint_dir=args.checkpoint_dir)
+    try:
+        config = OnlineServiceConfig(
+            bus=bus_config(args), online=method_config_from_args(args, **extra), features=state_features,
+            policy_name=args.policy_name, task=args.task, publish_every=args.publish_every,
+            max_updates=args.updates, learner_id=args.learner_id, checkpoint_dir=args.checkpoint_dir)
+    except (ValueError, TypeError) as e:
+        raise UserError(f"bad settings: {e}") from None
     stop = stop_event_on_signals()
     with open_session(config.bus, stop=stop) as session:
         try:
@@ -99,14 +102,43 @@ def add_run_parsers(sub) -> None:
     run.add_argument("--set", type=config_override, action="append", metavar="FIELD=VALUE",
                      help="override an OnlineConfig field, e.g. --set bc_weight=10 (repeatable)")
     run.add_argument("--out", default="runs/online")
-    run.set_defaults(func=lambda a: _experiment().run_one(a) and 0)
+    run.set_defaults(func=run_main)
     rep = sub.add_parser("report", help="table, results.json and learning curves from the runs in --out")
     rep.add_argument("--out", default="runs/online")
     rep.add_argument("--min-episodes", type=int, default=100, help="episodes before 90%% may count (default 100)")
     rep.add_argument("--include", action="append", metavar="RESULTS_JSON",
                      help="also take the seeds of an earlier report's results.json (repeatable; a task, method "
                           "and seed run in --out wins; seeds without a stored curve are left out of the PNGs)")
-    rep.set_defaults(func=lambda a: _experiment().report(a) and 0)
+    rep.set_defaults(func=report_main)
+
+
+RUN_FILES = "*__*__s*.json"
+"""The per-run result files `online run` writes into --out (task__method__s<seed>.json), which `report` reads."""
+
+
+def _check_method_args(args: argparse.Namespace) -> None:
+    """`--hidden`, `--set` and the rest of the method's overrides, refused in one line before anything runs."""
+    try:
+        method_config_from_args(args)
+    except (ValueError, TypeError) as e:  # TypeError: a --set value of the wrong kind
+        raise UserError(f"bad settings: {e}") from None
+
+
+def run_main(args: argparse.Namespace) -> int:
+    _check_method_args(args)
+    return _experiment().run_one(args) and 0
+
+
+def report_main(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    for earlier in args.include or ():
+        if not Path(earlier).is_file():
+            raise UserError(f"--include {earlier}: no such results.json")
+    if not out.is_dir():
+        raise UserError(f"--out {out}: no such directory (`flywheel online run --out {out}` writes runs there)")
+    if not any(out.glob(RUN_FILES)) and not args.include:
+        raise UserError(f"--out {out}: no online runs in it (`flywheel online run --out {out}` writes them)")
+    return _experiment().report(args) and 0
 
 
 def _experiment():
