@@ -22,7 +22,10 @@ def test_eval_prints_the_table_and_stores_evaluation_episodes(tmp_path):
         assert out.returncode == 0, out.stdout + out.stderr
         result = json.loads(out.stdout.strip().splitlines()[-1])
         assert set(result["success"]) == {"normal", "unseen"}
-        assert "normal" in out.stdout.splitlines()[0] and "expert" in out.stdout.splitlines()[1]
+        lines = out.stdout.splitlines()
+        assert sum(line.startswith("eval ") and " episode " in line for line in lines) == 20  # a line per episode
+        header = next(i for i, line in enumerate(lines) if line.startswith("policy"))  # then the table
+        assert "normal" in lines[header] and "unseen" in lines[header] and lines[header + 1].startswith("expert")
         rows = c.rows("SELECT condition, count(*), avg(env_success), min(complete) FROM episodes "
                       "WHERE episode_type = 'evaluation' GROUP BY condition ORDER BY condition")
         assert [(r[0], r[1], r[3]) for r in rows] == [("normal", 10, 1), ("unseen", 10, 1)]
