@@ -376,7 +376,10 @@ class Soak:
             produced_paths.update(copies)
             held = {p.stem for p in spool.glob(f"*{SPOOLED}")} | {p.stem for p in spool.glob(f"*{IN_PROGRESS}")}
             dead |= {p.stem for p in (spool / "dead").glob(f"*{SPOOLED}")}
-            mine = set(copies) | self.stopped_in.get(actor_id, set())
+            # the episodes it was stopped in: seen in progress at the SIGTERM, or stored as aborted (an episode
+            # begun between the look and the signal is found only that way); they have no recorded copy
+            aborted = {r[0] for r in rows if r[1] == actor_id and r[4] == "aborted"}
+            mine = set(copies) | self.stopped_in.get(actor_id, set()) | aborted
             acked |= mine - held - dead
             unacked |= mine & held
         lost = sorted(acked - stored)
