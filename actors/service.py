@@ -62,6 +62,7 @@ class ActorService:
         self._token = session.liveliness().declare_token(self.keys.alive("actor", config.actor_id))
         self.steps = 0  # environment steps produced by this process
         self._began = time.monotonic()
+        self._policy = None  # until make_policy: a status query may arrive while the env and policy are built
         self._status = session.declare_queryable(self.keys.status("actor", config.actor_id), self._on_status)
         self._env = self.make_env()
         self._policy = self.make_policy()
