@@ -30,9 +30,6 @@ from reward_service.service import SKETCHES_SQL, values_from_blob
 from reward_service.training import RewardExample, TrainConfig, save_reward_model, train_reward_model
 from storage_service.client import NesReader
 
-SERVICE = RewardServiceConfig.__dataclass_fields__  # the service's own defaults: steps and seed
-
-
 def sketched_examples(nes: NesReader, task: str, keys: tuple[str, ...]) -> list[RewardExample]:
     """The task's sketches as the reward service reads them (one example per sketch)."""
     rows = nes.query(SKETCHES_SQL, [task], max_rows=100_000).rows
@@ -86,8 +83,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--margins", type=parse_margins, default=parse_margins("0.2:0.1,0.1:0.05,0.05:0.02"),
                    help="comma-separated mu_s:mu_r pairs (the paper's: 0.2:0.1)")
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--steps", type=int, default=SERVICE["train_steps"].default)
-    p.add_argument("--seed", type=int, default=SERVICE["seed"].default + 1, help="the service's seed for v1")
+    p.add_argument("--steps", type=int, default=RewardServiceConfig.train_steps,
+                   help="training steps (default: the reward service's, %(default)s)")
+    p.add_argument("--seed", type=int, default=RewardServiceConfig.seed + 1, help="the service's seed for v1")
     args = p.parse_args(argv)
     import torch
 

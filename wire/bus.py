@@ -309,10 +309,13 @@ _SIGNED_LATEST: dict[bytes, tuple[str, bytes]] = {}
 can answer a late joiner with the broadcast's own signature (a Query does not know its session)."""
 
 
+def _senders(session: zenoh.Session) -> tuple[Signer, SenderCheck] | None:
+    """The session's signer and its CA's check; None for a session opened without certificates."""
+    return _SENDERS.get(str(session.info.zid())) if _SENDERS else None
+
+
 def _signer(session: zenoh.Session, key: str) -> Signer | None:
-    if not _SENDERS or not is_signed_key(key):
-        return None
-    senders = _SENDERS.get(str(session.info.zid()))
+    senders = _senders(session) if is_signed_key(key) else None
     return senders[0] if senders else None
 
 
@@ -327,7 +330,7 @@ def sender_problem(session: zenoh.Session, sample: zenoh.Sample, role: str, payl
     A session opened without certificates has no CA to check against (loopback development): it
     accepts every sample. Give `payload` when already read, so a large one is not copied twice.
     """
-    senders = _SENDERS.get(str(session.info.zid())) if _SENDERS else None
+    senders = _senders(session)
     if senders is None:
         return None
     attachment = attachment_bytes(sample)
@@ -340,7 +343,7 @@ def sender_of(session: zenoh.Session, key: str, payload: bytes, attachment: byte
 
     A session opened without certificates checks nothing: every message is `UNVERIFIED`'s.
     """
-    senders = _SENDERS.get(str(session.info.zid())) if _SENDERS else None
+    senders = _senders(session)
     if senders is None:
         return UNVERIFIED
     return senders[1].sender(key, payload, attachment)
