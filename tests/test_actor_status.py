@@ -8,6 +8,7 @@ def test_an_actor_answers_a_status_query_while_it_is_still_building_its_env_and_
     (policy version 0), not a callback error."""
     import json
     import threading
+    import time
 
     from actors.config import ActorConfig
     from actors.service import ActorService
@@ -27,12 +28,12 @@ def test_an_actor_answers_a_status_query_while_it_is_still_building_its_env_and_
             open_session(BusConfig.loopback(port, listen=False, namespace="status")) as asking:
         def ask():
             assert building.wait(30)
-            for _ in range(50):  # until the queryable's declaration has reached the asking session
+            deadline = time.monotonic() + 20  # until the link is up and the queryable's declaration has arrived
+            while not replies and time.monotonic() < deadline:
                 for reply in asking.get(Keys("status").status("actor", "a0"), timeout=1.0):
                     if reply.ok is not None:
                         replies.append(json.loads(reply.ok.payload.to_bytes()))
-                if replies:
-                    break
+                time.sleep(0.1)
             answered.set()
 
         asker = threading.Thread(target=ask)
