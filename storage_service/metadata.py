@@ -231,6 +231,11 @@ class _SqliteBackend:
         with self.transaction():
             self.conn.executemany(sql, rows)
 
+    def insert_rows(self, table: str, columns: tuple[str, ...], rows: Iterable[tuple]) -> None:
+        """New rows in one transaction (the row triggers keep episode_counts as they go)."""
+        self.executemany(f"INSERT INTO {table} ({', '.join(columns)}) VALUES ({', '.join('?' * len(columns))})",
+                         list(rows))
+
     def read(self, sql: str, params: tuple, max_rows: int, max_bytes: int | None) -> QueryResult:
         return self.readers.execute(sql, params, max_rows, max_bytes)
 
@@ -289,6 +294,14 @@ class _PostgresBackend:
     def executemany(self, sql: str, rows: list[tuple]) -> None:
         with self.lock, self.conn.transaction(), self.conn.cursor() as cursor:
             cursor.executemany(POSTGRES.sql(sql), rows)
+
+    def insert_rows(self, table: str, columns: tuple[str, ...], rows: Iterable[tuple]) -> None:
+        """New rows in one transaction, as one COPY: one statement, so the statement triggers (schema v8)
+        update each of episode_counts' rows once, not once per row."""
+        with self.lock, self.conn.transaction(), self.conn.cursor() as cursor:
+            with cursor.copy(f"COPY {table} ({', '.join(columns)}) FROM STDIN") as copy:
+                for r in rows:
+                    copy.write_row(r)
 
     def read(self, sql: str, params: tuple, max_rows: int, max_bytes: int | None) -> QueryResult:
         return self.readers.execute(sql, params, max_rows, max_bytes)
@@ -352,9 +365,10 @@ class MetadataStore:
             return ex(sql, astuple(row)).fetchone() is not None
 
     def record_episodes(self, rows: Iterable[EpisodeRow]) -> None:
-        """Bulk insert of new episodes in one transaction (imports, benchmarks); any existing id is an error."""
-        sql = f"INSERT INTO episodes ({', '.join(EPISODE_COLUMNS)}) VALUES ({', '.join('?' * len(EPISODE_COLUMNS))})"
-        self._db.executemany(sql, [_EPISODE_VALUES(r) for r in rows])
+        """Bulk insert of new episodes in one transaction (imports, benchmarks); any existing id is an error.
+
+        On PostgreSQL one COPY; episode_counts are exact afterwards on both backends."""
+        self._db.insert_rows("episodes", EPISODE_COLUMNS, (_EPISODE_VALUES(r) for r in rows))
 
     def get_episode(self, episode_id: str) -> EpisodeRow | None:
         with self._db.reading() as ex:

@@ -224,6 +224,48 @@ def _v7_statements(d: Dialect) -> list[str]:
             "FOR EACH ROW EXECUTE FUNCTION episode_counts_apply()"]
 
 
+# PostgreSQL keeps episode_counts per statement, not per row: v7's row trigger updated the same few counts
+# rows once per inserted episode, and inside one transaction each update leaves a row version that later
+# ones must step over, so a bulk load of 1M episodes slowed 20-fold (133 s per 100k rows against 6.7 s).
+# These triggers add up the statement's transition tables (the rows it inserted, updated, deleted) and
+# change each (task, type) count once per statement: one episode per statement (storage) costs the same,
+# a COPY or multi-row INSERT of N episodes updates each count once. SQLite keeps its row triggers (it
+# updates a row in place; its bulk load is not slowed).
+_PG_COUNT_DELTA = ("SELECT task, episode_type, {sign} 1 AS n, {sign} CASE WHEN complete THEN 1 ELSE 0 END AS c, "
+                   "{sign} CASE WHEN env_success THEN 1 ELSE 0 END AS s FROM {table}")
+_PG_COUNT_APPLY = ("INSERT INTO episode_counts (task, episode_type, episodes, complete_episodes, successes) "
+                   "SELECT task, episode_type, sum(n), sum(c), sum(s) FROM ({rows}) d GROUP BY task, episode_type "
+                   "HAVING sum(n) <> 0 OR sum(c) <> 0 OR sum(s) <> 0 "
+                   "ON CONFLICT (task, episode_type) DO UPDATE SET episodes = episode_counts.episodes + excluded.episodes, "
+                   "complete_episodes = episode_counts.complete_episodes + excluded.complete_episodes, "
+                   "successes = episode_counts.successes + excluded.successes")
+
+
+def _v8_statements(d: Dialect) -> list[str]:
+    if d.name == "sqlite":
+        return []
+    added = _PG_COUNT_DELTA.format(sign="", table="new_rows")
+    removed = _PG_COUNT_DELTA.format(sign="-", table="old_rows")
+    return [
+        "DROP TRIGGER episode_counts_change ON episodes",
+        "DROP FUNCTION episode_counts_apply()",
+        # One function for the three triggers (each has only its own transition tables; a branch not taken
+        # is never planned). Names resolve by the writer's search_path, as v7's did.
+        "CREATE FUNCTION episode_counts_apply_statement() RETURNS trigger LANGUAGE plpgsql AS $$ BEGIN "
+        f"IF TG_OP = 'INSERT' THEN {_PG_COUNT_APPLY.format(rows=added)}; "
+        f"ELSIF TG_OP = 'DELETE' THEN {_PG_COUNT_APPLY.format(rows=removed)}; "
+        f"ELSE {_PG_COUNT_APPLY.format(rows=f'{added} UNION ALL {removed}')}; END IF; RETURN NULL; END $$",
+        "CREATE TRIGGER episode_counts_insert AFTER INSERT ON episodes REFERENCING NEW TABLE AS new_rows "
+        "FOR EACH STATEMENT EXECUTE FUNCTION episode_counts_apply_statement()",
+        # transition tables allow no column list: every UPDATE statement runs it; rows whose counted
+        # columns did not change add up to zero and are skipped by the HAVING
+        "CREATE TRIGGER episode_counts_update AFTER UPDATE ON episodes REFERENCING OLD TABLE AS old_rows "
+        "NEW TABLE AS new_rows FOR EACH STATEMENT EXECUTE FUNCTION episode_counts_apply_statement()",
+        "CREATE TRIGGER episode_counts_delete AFTER DELETE ON episodes REFERENCING OLD TABLE AS old_rows "
+        "FOR EACH STATEMENT EXECUTE FUNCTION episode_counts_apply_statement()",
+    ]
+
+
 def _statements(script: str) -> Callable[[Dialect], list[str]]:
     return lambda d: [s.strip().format(blob=d.blob, autoid=d.autoid) for s in script.split(";") if s.strip()]
 
@@ -269,6 +311,8 @@ MIGRATIONS: tuple[Migration, ...] = (
               _statements(_V6_WRITER)),
     Migration(7, "indexes for a million episodes and more (joins by id, what samplers and learners draw) and "
                  "episode_counts kept by triggers", _v7_statements),
+    Migration(8, "PostgreSQL: episode_counts kept per statement (transition tables), so bulk loads stay fast",
+              _v8_statements),
 )
 assert [m.version for m in MIGRATIONS] == list(range(1, len(MIGRATIONS) + 1)), "migrations must be numbered 1..N"
 SCHEMA_VERSION = MIGRATIONS[-1].version

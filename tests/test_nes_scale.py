@@ -49,7 +49,7 @@ def test_migration_7_adds_indexes_and_counts_to_an_old_store_and_changes_no_resu
         before = _results(old, names, ids)
         scan_counts = old.query(SCAN_COUNTS_SQL).rows
     with open_metadata(db_url, tmp_path) as new:
-        assert new.schema_version == SCHEMA_VERSION == 7
+        assert new.schema_version == SCHEMA_VERSION >= 8
         assert V7_INDEXES <= _indexes(new)
         assert _results(new, names, ids) == before
         assert new.query(COUNTS_SQL).rows == scan_counts
@@ -117,3 +117,43 @@ def test_sqlite_planner_uses_the_index_of_each_typical_query(bench_store, name):
     for expected in PLANS[name]:
         assert expected in plan, plan
     assert "SCAN episodes" not in plan and "SCAN e " not in plan + " ", plan
+
+
+def _assert_counts_exact(store) -> None:
+    assert store.query(COUNTS_SQL).rows == store.query(SCAN_COUNTS_SQL).rows
+
+
+def test_episode_counts_exact_after_bulk_loads_and_per_episode_writes(db_url, tmp_path):  # noqa: F811
+    """Bulk loads (record_episodes: one COPY on PostgreSQL, counted once per statement since schema v8)
+    and storage's one-episode writes, on a store migrated from v7 with counts already in it."""
+    with open_metadata(db_url, tmp_path, migrations=MIGRATIONS[:7]) as old:
+        bench_query.load(old, 1500, seed=5)
+        _assert_counts_exact(old)
+    with open_metadata(db_url, tmp_path) as store:
+        _assert_counts_exact(store)  # the migration keeps them
+        bench_query.load(store, 2500, seed=6)
+        _assert_counts_exact(store)
+        assert sum(r[2] for r in store.query(COUNTS_SQL).rows) == 4000
+        for i in range(20):  # as storage writes: a start alone, then the whole episode replaces it
+            assert store.record_episode(row(100 + i, complete=False, ended=False, file_path="", file_bytes=0,
+                                            start={"task": "lift_red"}))
+            assert store.record_episode(row(100 + i, start={"task": "lift_red"}))
+            assert not store.record_episode(row(100 + i))  # a duplicate moves nothing
+        _assert_counts_exact(store)
+        with store._db.transaction() as ex:  # an operator's SQL over many rows at once
+            ex("UPDATE episodes SET env_success = NOT env_success, task = 'lift_blue' WHERE task = 'lift_red'")
+            ex("UPDATE episodes SET num_steps = num_steps + 1 WHERE episode_type = 'agent'")  # no counted column
+            ex("DELETE FROM episodes WHERE episode_type = 'scripted'")
+        _assert_counts_exact(store)
+        assert sum(r[2] for r in store.query(COUNTS_SQL).rows) == store.count_episodes()
+
+
+def test_postgres_keeps_counts_with_statement_triggers(pg_schema_url, tmp_path):  # noqa: F811
+    """Schema v8: no per-row trigger on episodes (a bulk load updated each counts row once per episode)."""
+    with open_metadata(pg_schema_url(), tmp_path) as store:
+        rows = store.query("SELECT t.tgname, (t.tgtype & 1) = 1 AS per_row FROM pg_trigger t "
+                           "JOIN pg_class c ON c.oid = t.tgrelid JOIN pg_namespace n ON n.oid = c.relnamespace "
+                           "WHERE c.relname = 'episodes' AND n.nspname = current_schema() AND NOT t.tgisinternal "
+                           "ORDER BY 1").rows
+        assert rows == [("episode_counts_delete", False), ("episode_counts_insert", False),
+                        ("episode_counts_update", False)]
