@@ -38,6 +38,7 @@ from storage_service.readonly import (
     SQLITE_MMAP_BYTES,
     SqliteReader,
     check_query,
+    pages,
 )
 from storage_service.schema import (
     MIGRATIONS,
@@ -518,6 +519,12 @@ class MetadataStore:
         if max_rows < 0 or (max_bytes is not None and max_bytes < 1):
             raise ValueError("max_rows must be >= 0 and max_bytes >= 1")
         return self._db.read(check_query(sql), tuple(params), max_rows, max_bytes)
+
+    def query_pages(self, sql: str, params: tuple = (), *, after: object, key_column: int = 0,
+                    max_rows: int = 10_000, max_bytes: int | None = None) -> Iterator[QueryResult]:
+        """A slice larger than one result, page by page (keyset paging: `readonly.pages`); `sql` ends
+        `... AND key > ? ORDER BY key LIMIT n` and `after` is below every key."""
+        return pages(self.query, sql, params, after=after, key_column=key_column, max_rows=max_rows, max_bytes=max_bytes)
 
     def integrity_check(self) -> bool:
         return self._db.integrity_check()

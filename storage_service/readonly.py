@@ -6,7 +6,7 @@ Layers, outermost first (each alone stops a write; the outer ones give the clear
    data-changing keyword or side-effecting function outside string literals and quoted names.
 2. SQLite (`sqlite_reader`): its own connection opened `mode=ro`, `PRAGMA query_only=ON`, and an
    authorizer that denies every action except reading tables and calling plain functions, so no
-   ATTACH, PRAGMA, temp table or write is even compiled. A progress handler enforces the timeout.
+   ATTACH, PRAGMA, temp table or write is even compiled. A watchdog thread interrupts it at the timeout.
 3. PostgreSQL (`postgres_reader`): its own connection with `default_transaction_read_only=on` and a
    statement timeout; every query runs in an explicit READ ONLY transaction that is always rolled
    back (so even a `set_config` would be undone), as a server-side prepared statement, which the
@@ -16,16 +16,20 @@ Layers, outermost first (each alone stops a write; the outer ones give the clear
 
 from __future__ import annotations
 
+import collections
+import heapq
+import itertools
 import queue
 import re
 import sqlite3
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from decimal import Decimal
 from pathlib import Path
+from typing import Any
 from urllib.parse import quote
 
 from storage_service.schema import MetadataError
@@ -145,15 +149,75 @@ def value_bytes(value: object) -> int:
     return 24
 
 
-def _result(cursor, max_rows: int, began: float, max_bytes: int | None = None, plain: bool = False) -> QueryResult:
+class FetchTurns:
+    """Threads fetching rows take turns a chunk at a time, in arrival order; none waits longer than `wait_s`.
+
+    Python's sqlite3 gives up the GIL around every `sqlite3_step`, that is once per row, and takes it
+    back to build the row. With several threads fetching at once, each of those releases wakes a
+    waiting thread on the other core only for it to find the GIL taken again: thousands of futex
+    wake-ups per query, and the readers end up slower together than one alone (measured at 1M
+    episodes on 2 cores: 4 readers 76 queries/s against 1 reader's 204). Taking turns per chunk
+    (`FETCH_CHUNK_ROWS`) leaves one thread converting rows at a time, at one thread's speed; what runs
+    without the GIL (the statement's first step: sorts, aggregates, scans before the first row) still
+    runs in parallel, outside the turn. A turn that lasts longer than `wait_s` (a chunk of rows that
+    SQLite finds slowly, far apart in a scan) does not hold the next thread up: it fetches anyway, and
+    (`_result`) fetches the rest of its rows without waiting for turns again.
+    """
+
+    def __init__(self, wait_s: float):
+        self.wait_s = wait_s
+        self._lock = threading.Lock()
+        self._busy = False
+        self._waiting: collections.deque[threading.Event] = collections.deque()
+
+    @contextmanager
+    def turn(self) -> Iterator[bool]:
+        """Yields True in this thread's turn, False if `wait_s` ran out first (then it is nobody's turn)."""
+        with self._lock:
+            if not self._busy:
+                self._busy, mine = True, None
+            else:
+                mine = threading.Event()
+                self._waiting.append(mine)
+        owned = True
+        if mine is not None and not mine.wait(self.wait_s):
+            with self._lock:
+                owned = mine.is_set()  # handed over just as the wait ran out
+                if not owned:
+                    self._waiting.remove(mine)
+        try:
+            yield owned
+        finally:
+            if owned:
+                with self._lock:
+                    if self._waiting:
+                        self._waiting.popleft().set()  # stays busy: handed over
+                    else:
+                        self._busy = False
+
+
+# One for the process: the GIL they share is the process's.
+SQLITE_FETCH_TURNS = FetchTurns(wait_s=0.02)
+
+
+def _result(cursor, max_rows: int, began: float, max_bytes: int | None = None, plain: bool = False,
+            turns: FetchTurns | None = None) -> QueryResult:
     """At most `max_rows` rows, and no more than about `max_bytes` of them: fetched a chunk at a
     time, so a query's result is never held whole before it is cut. `plain`: the driver's values are
-    already backend-neutral (as `_plain` would make them), so rows are kept as fetched."""
+    already backend-neutral (as `_plain` would make them), so rows are kept as fetched. `turns`: each
+    chunk is fetched in a turn of these."""
     columns = [d[0] for d in cursor.description] if cursor.description else []
     rows: list[tuple] = []
     truncated, size = False, 2
     while cursor.description and not truncated:
-        chunk = cursor.fetchmany(min(FETCH_CHUNK_ROWS, max_rows + 1 - len(rows)))
+        want = min(FETCH_CHUNK_ROWS, max_rows + 1 - len(rows))
+        if turns is None:
+            chunk = cursor.fetchmany(want)
+        else:
+            with turns.turn() as mine:
+                chunk = cursor.fetchmany(want)
+            if not mine:  # another's turn held past wait_s: the rest without turns, not wait_s per chunk
+                turns = None
         if not chunk:
             break
         if plain and max_bytes is None:  # the common case, without a Python step per value
@@ -169,6 +233,29 @@ def _result(cursor, max_rows: int, began: float, max_bytes: int | None = None, p
                 break
             rows.append(row)
     return QueryResult(columns, rows, truncated, (time.perf_counter() - began) * 1e3)
+
+
+def pages(query: Callable[..., Any], sql: str, params: Sequence = (), *, after: object, key_column: int = 0,
+          **options) -> Iterator[Any]:
+    """Keyset paging: the results of `query(sql, [*params, key], **options)`, page after page.
+
+    For a slice too large for one result (a query's `max_rows`, a reply's bytes). `sql` takes the last
+    key seen as its final `?` and pages on a column that orders the rows uniquely, through an index:
+
+        SELECT t.episode_id, e.task FROM tags t JOIN episodes e ON e.episode_id = t.episode_id
+        WHERE t.tag = ? AND t.episode_id > ? ORDER BY t.episode_id LIMIT 1000
+
+    `after`: a key below every row's (`''` for text ids); `key_column`: where the key is in a row. The
+    next page starts after the last row of this one, so a page cut short by `max_bytes` loses nothing,
+    and each page costs what its own rows cost however deep into the slice it is. Stops at an empty
+    page. `query` is any of MetadataStore.query, NesReader.query, wire.nes.NesClient.query.
+    """
+    while True:
+        page = query(sql, [*params, after], **options)
+        if not page.rows:
+            return
+        yield page
+        after = page.rows[-1][key_column]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -189,8 +276,73 @@ SQLITE_READER_PRAGMAS = (f"PRAGMA mmap_size = {SQLITE_MMAP_BYTES}", "PRAGMA cach
                          "PRAGMA temp_store = MEMORY")
 
 
+class _Watchdog:
+    """One thread that interrupts SQLite statements running past their deadline (`Connection.interrupt`).
+
+    It replaces a progress handler: that one calls into Python every few thousand VM instructions from
+    inside `sqlite3_step`, which runs without the GIL, so each call has to take the GIL back. With
+    several readers at once those calls queue behind whichever thread holds the GIL (converting its
+    rows), and the readers end up taking turns instead of stepping in parallel (measured at 1M
+    episodes: 4 readers gave half the queries/s of 1). This thread sleeps until the earliest deadline
+    and takes the GIL only then. Thread-safe.
+    """
+
+    def __init__(self):
+        self._cond = threading.Condition()
+        self._heap: list[tuple[float, int]] = []  # (deadline on time.monotonic, ticket)
+        self._armed: dict[int, sqlite3.Connection] = {}
+        self._fired: set[int] = set()
+        self._tickets = itertools.count()
+        self._thread: threading.Thread | None = None
+
+    def arm(self, conn: sqlite3.Connection, deadline: float) -> int:
+        """Interrupt `conn` at `deadline` unless `disarm`ed first; returns the ticket for `disarm`."""
+        with self._cond:
+            ticket = next(self._tickets)
+            self._armed[ticket] = conn
+            heapq.heappush(self._heap, (deadline, ticket))
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="sqlite-query-watchdog", daemon=True)
+                self._thread.start()
+            elif self._heap[0][1] == ticket:  # earlier than what the thread sleeps towards
+                self._cond.notify()
+            return ticket
+
+    def disarm(self, ticket: int) -> bool:
+        """Stop watching; True if the deadline had passed and the statement was interrupted."""
+        with self._cond:
+            if self._armed.pop(ticket, None) is None:
+                self._fired.discard(ticket)
+                return True
+            while self._heap and self._heap[0][1] not in self._armed:  # finished ones: keep the heap small
+                heapq.heappop(self._heap)
+            return False
+
+    def _run(self) -> None:
+        with self._cond:
+            while True:
+                now = time.monotonic()
+                while self._heap and (self._heap[0][0] <= now or self._heap[0][1] not in self._armed):
+                    _, ticket = heapq.heappop(self._heap)
+                    conn = self._armed.pop(ticket, None)
+                    if conn is not None:  # still running: under the lock, so not a later query's
+                        self._fired.add(ticket)
+                        try:
+                            conn.interrupt()
+                        except sqlite3.Error:  # closed meanwhile: nothing left to stop
+                            pass
+                self._cond.wait(self._heap[0][0] - now if self._heap else None)
+
+
+_WATCHDOG = _Watchdog()
+
+
 class SqliteReader:
-    """A read-only connection to the SQLite file at `path` (which must exist)."""
+    """A read-only connection to the SQLite file at `path` (which must exist).
+
+    Holds no Python lock and runs no Python callback while SQLite steps, so readers on other threads
+    step at once; the time limit is enforced by `_WATCHDOG` interrupting the connection.
+    """
 
     def __init__(self, path: Path, timeout_s: float, busy_timeout_ms: int = 5000):
         uri = f"file:{quote(str(Path(path).resolve()))}?mode=ro"
@@ -201,9 +353,7 @@ class SqliteReader:
             self.conn.execute(pragma)
         self.timeout_s = timeout_s
         self._denied: str | None = None
-        self._deadline = 0.0
-        self.conn.set_authorizer(self._authorize)
-        self.conn.set_progress_handler(self._progress, 10_000)  # called every 10k VM instructions
+        self.conn.set_authorizer(self._authorize)  # called while a statement is prepared, not while it runs
         self._default_length_limit = self.conn.getlimit(sqlite3.SQLITE_LIMIT_LENGTH)
 
     def _authorize(self, action: int, arg1, arg2, db_name, trigger) -> int:
@@ -211,9 +361,6 @@ class SqliteReader:
             return sqlite3.SQLITE_OK
         self._denied = " ".join(str(a) for a in (_SQLITE_ACTION_NAMES.get(action, action), arg1 or arg2) if a)
         return sqlite3.SQLITE_DENY
-
-    def _progress(self) -> int:
-        return 1 if time.monotonic() > self._deadline else 0  # nonzero interrupts the statement
 
     def execute(self, sql: str, params: tuple, max_rows: int, max_bytes: int | None = None) -> QueryResult:
         """Run one statement (already `check_query`-ed or not: this connection cannot write either way).
@@ -223,19 +370,23 @@ class SqliteReader:
         """
         self._denied = None
         began = time.perf_counter()
-        self._deadline = time.monotonic() + self.timeout_s
         self.conn.setlimit(sqlite3.SQLITE_LIMIT_LENGTH, max(1024, max_bytes) if max_bytes else self._default_length_limit)
         cursor = self.conn.cursor()
+        ticket = _WATCHDOG.arm(self.conn, time.monotonic() + self.timeout_s)
+        timed_out = False
         try:
-            cursor.execute(sql, tuple(params))
-            return _result(cursor, max_rows, began, max_bytes, plain=True)
+            try:
+                cursor.execute(sql, tuple(params))
+                return _result(cursor, max_rows, began, max_bytes, plain=True, turns=SQLITE_FETCH_TURNS)
+            finally:
+                timed_out = _WATCHDOG.disarm(ticket)
         except (sqlite3.Warning, sqlite3.DatabaseError) as e:
             if "one statement" in str(e):
                 raise ReadOnlyViolation("read-only query: only one statement is allowed") from None
             if self._denied is not None:
                 raise ReadOnlyViolation(f"read-only query: {self._denied} is not allowed") from None
             msg = str(e)
-            if "interrupted" in msg:
+            if "interrupted" in msg or timed_out:
                 raise QueryTimeout(f"query ran past {self.timeout_s:g} s and was cancelled") from None
             if "readonly" in msg or "read-only" in msg or "query_only" in msg:
                 raise ReadOnlyViolation(f"read-only query: {msg}") from None

@@ -35,7 +35,7 @@ from storage_service.metadata import (
     open_metadata,
     with_search_path,
 )
-from storage_service.readonly import PostgresReader, SqliteReader, check_query
+from storage_service.readonly import FetchTurns, PostgresReader, SqliteReader, check_query
 from tests import samples
 
 PG_URL = os.environ.get("FLYWHEEL_TEST_PG_URL", "postgresql://postgres@127.0.0.1:5432/test")
@@ -466,6 +466,81 @@ def test_queries_beyond_the_readers_wait_their_turn_then_fail_clearly(tmp_path):
             s.query("SELECT 1")
         t.join(5)
         assert s.query("SELECT 1").rows == [(1,)]
+
+
+# a row every 100k steps of the recursion (about 0.05-0.2 s): a fetch that SQLite answers slowly, row by row
+SLOW_ROWS_SQLITE = "WITH RECURSIVE r(n) AS (SELECT 1 UNION ALL SELECT n + 1 FROM r) SELECT n FROM r WHERE n % 100000 = 0"
+
+
+def test_a_slow_fetch_does_not_hold_up_another_readers_rows(tmp_path):
+    """Readers take turns fetching rows (FetchTurns), but a turn held by a fetch whose rows come slowly
+    lets the next reader through after wait_s, not after the slow one's time limit."""
+    with open_metadata(None, tmp_path, query_timeout_s=3.0, query_readers=2) as s:
+        s.record_episodes([row(i) for i in range(2000)])
+        s.query("SELECT 1")
+        outcome: list[BaseException] = []
+        t = threading.Thread(target=lambda: outcome.append(pytest.raises(QueryTimeout, s.query, SLOW_ROWS_SQLITE)))
+        t.start()
+        time.sleep(0.8)  # past its first row: fetching the next ones, in its turn
+        began = time.perf_counter()
+        assert len(s.query("SELECT episode_id, task FROM episodes").rows) == 2000
+        latency_s = time.perf_counter() - began
+        t.join(10)
+        assert latency_s < 1.0, f"2000 rows took {latency_s:.2f} s beside a slow fetch"  # 3 s if it waited
+        assert len(outcome) == 1
+
+
+def test_fetch_turns_go_in_arrival_order_and_never_wait_past_wait_s():
+    turns, order = FetchTurns(wait_s=5.0), []
+    holding = threading.Event()
+
+    def hold(name: str, seconds: float) -> None:
+        with turns.turn():
+            order.append(name)
+            holding.set()
+            time.sleep(seconds)
+
+    first = threading.Thread(target=hold, args=("first", 0.3))
+    first.start()
+    holding.wait(5)
+    waiters = []
+    for name in ("second", "third"):  # queue up in this order behind the first
+        waiters.append(threading.Thread(target=hold, args=(name, 0.0)))
+        waiters[-1].start()
+        time.sleep(0.05)
+    began = time.perf_counter()
+    for w in (first, *waiters):
+        w.join(10)
+    assert order == ["first", "second", "third"]
+    assert time.perf_counter() - began < 3.0  # handed over on release, not at wait_s
+
+    impatient, done = FetchTurns(wait_s=0.05), []
+    blocker = threading.Thread(target=lambda: (impatient.turn().__enter__(), time.sleep(2.0)))  # never released
+    blocker.start()
+    time.sleep(0.1)
+    began = time.perf_counter()
+    with impatient.turn():
+        done.append(time.perf_counter() - began)
+    assert done[0] < 1.0  # went ahead after wait_s; the holder's 2 s did not hold it
+    blocker.join(5)
+
+
+def test_sqlite_time_limit_interrupts_only_the_query_past_it(tmp_path):
+    """The watchdog thread interrupts a query at its deadline; the many queries that finished before
+    theirs leave nothing behind that could interrupt a later one."""
+    with open_metadata(None, tmp_path, query_timeout_s=1.0, query_readers=1) as s:
+        s.record_episodes([row(i) for i in range(100)])
+        for _ in range(300):
+            s.query("SELECT count(*) FROM episodes")
+        took = "WITH RECURSIVE r(n) AS (SELECT 1 UNION ALL SELECT n + 1 FROM r LIMIT 300000) SELECT count(*) FROM r"
+        began = time.perf_counter()
+        assert s.query(took).rows == [(300000,)]  # well inside its own second
+        assert time.perf_counter() - began < 1.0
+        began = time.perf_counter()
+        with pytest.raises(QueryTimeout, match="1 s"):
+            s.query(SLOW_SQLITE)
+        assert 0.9 < time.perf_counter() - began < 5.0
+        assert s.query("SELECT count(*) FROM episodes").rows == [(100,)]
 
 
 # ---------------------------------------------------------------------------------------------

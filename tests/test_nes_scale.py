@@ -92,6 +92,8 @@ PLANS = {
     "by_type": ["INDEX episodes_type_time (episode_type=? AND start_time_ns>?)"],
     "by_time_range": ["INDEX episodes_time (start_time_ns>? AND start_time_ns<?)"],
     "by_tag": ["COVERING INDEX tags_tag (tag=?)", "COVERING INDEX episodes_id_summary (episode_id=?)"],
+    # a page: read from the key on, in the index's order (no sort of the rest of the slice)
+    "by_tag_page": ["COVERING INDEX tags_tag (tag=? AND episode_id>?)", "COVERING INDEX episodes_id_summary (episode_id=?)"],
     "task_type_success": ["INDEX episodes_task_type_success (task=? AND episode_type=? AND env_success=?)"],
     "count_per_task": ["SCAN episode_counts"],
     "by_id": ["INDEX sqlite_autoindex_episodes_1 (episode_id=?)"],
@@ -117,6 +119,21 @@ def test_sqlite_planner_uses_the_index_of_each_typical_query(bench_store, name):
     for expected in PLANS[name]:
         assert expected in plan, plan
     assert "SCAN episodes" not in plan and "SCAN e " not in plan + " ", plan
+    if "LIMIT" in bench_query.ALL_QUERIES[name] and name != "reward_unsketched":
+        assert "TEMP B-TREE" not in plan, plan  # the first rows come without sorting the whole slice
+
+
+def test_query_pages_return_the_whole_slice_once_in_key_order(bench_store):
+    whole = bench_store.query(bench_query.QUERIES["by_tag"], ("reviewed",))
+    assert not whole.truncated and len(whole.rows) > 250
+    pages = list(bench_store.query_pages(bench_query.QUERIES["by_tag_page"], ("reviewed",), after=""))
+    assert len(pages) == -(-len(whole.rows) // 1000) and all(len(p.rows) == 1000 for p in pages[:-1])
+    paged = [r for p in pages for r in p.rows]
+    assert paged == sorted(whole.rows)  # every row once, in id order
+    # a page cut short by bytes loses nothing: the next one starts after its last row
+    small = list(bench_store.query_pages(bench_query.QUERIES["by_tag_page"], ("reviewed",), after="", max_bytes=4000))
+    assert len(small) > len(pages) and any(p.truncated for p in small)
+    assert [r for p in small for r in p.rows] == paged
 
 
 def _assert_counts_exact(store) -> None:
