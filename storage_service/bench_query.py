@@ -45,9 +45,11 @@ QUERIES = {
     "by_time_range": "SELECT episode_id, task, episode_type, env_success FROM episodes WHERE start_time_ns BETWEEN ? AND ?",
     "by_tag": ("SELECT e.episode_id, e.task, e.num_steps FROM tags t JOIN episodes e ON e.episode_id = t.episode_id "
                "WHERE t.tag = ?"),
-    # The same slice a page at a time (MetadataStore.query_pages): the 1000 rows after a random id.
-    "by_tag_page": ("SELECT t.episode_id, e.task, e.num_steps FROM tags t JOIN episodes e ON e.episode_id = t.episode_id "
-                    "WHERE t.tag = ? AND t.episode_id > ? ORDER BY t.episode_id LIMIT 1000"),
+    # The same slice a page at a time (MetadataStore.query_pages): the 1000 rows after a random id, the page
+    # cut on the tag's index before the join (PostgreSQL would otherwise merge-join from the first id).
+    "by_tag_page": ("SELECT t.episode_id, e.task, e.num_steps FROM (SELECT episode_id FROM tags WHERE tag = ? "
+                    "AND episode_id > ? ORDER BY episode_id LIMIT 1000) t JOIN episodes e ON e.episode_id = t.episode_id "
+                    "ORDER BY t.episode_id"),
     "task_type_success": "SELECT episode_id, file_path FROM episodes WHERE task = ? AND episode_type = ? AND env_success = ?",
     # From the counts the store keeps (schema v7), not a scan: see SCANS for the GROUP BY over episodes.
     "count_per_task": ("SELECT task, sum(episodes) AS episodes, sum(successes) AS successes FROM episode_counts "
@@ -131,8 +133,8 @@ def _params(name: str, rng: np.random.Generator, ids: list[str]) -> tuple:
         return (lo, lo + DAY_NS)
     if name == "by_tag":
         return (list(TAGS)[rng.integers(len(TAGS))],)
-    if name == "by_tag_page":  # from anywhere in the first 7/8 of the ids, so that most pages are full
-        return (list(TAGS)[rng.integers(len(TAGS))], f"{int(rng.integers(0, 14 * 2**28)):08x}")
+    if name == "by_tag_page":  # after a random id in the first 7/8 of theirs (below 8 in the first hex digit)
+        return (list(TAGS)[rng.integers(len(TAGS))], f"{int(rng.integers(0, 7 * 2**28)):08x}")
     if name == "task_type_success":
         return (TASKS[rng.integers(len(TASKS))], EPISODE_TYPES[rng.integers(len(EPISODE_TYPES))], True)
     if name == "by_id":

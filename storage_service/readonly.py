@@ -441,10 +441,15 @@ class PostgresReader:
             raise QueryError(f"cannot connect to PostgreSQL: {_first_line(e)}") from None
         began = time.perf_counter()
         try:
-            with conn.cursor() as cursor:
-                # prepare=True: the extended protocol, where the server refuses a second statement.
-                cursor.execute(to_pyformat(sql) if params else sql, tuple(params) if params else None, prepare=True)
-                return _result(cursor, max_rows, began, max_bytes, plain=True)
+            limited = _limited(sql, max_rows)
+            if limited is not None:
+                try:
+                    return self._run(conn, limited, params, max_rows, began, max_bytes)
+                except psycopg.errors.QueryCanceled:
+                    raise
+                except psycopg.Error:  # not wrappable as written: its own error (or result) comes from itself
+                    conn.rollback()
+            return self._run(conn, sql, params, max_rows, began, max_bytes)
         except psycopg.errors.QueryCanceled:
             raise QueryTimeout(f"query ran past {self.timeout_s:g} s and was cancelled") from None
         except psycopg.Error as e:
@@ -464,9 +469,33 @@ class PostgresReader:
                 except psycopg.Error:
                     conn.close()
 
+    @staticmethod
+    def _run(conn, sql: str, params: tuple, max_rows: int, began: float, max_bytes: int | None) -> QueryResult:
+        with conn.cursor() as cursor:
+            # prepare=True: the extended protocol, where the server refuses a second statement.
+            cursor.execute(to_pyformat(sql) if params else sql, tuple(params) if params else None, prepare=True)
+            return _result(cursor, max_rows, began, max_bytes, plain=True)
+
     def close(self) -> None:
         if self.conn is not None:
             self.conn.close()
+
+
+_WRAPPABLE_RE = re.compile(r"\s*(select|with|values|table)\b", re.IGNORECASE)
+
+
+def _limited(sql: str, max_rows: int) -> str | None:
+    """`sql` asking the server for at most `max_rows` + 1 rows (one more tells that the rows were cut), or
+    None where it is not a plain query (EXPLAIN, a leading comment).
+
+    psycopg receives a result whole: without the limit the server would plan, produce and send every row
+    (80 000 for a tag at 1M episodes) for `_result` to keep 10 000. With it, it plans for the first rows
+    (a nested loop instead of a hash join) and stops there. A statement the wrapper breaks (a second
+    statement, a data-modifying WITH) runs again as written, to fail as itself.
+    """
+    if not _WRAPPABLE_RE.match(sql):
+        return None
+    return f"SELECT * FROM ({sql}\n) AS nes_query LIMIT {int(max_rows) + 1}"
 
 
 # ---------------------------------------------------------------------------------------------

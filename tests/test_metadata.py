@@ -468,6 +468,19 @@ def test_queries_beyond_the_readers_wait_their_turn_then_fail_clearly(tmp_path):
         assert s.query("SELECT 1").rows == [(1,)]
 
 
+def test_a_result_cut_at_max_rows_is_only_that_many_rows_of_work(db_url, tmp_path):
+    """The server is asked for max_rows + 1 rows (PostgreSQL's driver would otherwise take the whole
+    result): a query with no end of rows answers at once, cut, instead of running into its time limit."""
+    endless = "WITH RECURSIVE r(n) AS (SELECT 1 UNION ALL SELECT n + 1 FROM r) SELECT n FROM r"
+    with open_metadata(db_url, tmp_path, query_timeout_s=5.0) as s:
+        began = time.perf_counter()
+        result = s.query(endless, max_rows=100)
+        assert time.perf_counter() - began < 2.5
+        assert result.truncated and [r[0] for r in result.rows] == list(range(1, 101))
+        ordered = s.query("SELECT n FROM (SELECT 3 AS n UNION ALL SELECT 1 UNION ALL SELECT 2) AS v ORDER BY n DESC -- last", max_rows=2)
+        assert ordered.rows == [(3,), (2,)] and ordered.truncated and ordered.columns == ["n"]
+
+
 # a row every 100k steps of the recursion (about 0.05-0.2 s): a fetch that SQLite answers slowly, row by row
 SLOW_ROWS_SQLITE = "WITH RECURSIVE r(n) AS (SELECT 1 UNION ALL SELECT n + 1 FROM r) SELECT n FROM r WHERE n % 100000 = 0"
 
