@@ -150,88 +150,109 @@ def value_bytes(value: object) -> int:
 
 
 class FetchTurns:
-    """Threads fetching rows take turns a chunk at a time, in arrival order; none waits longer than `wait_s`.
+    """Threads fetching rows take turns, in arrival order, of at least `quantum_s` each; none waits
+    longer than `wait_s` for its turn.
 
     Python's sqlite3 gives up the GIL around every `sqlite3_step`, that is once per row, and takes it
     back to build the row. With several threads fetching at once, each of those releases wakes a
     waiting thread on the other core only for it to find the GIL taken again: thousands of futex
     wake-ups per query, and the readers end up slower together than one alone (measured at 1M
-    episodes on 2 cores: 4 readers 76 queries/s against 1 reader's 204). Taking turns per chunk
-    (`FETCH_CHUNK_ROWS`) leaves one thread converting rows at a time, at one thread's speed; what runs
-    without the GIL (the statement's first step: sorts, aggregates, scans before the first row) still
-    runs in parallel, outside the turn. A turn that lasts longer than `wait_s` (a chunk of rows that
-    SQLite finds slowly, far apart in a scan) does not hold the next thread up: it fetches anyway, and
-    (`_result`) fetches the rest of its rows without waiting for turns again.
+    episodes on 2 cores: 4 readers 76 queries/s against 1 reader's 204). In turns, one thread converts
+    rows at a time, at one thread's speed, and hands over only between chunks (`FETCH_CHUNK_ROWS`) once
+    it has had `quantum_s` and another is waiting; what runs without the GIL (the statement's first
+    step: sorts, aggregates, scans before the first row) still runs in parallel, outside the turns.
+    A turn that lasts longer than `wait_s` (a chunk of rows that SQLite finds slowly, far apart in a
+    scan) does not hold the next thread up: it fetches anyway, and (`_result`) fetches the rest of its
+    rows without waiting for turns again.
     """
 
-    def __init__(self, wait_s: float):
+    def __init__(self, wait_s: float, quantum_s: float = 0.0):
         self.wait_s = wait_s
+        self.quantum_s = quantum_s
         self._lock = threading.Lock()
         self._busy = False
         self._waiting: collections.deque[threading.Event] = collections.deque()
 
-    @contextmanager
-    def turn(self) -> Iterator[bool]:
-        """Yields True in this thread's turn, False if `wait_s` ran out first (then it is nobody's turn)."""
+    def acquire(self) -> bool:
+        """True once it is this thread's turn; False if `wait_s` ran out first (then it is nobody's)."""
         with self._lock:
             if not self._busy:
-                self._busy, mine = True, None
+                self._busy = True
+                return True
+            mine = threading.Event()
+            self._waiting.append(mine)
+        if mine.wait(self.wait_s):
+            return True
+        with self._lock:
+            if mine.is_set():  # handed over just as the wait ran out
+                return True
+            self._waiting.remove(mine)
+            return False
+
+    def release(self) -> None:
+        with self._lock:
+            if self._waiting:
+                self._waiting.popleft().set()  # stays busy: handed over
             else:
-                mine = threading.Event()
-                self._waiting.append(mine)
-        owned = True
-        if mine is not None and not mine.wait(self.wait_s):
-            with self._lock:
-                owned = mine.is_set()  # handed over just as the wait ran out
-                if not owned:
-                    self._waiting.remove(mine)
+                self._busy = False
+
+    def contended(self) -> bool:
+        """Whether a thread waits for a turn (a hint: read without the lock)."""
+        return bool(self._waiting)
+
+    @contextmanager
+    def turn(self) -> Iterator[bool]:
+        """`acquire` ... `release` as a context; yields whether it was this thread's turn."""
+        mine = self.acquire()
         try:
-            yield owned
+            yield mine
         finally:
-            if owned:
-                with self._lock:
-                    if self._waiting:
-                        self._waiting.popleft().set()  # stays busy: handed over
-                    else:
-                        self._busy = False
+            if mine:
+                self.release()
 
 
 # One for the process: the GIL they share is the process's.
-SQLITE_FETCH_TURNS = FetchTurns(wait_s=0.02)
+SQLITE_FETCH_TURNS = FetchTurns(wait_s=0.02, quantum_s=0.005)
 
 
 def _result(cursor, max_rows: int, began: float, max_bytes: int | None = None, plain: bool = False,
             turns: FetchTurns | None = None) -> QueryResult:
     """At most `max_rows` rows, and no more than about `max_bytes` of them: fetched a chunk at a
     time, so a query's result is never held whole before it is cut. `plain`: the driver's values are
-    already backend-neutral (as `_plain` would make them), so rows are kept as fetched. `turns`: each
-    chunk is fetched in a turn of these."""
+    already backend-neutral (as `_plain` would make them), so rows are kept as fetched. `turns`: the
+    chunks are fetched in turns of these."""
     columns = [d[0] for d in cursor.description] if cursor.description else []
     rows: list[tuple] = []
     truncated, size = False, 2
-    while cursor.description and not truncated:
-        want = min(FETCH_CHUNK_ROWS, max_rows + 1 - len(rows))
-        if turns is None:
+    holding, since = False, 0.0
+    try:
+        while cursor.description and not truncated:
+            want = min(FETCH_CHUNK_ROWS, max_rows + 1 - len(rows))
+            if turns is not None and not holding:
+                holding, since = turns.acquire(), time.perf_counter()
+                if not holding:  # another's turn held past wait_s: the rest without turns, not wait_s each time
+                    turns = None
             chunk = cursor.fetchmany(want)
-        else:
-            with turns.turn() as mine:
-                chunk = cursor.fetchmany(want)
-            if not mine:  # another's turn held past wait_s: the rest without turns, not wait_s per chunk
-                turns = None
-        if not chunk:
-            break
-        if plain and max_bytes is None:  # the common case, without a Python step per value
-            truncated = len(rows) + len(chunk) > max_rows
-            rows.extend(chunk[:max_rows - len(rows)])
-            continue
-        for r in chunk:
-            row = tuple(_plain(v) for v in r)
-            if max_bytes is not None:
-                size += sum(value_bytes(v) for v in row) + 3
-            if len(rows) == max_rows or (max_bytes is not None and size > max_bytes):
-                truncated = True
+            if holding and turns.contended() and time.perf_counter() - since >= turns.quantum_s:
+                turns.release()
+                holding = False
+            if not chunk:
                 break
-            rows.append(row)
+            if plain and max_bytes is None:  # the common case, without a Python step per value
+                truncated = len(rows) + len(chunk) > max_rows
+                rows.extend(chunk[:max_rows - len(rows)])
+                continue
+            for r in chunk:
+                row = tuple(_plain(v) for v in r)
+                if max_bytes is not None:
+                    size += sum(value_bytes(v) for v in row) + 3
+                if len(rows) == max_rows or (max_bytes is not None and size > max_bytes):
+                    truncated = True
+                    break
+                rows.append(row)
+    finally:
+        if holding:
+            turns.release()
     return QueryResult(columns, rows, truncated, (time.perf_counter() - began) * 1e3)
 
 
