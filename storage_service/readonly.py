@@ -315,6 +315,7 @@ class _Watchdog:
         self._fired: set[int] = set()
         self._tickets = itertools.count()
         self._thread: threading.Thread | None = None
+        self._wake_at = float("inf")  # when the thread wakes next on its own
 
     def arm(self, conn: sqlite3.Connection, deadline: float) -> int:
         """Interrupt `conn` at `deadline` unless `disarm`ed first; returns the ticket for `disarm`."""
@@ -325,7 +326,7 @@ class _Watchdog:
             if self._thread is None:
                 self._thread = threading.Thread(target=self._run, name="sqlite-query-watchdog", daemon=True)
                 self._thread.start()
-            elif self._heap[0][1] == ticket:  # earlier than what the thread sleeps towards
+            elif deadline < self._wake_at:  # rare: the thread sleeps towards a later time (or none)
                 self._cond.notify()
             return ticket
 
@@ -352,6 +353,9 @@ class _Watchdog:
                             conn.interrupt()
                         except sqlite3.Error:  # closed meanwhile: nothing left to stop
                             pass
+                # A query's deadline is its start + the time limit, so later ones come later: the thread
+                # wakes about once per time limit, not once per query.
+                self._wake_at = self._heap[0][0] if self._heap else float("inf")
                 self._cond.wait(self._heap[0][0] - now if self._heap else None)
 
 
