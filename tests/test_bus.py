@@ -130,3 +130,20 @@ def test_queryable_serves_latest(port):
         replies = list(querier.get())
     assert len(replies) == 1 and codec.decode(replies[0].ok.payload.to_bytes()) == samples.weights()
     assert np.frombuffer(latest, np.uint8).size == len(latest)
+
+
+def test_block_timeout_flag_becomes_the_bus_config_and_zenohs_microseconds():
+    import argparse
+    import json
+
+    from wire.cli import add_bus_arguments, bus_config
+
+    p = argparse.ArgumentParser()
+    add_bus_arguments(p, listen_by_default=False)
+    assert bus_config(p.parse_args([])).block_timeout_ms == 60_000
+    cfg = bus_config(p.parse_args(["--block-timeout-ms", "15000"]))
+    assert cfg.block_timeout_ms == 15_000
+    assert json.loads(cfg.to_zenoh().get_json("transport/link/tx/queue/congestion_control/block/wait_before_close")) \
+        == 15_000_000
+    with pytest.raises(WireError, match="bus.block_timeout_ms"):
+        bus_config(p.parse_args(["--block-timeout-ms", "50"]))

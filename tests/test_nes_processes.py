@@ -9,6 +9,7 @@ Invariants checked after every scenario:
 
 from __future__ import annotations
 
+import os
 import sqlite3
 import time
 import uuid
@@ -102,6 +103,36 @@ def test_storage_sigkill_at_every_commit_stage_loses_nothing(tmp_path):
         rows = check_store(c, list(actors))
         assert len([r for r in rows.values() if r[1]]) == 15
         assert "fault injection: SIGKILL at after_row" in c.log("storage")
+    finally:
+        c.stop_all()
+
+
+@pytest.mark.skipif(os.environ.get("FLYWHEEL_KNOWN_DEFECTS") != "1",
+                    reason="a known open defect (docs/PROTOCOL.md, section 1: a client can wedge in Zenoh's reconnect "
+                           "after its transport dies under a blocked put); FLYWHEEL_KNOWN_DEFECTS=1 runs it")
+def test_storage_frozen_for_20s_loses_nothing(tmp_path):
+    """Storage stopped (SIGSTOP) for 20 s while actors with cameras put episodes; once it runs again
+    (SIGCONT) every episode is to be stored exactly once, bit for bit, before the actors' drain ends.
+    Fails today in about half the runs at the bus's 60 s block timeout and a quarter at 15 s."""
+    import signal
+
+    c = Cluster(tmp_path)
+    try:
+        storage = c.storage()
+        wait_ready(c)
+        actors = {f"a{i}": c.actor(f"a{i}", 3, task="lift_green", seed=7 * i, cameras="front_left,wrist",
+                                   policy="random_watcher")
+                  for i in range(2)}
+        wait_for(lambda: len(c.rows()) >= 1, 120, "a first episode stored")
+        storage.send_signal(signal.SIGSTOP)
+        try:
+            time.sleep(20.0)  # the freeze's length is what is tested
+        finally:
+            storage.send_signal(signal.SIGCONT)
+        for name, proc in actors.items():
+            assert wait_exit(proc, 240, c, name) == 0, c.log(name)[-2000:]
+        rows = check_store(c, list(actors))
+        assert len([r for r in rows.values() if r[1]]) == 6
     finally:
         c.stop_all()
 

@@ -7,8 +7,12 @@ receiver's checks.
 
 Zenoh's default congestion control is DROP, which loses messages even on loopback; every data and
 weights publisher here is reliable with `CongestionControl.BLOCK`. Under BLOCK a consumer stalled
-longer than `block_timeout_ms` gets its link closed, so that timeout is long (a storage service busy
-fsyncing must not be cut off), and delivery is still made certain by acknowledgements above the bus.
+longer than `block_timeout_ms` gets its link closed; delivery is made certain by acknowledgements above
+the bus, so a closed link costs a reconnect and a resend, never an acknowledged episode. The timeout is
+long (60 s) so that a storage service stalled for a while is waited for rather than cut off. Its price:
+a put blocked on a full queue when a link dies holds the session on that link past its 10 s lease
+until the timeout ends, so after a long network cut such a client reconnects up to 60 s late (measured
+in Zenoh 1.10; docs/PROTOCOL.md, section 1, says why the timeout was not shortened).
 """
 
 from __future__ import annotations
@@ -106,7 +110,8 @@ class BusConfig:
     multicast_scouting: bool = False
     """Find peers by UDP multicast. Off by default: explicit endpoints keep clusters (and tests) apart."""
     block_timeout_ms: int = 60_000
-    """How long a BLOCK publisher waits on a stalled consumer before its link is closed."""
+    """How long a BLOCK publisher waits on a stalled consumer before its link is closed (also how long a
+    session whose link died under a blocked put waits before it reconnects: see the module's docstring)."""
     shared_memory: bool = True
     """Same-host shared memory for large payloads (Zenoh's default)."""
     max_message_bytes: int = 64 * 1024 * 1024

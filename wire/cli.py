@@ -106,6 +106,9 @@ def add_bus_arguments(p: argparse.ArgumentParser, *, listen_by_default: bool) ->
     g.add_argument("--multicast-scouting", action="store_true", help="find peers by multicast (off by default)")
     g.add_argument("--max-message-bytes", type=int, default=64 * 1024 * 1024,
                    help="largest message accepted (default 64 MiB)")
+    g.add_argument("--block-timeout-ms", type=int, default=BusConfig.block_timeout_ms, metavar="MS",
+                   help="how long a reliable put waits on a stalled consumer before the link is closed and "
+                        f"re-made (default {BusConfig.block_timeout_ms}; docs/PROTOCOL.md)")
     if not listen_by_default:
         g.add_argument("--wait-for-storage-s", type=float, default=DEFAULT_WAIT_FOR_STORAGE_S, metavar="S",
                        help=f"how long to wait for storage (the hub) to answer at start before exiting with "
@@ -145,6 +148,7 @@ def bus_config(args: argparse.Namespace) -> BusConfig:
     mode = "peer" if args.mode == "client" and not connect else args.mode  # a client needs somewhere to connect
     config = BusConfig(namespace=args.namespace, mode=mode, listen=tuple(listen), connect=tuple(connect),
                        multicast_scouting=args.multicast_scouting, max_message_bytes=args.max_message_bytes,
+                       block_timeout_ms=getattr(args, "block_timeout_ms", BusConfig.block_timeout_ms),
                        tls_ca=args.tls_ca, tls_cert=args.tls_cert, tls_key=args.tls_key,
                        tls_verify_name=args.tls_verify_name, user=args.user, password=read_password(args.password_file),
                        users_file=args.users_file, access_control=args.access_control,
