@@ -108,8 +108,8 @@ def test_storage_sigkill_at_every_commit_stage_loses_nothing(tmp_path):
 
 
 @pytest.mark.skipif(os.environ.get("FLYWHEEL_KNOWN_DEFECTS") != "1",
-                    reason="a known open defect (docs/PROTOCOL.md, section 1: a client can wedge in Zenoh's reconnect "
-                           "after its transport dies under a blocked put); FLYWHEEL_KNOWN_DEFECTS=1 runs it")
+                    reason="a known open defect (docs/PROTOCOL.md, section 1: after a transport dies under a blocked "
+                           "put, Zenoh can leave the actor and storage unable to deliver); FLYWHEEL_KNOWN_DEFECTS=1 runs it")
 def test_storage_frozen_for_20s_loses_nothing(tmp_path):
     """Storage stopped (SIGSTOP) for 20 s while actors with cameras put episodes; once it runs again
     (SIGCONT) every episode is to be stored exactly once, bit for bit, before the actors' drain ends.
@@ -120,8 +120,9 @@ def test_storage_frozen_for_20s_loses_nothing(tmp_path):
     try:
         storage = c.storage()
         wait_ready(c)
-        actors = {f"a{i}": c.actor(f"a{i}", 3, task="lift_green", seed=7 * i, cameras="front_left,wrist",
-                                   policy="random_watcher")
+        block = os.environ.get("FLYWHEEL_TEST_BLOCK_TIMEOUT_MS")  # to try other timeouts by hand
+        actors = {f"a{i}": c.actor(f"a{i}", 3, *(["--block-timeout-ms", block] if block else []), task="lift_green",
+                                   seed=7 * i, cameras="front_left,wrist", policy="random_watcher")
                   for i in range(2)}
         wait_for(lambda: len(c.rows()) >= 1, 120, "a first episode stored")
         storage.send_signal(signal.SIGSTOP)
