@@ -91,11 +91,12 @@ class ActorConfig:
             object.__setattr__(self, "episode_type", EpisodeType(self.episode_type))
 
     def _check_plugin_env(self) -> None:
-        """What the cage alone has: scripted policies, D4PG's cage networks, eval sets, mistakes, labels."""
-        cage_only = ("random_watcher", "expert", "agent:", "intervene:", "file:")
+        """What the cage alone has: scripted policies and their intervener, eval sets, mistakes, labels."""
+        cage_only = ("random_watcher", "expert", "intervene:")
         if self.policy.startswith(cage_only):
             raise ValueError(f"policy {self.policy!r} runs in the cage only; with a Gymnasium env use "
-                             "online:<name> or your own policy (module:callable or an installed name)")
+                             "online:<name>, agent:<name>, file:<path> or your own policy (module:callable or an "
+                             "installed name)")
         if self.mistakes is not None or self.labels:
             raise ValueError("mistakes and labels are the cage's; a Gymnasium env has neither")
         if not isinstance(self.env_kwargs, dict):

@@ -12,14 +12,13 @@ import json
 import logging
 import sys
 
-from actors.cage import TASKS, CageEnv
+from actors.cage import TASKS
 from actors.config import ActorConfig
-from actors.main import add_plugin_arguments, check_plugins, policy_name, progress_line, task_of
-from actors.policies import FILE_PREFIX, make_policy
+from actors.main import add_plugin_arguments, check_plugins, file_policy_problem, policy_name, progress_line, task_of
+from actors.policies import FILE_PREFIX
 from actors.service import ActorService
 from wire.cli import UserError, add_bus_arguments, add_deprecated_spelling, bus_config, positive_int, stop_event_on_signals
 from wire.bus import open_session
-from wire.policy_weights import WeightsError
 from wire.progress import progress_bar, say
 from wire.telemetry import Telemetry
 
@@ -58,12 +57,6 @@ def main(args: argparse.Namespace) -> int:
         raise UserError(f"--conditions {args.conditions!r}: choose a comma-separated list of {', '.join(SETS)}")
     if args.env is not None:  # another env has no evaluation sets: its own initial states, recorded as "default"
         sets = [PLUGIN_SET]
-    if args.policy.startswith(FILE_PREFIX):  # refused here, before any bus or episode, if it is not a policy
-        try:
-            make_policy(args.policy, task, env=CageEnv(task=task, cameras=()))
-        except (WeightsError, OSError, ValueError) as e:
-            print(f"flywheel eval: {args.policy}: {e}", file=sys.stderr)
-            return 2
     bus = bus_config(args)
 
     def config_for(condition: str) -> ActorConfig:
@@ -77,6 +70,11 @@ def main(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise UserError(f"bad settings: {e}") from None
     check_plugins(config)
+    if config.policy.startswith(FILE_PREFIX):  # refused here, before any bus or episode, if it is not a policy for the env
+        problem = file_policy_problem(config)
+        if problem:
+            print(f"flywheel eval: {args.policy}: {problem}", file=sys.stderr)
+            return 2
     stop = stop_event_on_signals()
     rates, returns, versions, left = {}, {}, set(), 0
     telemetry = Telemetry.from_env(args.actor_id)

@@ -127,6 +127,21 @@ def check_plugins(config: ActorConfig) -> None:
         env.close()
 
 
+def file_policy_problem(config: ActorConfig) -> str | None:
+    """Why a `file:<path>` policy cannot run in the env `config` names (the cage's task, or --env): not a
+    policy file, or one whose streams, widths or actions are not the env's; None if it can. Checked before
+    the bus is opened."""
+    env = plugins.make_env(config.env, config.env_kwargs) if config.env is not None else \
+        CageEnv(task=config.task, cameras=config.cameras)
+    try:
+        make_policy(config.policy, config.task, env=env)
+    except (WeightsError, OSError, ValueError) as e:
+        return str(e)
+    finally:
+        env.close()
+    return None
+
+
 def progress_line(service: ActorService, end: EpisodeEnd, label: str | None = None) -> str:
     """One finished episode, as `flywheel actor` and `flywheel eval` print it."""
     total = service.config.episodes
@@ -152,10 +167,9 @@ def main(args: argparse.Namespace) -> int:
         return 2
     check_plugins(config)
     if config.policy.startswith(FILE_PREFIX):  # refused before the bus is opened if it is not a policy for this env
-        try:
-            make_policy(config.policy, config.task, env=CageEnv(task=config.task, cameras=config.cameras))
-        except (WeightsError, OSError, ValueError) as e:
-            print(f"flywheel actor: {config.policy}: {e}", file=sys.stderr)
+        problem = file_policy_problem(config)
+        if problem:
+            print(f"flywheel actor: {config.policy}: {problem}", file=sys.stderr)
             return 2
     stop = stop_event_on_signals()
     with open_session(config.bus, stop=stop) as session:

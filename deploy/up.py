@@ -255,7 +255,7 @@ class ClusterConfig:
                 raise ValueError(f"actors: episodes must be at least 1 or 'forever', got {group.episodes}")
         online = self.learner.enabled and self.learner.kind == "online"
         if self.env is not None:
-            self._check_plugin_env(online)
+            self._check_plugin_env()
         elif online and self.task not in ONLINE_TASKS:
             raise ValueError(f"the online learner runs {', '.join(ONLINE_TASKS)}, not {self.task!r}")
         if online and any(g.policy in ("agent", "intervene") for g in self.actors):
@@ -263,15 +263,15 @@ class ClusterConfig:
         if not online and any(g.policy == "online" for g in self.actors):
             raise ValueError("'online' actors need [learner] kind = 'online'")
 
-    def _check_plugin_env(self, online: bool) -> None:
-        """Another env has no progress measure to sketch from, no cage layouts for rewards or D4PG, no experts."""
-        if self.sketcher.enabled or self.reward.enabled:
-            raise ValueError("with env, turn off [sketcher] and [reward] (enabled = false): they need the cage")
-        if self.learner.enabled and not online:
-            raise ValueError("with env, the learner is [learner] kind = 'online' (D4PG reads the cage's layouts)")
+    def _check_plugin_env(self) -> None:
+        """Another env has no progress measure to sketch from and no scripted experts; its rewards come from
+        people's sketches (`flywheel sketch`), the reward service and D4PG reading its recorded streams."""
+        if self.sketcher.enabled:
+            raise ValueError("with env, turn off [sketcher] (enabled = false): the oracle sketcher draws from the "
+                             "cage's progress measure; people sketch the env's episodes at `flywheel sketch`")
         for group in self.actors:
-            if group.policy in SCRIPTED or group.policy.partition(":")[0] in ("agent", "intervene"):
-                raise ValueError(f"with env, actors run 'online' or your own policy, not {group.policy!r}")
+            if group.policy in SCRIPTED or group.policy.partition(":")[0] == "intervene":
+                raise ValueError(f"with env, actors run 'online', 'agent' or your own policy, not {group.policy!r}")
 
     def policy_of(self, group: ActorGroup) -> str:
         """`agent` / `online` alone mean the (online) learner's policy for the cluster's task."""

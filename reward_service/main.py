@@ -62,29 +62,29 @@ def add_parsers(subparsers) -> None:
     o.set_defaults(func=oracle_main)
 
 
-def refuse_other_layouts(session, config: RewardServiceConfig) -> None:
-    """UserError if a task's stored episodes come from an env other than the cage (`flywheel actor --env`):
-    the reward networks read the cage's proprio and privileged vectors (or its cameras). Nothing is refused
-    while NES holds no episode of a task or does not answer."""
-    from reward_service.networks import RewardModelConfig
-    from wire.specs import first_episode_start, layout_problem
+def check_task_layouts(session, config: RewardServiceConfig) -> None:
+    """Each task's reward network from its recorded spec (`reward_service.service.model_config_for_spec`),
+    with a line for another env's inputs; UserError in one line where the variant cannot read a task's
+    streams (the pixel network on another env). A task with no stored episode yet, or storage not answering,
+    is left to the service, which reads the spec when it first trains."""
+    from learner.d4pg.config import is_cage_layout, vector_streams_of
+    from reward_service.service import LayoutError, model_config_for_spec
+    from wire.specs import first_episode_start
 
-    defaults = RewardModelConfig()
-    vectors = {"proprio": defaults.proprio_dim}
-    if config.variant == "state":
-        vectors["privileged"] = defaults.privileged_dim
     nes = NesClient(session, Keys(config.bus.namespace), timeout_s=5.0)
     for task in config.tasks:
         try:
             start = first_episode_start(nes, task)
         except NesError:
             return
-        if start is None:
+        if start is None or is_cage_layout(vector_streams_of(start.streams)):
             continue
-        problem = layout_problem(start, vectors, start.action_dim)
-        if problem:
-            raise UserError(f"task {task}: {problem}; the reward service learns rewards of the cage's tasks only "
-                            "(docs/PLUGINS.md)")
+        try:
+            model = model_config_for_spec(config.variant, start)
+        except LayoutError as e:
+            raise UserError(str(e)) from None
+        print(f"reward {config.service_id}: {task} from episode {start.episode_id}: inputs "
+              f"{', '.join(f'{n}[{w}]' for n, w in model.streams)}", flush=True)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -101,7 +101,7 @@ def main(args: argparse.Namespace) -> int:
         raise UserError(f"bad settings: {e}") from None
     stop = stop_event_on_signals()
     with open_session(config.bus, stop=stop) as session:
-        refuse_other_layouts(session, config)
+        check_task_layouts(session, config)
         service = RewardService(config, session)
         print(f"reward {config.service_id}: tasks {', '.join(config.tasks)}, models in {config.model_dir}", flush=True)
         try:
@@ -130,7 +130,10 @@ def run_with_progress(service, stop) -> None:
                         continue
                     if latest is not None and latest != newest.get(task):
                         newest[task] = latest
-                        say(f"{name}: trained {task} v{latest[0]} on {latest[1]} sketches")
+                        known = service.model_configs.get(task)  # read when it trained; another env's: its inputs
+                        streams = known.streams if known is not None else ()
+                        inputs = f" (inputs {', '.join(f'{n}[{w}]' for n, w in streams)})" if streams else ""
+                        say(f"{name}: trained {task} v{latest[0]} on {latest[1]} sketches{inputs}")
             if (new := service.stats["annotations_stored"] - annotated) > 0:
                 bar.update(new)
                 say(f"{name}: {new} episodes annotated ({service.stats['annotations_stored']} in all)")

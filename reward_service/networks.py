@@ -6,8 +6,9 @@ logits in training only "so that the network learns to concentrate its predictio
 through linear -> layer norm -> tanh; the joint features through an MLP ending in a sigmoid, because
 sketches lie in [0, 1].
 
-State variant (ours, for fast CPU runs): proprioception and privileged object state concatenated,
-through linear -> layer norm -> tanh, an MLP and a sigmoid.
+State variant (ours, for fast CPU runs): proprioception and privileged object state concatenated (another
+env's: every value of its recorded 1-D streams, `RewardModelConfig.streams`), through linear -> layer
+norm -> tanh, an MLP and a sigmoid.
 
 Both standardise their vector inputs with per-feature mean and std buffers that training fits on the
 training set (`fit_input_normalization`); the buffers travel with the weights.
@@ -27,7 +28,7 @@ import torch
 from torch import nn
 
 from reward_service.config import VARIANTS
-from learner.d4pg.config import check_camera_encoder
+from learner.d4pg.config import check_camera_encoder, check_vector_streams
 from learner.encoders import CameraEncoder, vector_embedding
 
 
@@ -58,9 +59,17 @@ class RewardModelConfig:
     """Spatial-softmax channels per camera; each gives one (x, y) keypoint."""
     logit_noise: float = 0.1
     """Half width of the uniform noise added to the keypoint logits in training mode."""
+    streams: tuple[tuple[str, int], ...] = ()
+    """State variant of another env (`flywheel actor --env`): the 1-D streams (name, width) whose values,
+    concatenated in this order, are the vector input, as the task's stored episodes record them
+    (`learner.d4pg.config.vector_streams_of`). (): the cage's proprio and privileged (and their features)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "cameras", tuple(self.cameras))
+        object.__setattr__(self, "streams", check_vector_streams(self.streams))
+        if self.streams and (self.variant != "state" or self.proprio_features or self.privileged_features):
+            raise ValueError("streams are the state variant's whole input: no pixel variant, no proprio_features "
+                             "or privileged_features with them")
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
         object.__setattr__(self, "resnet_channels", tuple(int(c) for c in self.resnet_channels))
         for name, dim in (("proprio_features", self.proprio_dim), ("privileged_features", self.privileged_dim)):
@@ -82,7 +91,10 @@ class RewardModelConfig:
 
     @property
     def vector_dim(self) -> int:
-        """Width of the vector input after feature selection (proprio, plus privileged for the state variant)."""
+        """Width of the vector input after feature selection (proprio, plus privileged for the state variant;
+        or the sum of the `streams`' widths)."""
+        if self.streams:
+            return sum(width for _, width in self.streams)
         proprio = len(self.proprio_features) or self.proprio_dim
         if self.variant == "pixel":
             return proprio
@@ -92,12 +104,31 @@ class RewardModelConfig:
     def input_keys(self) -> tuple[str, ...]:
         """The observation streams forward() reads."""
         if self.variant == "state":
-            return ("proprio", "privileged")
+            return self.vector_keys
         return (*self.cameras, "proprio")
 
+    @property
+    def vector_keys(self) -> tuple[str, ...]:
+        """The vector streams (standardised together), in order."""
+        if self.streams:
+            return tuple(name for name, _ in self.streams)
+        return ("proprio", "privileged") if self.variant == "state" else ("proprio",)
+
+    @property
+    def vector_widths(self) -> tuple[tuple[str, int], ...]:
+        """(stream, width) each vector stream must have in an episode the model reads."""
+        if self.streams:
+            return self.streams
+        widths = {"proprio": self.proprio_dim, "privileged": self.privileged_dim}
+        return tuple((k, widths[k]) for k in self.vector_keys)
+
     def to_json_dict(self) -> dict:
+        """The fields as JSON; `streams` only when set, so that a cage model's config reads exactly as before."""
         d = asdict(self)
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+        d = {k: [list(p) for p in v] if k == "streams" else list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+        if not d["streams"]:
+            del d["streams"]
+        return d
 
     @classmethod
     def from_json_dict(cls, d: Mapping) -> RewardModelConfig:
@@ -153,12 +184,14 @@ class StateRewardNet(nn.Module):
         self.head = mlp_head(config.embed_dim, config.hidden)
 
     def vector_input(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        if self.config.streams:
+            return torch.cat([obs[name].to(torch.float32) for name, _ in self.config.streams], dim=-1)  # (B, D)
         proprio = _columns(obs["proprio"].to(torch.float32), self.config.proprio_features)
         privileged = _columns(obs["privileged"].to(torch.float32), self.config.privileged_features)
         return torch.cat((proprio, privileged), dim=-1)  # (B, P + Q) after feature selection
 
     def forward(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        """obs: "proprio" (B, 24) and "privileged" (B, 60) float -> reward (B,) in (0, 1)."""
+        """obs: "proprio" (B, 24) and "privileged" (B, 60) float (or the config's `streams`) -> reward (B,) in (0, 1)."""
         x = self.embed(self.normalize(self.vector_input(obs)))
         return torch.sigmoid(self.head(x).squeeze(-1))
 
@@ -197,9 +230,21 @@ def build_reward_model(config: RewardModelConfig) -> RewardNet:
 
 def fit_input_normalization(model: RewardNet, observations: Mapping[str, np.ndarray]) -> None:
     """Set the model's input standardisation from training observations ((N, ...) arrays per stream)."""
-    obs = {k: torch.as_tensor(np.asarray(observations[k])) for k in ("proprio", "privileged") if k in observations}
+    obs = {k: torch.as_tensor(np.asarray(observations[k])) for k in model.config.vector_keys if k in observations}
     with torch.no_grad():
         model.normalize.fit(model.vector_input(obs))
+
+
+def shape_problem(config: RewardModelConfig, observations: Mapping[str, np.ndarray]) -> str | None:
+    """Why one episode's observations (T, ...) per stream do not fit the model's vector inputs (a stream
+    missing, or of another width: another env's episode); None if they do."""
+    for name, width in config.vector_widths:
+        if name not in observations:
+            return f"no stream {name!r}; the model reads {', '.join(f'{n}[{w}]' for n, w in config.vector_widths)}"
+        shape = np.shape(observations[name])
+        if len(shape) != 2 or shape[1] != width:
+            return f"stream {name!r} of shape {list(shape[1:])}, the model reads {name}[{width}]"
+    return None
 
 
 def predict_rewards(model: RewardNet, observations: Mapping[str, np.ndarray], batch_size: int = 256) -> np.ndarray:
@@ -211,6 +256,9 @@ def predict_rewards(model: RewardNet, observations: Mapping[str, np.ndarray], ba
     missing = [k for k in keys if k not in observations]
     if missing:
         raise KeyError(f"observations lack streams {missing}; the model reads {keys}")
+    problem = model.config.streams and shape_problem(model.config, observations)
+    if problem:  # another env's model on an episode of other widths (the cage's models read as they always have)
+        raise ValueError(problem)
     n = len(observations[keys[0]])
     was_training = model.training
     model.eval()

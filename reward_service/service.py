@@ -7,6 +7,11 @@ Each `step()`, for every configured task:
   2. annotate — the latest version's predicted reward for up to `annotate_batch` complete episodes it
      has not annotated yet, old and new alike, each stored in NES keyed by (episode, task, version).
 
+The network's inputs come from the task's recorded spec (`model_config_for_spec`, read from the task's first
+stored episode): the cage's proprio and privileged (or cameras) for the cage's tasks, every value of the 1-D
+streams for another env's (`flywheel actor --env`). Episodes whose streams do not fit a model are left
+unannotated by it.
+
 Everything goes through NES's queryables (`wire.nes.NesClient`); nothing is kept only in memory. After
 a crash the same queries find what is left; NES stores an annotation at most once per model version,
 and a model version is recorded only after its weights are on disk.
@@ -32,11 +37,13 @@ import zenoh
 
 from reward_service.config import RewardServiceConfig
 from reward_service.losses import PAPER_CONSTANTS
-from reward_service.networks import RewardModelConfig, RewardNet, predict_rewards
+from learner.d4pg.config import is_cage_layout, vector_streams_of
+from reward_service.networks import RewardModelConfig, RewardNet, predict_rewards, shape_problem
 from reward_service.training import RewardExample, TrainConfig, load_reward_model, save_reward_model, train_reward_model
 from wire.keys import Keys
-from wire.messages import RewardAnnotation, RewardModelRecord
+from wire.messages import EpisodeStart, RewardAnnotation, RewardModelRecord
 from wire.nes import NesClient, NesError
+from wire.specs import describe, first_episode_start
 from wire.telemetry import Telemetry
 
 log = logging.getLogger(__name__)
@@ -50,6 +57,33 @@ UNANNOTATED_SQL = (
     "SELECT 1 FROM reward_annotations a WHERE a.episode_id = e.episode_id AND a.task = ? AND a.version = ?) "
     "ORDER BY e.start_time_ns, e.episode_id LIMIT ?"
 )
+
+
+class LayoutError(ValueError):
+    """A task's recorded streams cannot feed the configured reward network (one line, for the user)."""
+
+
+def model_config_for_spec(variant: str, start: EpisodeStart | None) -> RewardModelConfig:
+    """The reward network of a task whose first stored episode started as `start`: the cage's layout (or no
+    episode yet) gives `RewardModelConfig(variant)`, as ever; another env's, the state variant on every value
+    of its 1-D non-image streams in the order recorded. LayoutError for what reads the cage's layouts only
+    (the pixel variant) or a spec with no 1-D stream."""
+    if start is None:
+        return RewardModelConfig(variant=variant)
+    defaults = RewardModelConfig()
+    vectors = vector_streams_of(start.streams)
+    if is_cage_layout(vectors, defaults.proprio_dim, defaults.privileged_dim):
+        return RewardModelConfig(variant=variant)
+    theirs = f"task {start.task}: its episodes record {describe(start)}, not the cage's proprio[24] and privileged[60]"
+    if variant != "state":
+        raise LayoutError(f"{theirs}; the pixel reward network reads the cage's cameras and proprio only "
+                          "(another env's task: --variant state, on its recorded streams)")
+    if not vectors:
+        raise LayoutError(f"{theirs}; the state reward network needs at least one 1-D stream that is not an image")
+    try:
+        return RewardModelConfig(variant="state", streams=vectors)
+    except ValueError as e:
+        raise LayoutError(f"{theirs}; {e}") from None
 
 
 def values_from_blob(value) -> np.ndarray:
@@ -72,6 +106,7 @@ class RewardService:
         self._models: dict[tuple[str, int], RewardNet] = {}
         self._kill_after = int(os.environ.get("FLYWHEEL_REWARD_KILL_AFTER", "0"))
         self._unusable: set[tuple[str, int, str]] = set()  # (task, version, episode) it cannot annotate
+        self.model_configs: dict[str, RewardModelConfig] = {}  # per task, from its recorded spec
         self._status = session.declare_queryable(self.keys.status("reward", config.service_id), self._on_status)
         self._token = session.liveliness().declare_token(self.keys.alive("reward", config.service_id))
 
@@ -94,14 +129,28 @@ class RewardService:
             return count >= self.config.min_sketches
         return count - latest[1] >= self.config.retrain_every
 
-    def _examples(self, task: str, keys: tuple[str, ...]) -> list[RewardExample]:
+    def model_config(self, task: str) -> RewardModelConfig:
+        """The task's reward network (`model_config_for_spec` of its first stored episode), asked of NES once
+        the task has an episode; NesError if storage does not answer, LayoutError if it cannot be built."""
+        if task not in self.model_configs:
+            start = first_episode_start(self.nes, task)
+            config = model_config_for_spec(self.config.variant, start)
+            if start is None:
+                return config
+            self.model_configs[task] = config
+        return self.model_configs[task]
+
+    def _examples(self, task: str, model_config: RewardModelConfig) -> list[RewardExample]:
+        keys = model_config.input_keys
         episodes: dict[str, dict[str, np.ndarray]] = {}
         examples = []
         for episode_id, annotator, blob in self.nes.query(SKETCHES_SQL, [task], max_rows=100_000).rows:
             if episode_id not in episodes:
                 steps = self.nes.fetch_episode(episode_id).steps
-                if not set(keys) <= set(steps.observations):
-                    log.warning("reward: episode %s lacks %s; its sketches are not used", episode_id, keys)
+                problem = ("lacks " + str(keys)) if not set(keys) <= set(steps.observations) else \
+                    shape_problem(model_config, steps.observations)
+                if problem:
+                    log.warning("reward: episode %s: %s; its sketches are not used", episode_id, problem)
                     episodes[episode_id] = {}
                     continue
                 episodes[episode_id] = {k: steps.observations[k] for k in keys}
@@ -111,9 +160,9 @@ class RewardService:
 
     def train(self, task: str) -> int:
         """Train and record the task's next model version; returns it."""
-        model_config = RewardModelConfig(variant=self.config.variant)
+        model_config = self.model_config(task)
         began = time.perf_counter()
-        examples = self._examples(task, model_config.input_keys)
+        examples = self._examples(task, model_config)
         if not examples:
             raise RuntimeError(f"no usable sketched episodes for {task}")
         latest = self.latest_model(task)
@@ -168,8 +217,8 @@ class RewardService:
             if (task, version, episode_id) in self._unusable or done >= self.config.annotate_batch:
                 continue
             steps = self.nes.fetch_episode(episode_id).steps
-            if not set(keys) <= set(steps.observations):
-                self._unusable.add((task, version, episode_id))
+            if not set(keys) <= set(steps.observations) or shape_problem(model.config, steps.observations):
+                self._unusable.add((task, version, episode_id))  # another env's episode, or one without a stream
                 continue
             values = predict_rewards(model, {k: steps.observations[k] for k in keys})
             status = self.nes.record(RewardAnnotation(episode_id, task, version, values, created_time_ns=time.time_ns()))
@@ -198,6 +247,10 @@ class RewardService:
             except NesError as e:  # storage away or refusing: try again next round
                 self.stats["nes_errors"] += 1
                 log.warning("reward: %s: %s", task, e)
+            except LayoutError as e:  # episodes of an env this variant cannot read arrived after the start
+                self.stats["layout_errors"] += 1
+                if self.stats["layout_errors"] == 1 or self.stats["layout_errors"] % 100 == 0:
+                    log.error("reward: %s", e)
         return busy
 
     def run(self, stop: threading.Event) -> None:

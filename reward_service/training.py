@@ -215,7 +215,7 @@ def train_reward_model(
     val_examples = [x for x in all_examples if x.episode_id in val_ids_set]
     keys = config.input_keys
     model = build_reward_model(config)
-    fit_input_normalization(model, _unique_vectors(train_examples, keys))
+    fit_input_normalization(model, _unique_vectors(train_examples, keys, config.vector_keys))
     optimizer = torch.optim.AdamW(model.parameters(), lr=train_config.learning_rate, weight_decay=train_config.weight_decay)
     batcher = SketchBatcher(train_examples, keys, train_config.episodes_per_batch, train_config.frames_per_episode, seed)
     report = TrainReport(steps, train_ids, val_ids, len(train_examples), len(val_examples))
@@ -246,12 +246,13 @@ def train_reward_model(
     return model, report
 
 
-def _unique_vectors(examples: Sequence[RewardExample], keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+def _unique_vectors(examples: Sequence[RewardExample], keys: tuple[str, ...],
+                    vector_keys: tuple[str, ...] = ("proprio", "privileged")) -> dict[str, np.ndarray]:
     """Vector streams of the distinct training episodes, stacked (N, D), for input standardisation."""
     seen: dict[str, RewardExample] = {}
     for ex in examples:
         seen.setdefault(ex.episode_id, ex)
-    vector_keys = [k for k in keys if k in ("proprio", "privileged")]
+    vector_keys = [k for k in keys if k in vector_keys]
     return {k: np.concatenate([np.asarray(ex.observations[k]) for ex in seen.values()]) for k in vector_keys}
 
 

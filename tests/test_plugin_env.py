@@ -2,7 +2,8 @@
 (from gymnasium[mujoco]) run by an `online:` actor, and the online learner reading the env's specs
 from NES. From the store alone: the episodes carry the env's specs and 25 Hz control period, the
 learner's versions rise and the `online:` actor's return improves over its random start; the oracle
-sketcher and the D4PG learner refuse the task in one line."""
+sketcher refuses the task in one line (it needs a progress measure; the D4PG learner and the reward
+service run it: tests/test_plugin_d4pg_loop.py)."""
 
 from __future__ import annotations
 
@@ -101,17 +102,12 @@ def test_plugin_env_online_actor_return_improves(tmp_path):
                         "'evaluation' GROUP BY condition")
         assert stored == [("default", 10)], stored
 
-        # what needs the cage's layouts or progress measure says so in one line (the three at once)
-        refusals = {"needs a task with a progress measure": ("oracle-sketch", "--task", ENV, "--annotators", "1"),
-                    "the D4PG learner runs the cage's tasks only": ("learner", "--task", ENV, "--policy-name", "d4pg"),
-                    "learns rewards of the cage's tasks only": ("reward", "--tasks", ENV, "--model-dir", str(tmp_path))}
-        running = {fragment: subprocess.Popen([*FLYWHEEL, *argv, "--namespace", c.namespace, "--connect", c.endpoint],
-                                              cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                              env={**os.environ, "MUJOCO_GL": "egl"})
-                   for fragment, argv in refusals.items()}
-        for fragment, proc in running.items():
-            _, err = proc.communicate(timeout=120)
-            assert proc.returncode == 2 and fragment in err and len(err.strip().splitlines()) == 1, err[-2000:]
-            assert "streams state[4], 1 actions" in err or "progress" in fragment, err
+        # what needs the cage's progress measure says so in one line
+        oracle = subprocess.run([*FLYWHEEL, "oracle-sketch", "--task", ENV, "--annotators", "1", "--namespace",
+                                 c.namespace, "--connect", c.endpoint], cwd=ROOT, capture_output=True, text=True,
+                                timeout=120, env={**os.environ, "MUJOCO_GL": "egl"})
+        err = oracle.stderr
+        assert oracle.returncode == 2 and "needs a task with a progress measure" in err, err[-2000:]
+        assert len(err.strip().splitlines()) == 1, err[-2000:]
     finally:
         c.stop_all()

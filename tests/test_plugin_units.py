@@ -224,9 +224,11 @@ def test_plugin_env_by_module_callable_with_kwargs(user_code):
 
 def test_plugin_actor_config_refuses_what_only_the_cage_has():
     bus = BusConfig(connect=("tcp/127.0.0.1:7447",))
-    for policy in ("expert", "random_watcher", "agent:x", "intervene:x"):
+    for policy in ("expert", "random_watcher", "intervene:x"):
         with pytest.raises(ValueError, match="runs in the cage only"):
             ActorConfig(bus=bus, env=ENV, task="p", policy=policy)
+    for policy in ("agent:x", "file:p.safetensors", "online:x"):  # D4PG's networks read any env's streams
+        assert ActorConfig(bus=bus, env=ENV, task="p", policy=policy).policy == policy
     with pytest.raises(ValueError, match="for a Gymnasium env"):
         ActorConfig(bus=bus, control_period_s=0.05)
     assert ActorConfig(bus=bus, env=ENV, task="p", policy="online:p", control_period_s=0.05).env == ENV
@@ -325,6 +327,25 @@ def test_plugin_env_in_flywheel_up_toml_plans_env_actors_and_the_online_learner(
     assert actor[actor.index("--env") + 1] == ENV and actor[actor.index("--policy") + 1] == f"online:{ENV}"
     with pytest.raises(ValueError, match="turn off"):
         config_from_toml(f'env = "{ENV}"\n[[actors]]\npolicy = "online"\n')
+    # the paper's loop on the env: people's sketches (no oracle), the reward service, D4PG, agent actors
+    d4pg = config_from_toml(textwrap.dedent(f"""
+        env = "{ENV}"
+        [sketcher]
+        enabled = false
+        [[actors]]
+        policy = "agent"
+        episodes = "forever"
+    """))
+    specs = {s.name: s.argv for s in plan(d4pg, tmp_path)}
+    assert set(specs) == {"storage", "reward", "learner", "actor-0"}
+    assert specs["reward"][:3] == ("reward", "--tasks", ENV)
+    learner = specs["learner"]
+    assert learner[:5] == ("learner", "--policy-name", ENV, "--task", ENV)
+    assert learner[learner.index("--reward-source") + 1] == f"annotation:{ENV}:latest"
+    actor = specs["actor-0"]
+    assert actor[actor.index("--env") + 1] == ENV and actor[actor.index("--policy") + 1] == f"agent:{ENV}"
+    with pytest.raises(ValueError, match="not 'intervene'"):
+        config_from_toml(f'env = "{ENV}"\n[sketcher]\nenabled = false\n[[actors]]\npolicy = "intervene"\n')
     with pytest.raises(ValueError, match="not 'expert'"):
         config_from_toml(f'env = "{ENV}"\n[sketcher]\nenabled = false\n[reward]\nenabled = false\n'
                          '[learner]\nkind = "online"\n[[actors]]\npolicy = "expert"\n')

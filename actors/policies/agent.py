@@ -8,8 +8,14 @@ rejected payload is logged and counted, and the actor keeps its current policy. 
 effect at the next `reset`, never inside an episode, and only if their version is newer.
 Until the first weights arrive the agent holds still (zero action), as version 0.
 
+Any env: the network reads the streams its config names (the cage's proprio and privileged, or another
+env's recorded 1-D streams, `AgentConfig.streams`: a plain Box observation is the stream "state") and acts
+in [-1, 1]; its actions are scaled to the bounds the config carries, which must be the env's
+(`learner.d4pg.config.to_env_actions`; the cage's [-1, 1] leaves them as they are). Received weights whose
+streams, widths, action width or bounds are not the env's are refused, as any other bad payload.
+
 `exploration_noise` sigma > 0 adds N(0, sigma^2) to every action the network takes (not to the
-actions it holds at 0), clipped to [-1, 1]: D4PG's Gaussian exploration, for collecting agent data
+actions it holds at 0), clipped to [-1, 1] (before the scaling to the env's bounds): D4PG's Gaussian exploration, for collecting agent data
 to put back into the store. The noise is drawn from a generator seeded by the episode's seed at each
 reset, so an episode is reproducible from (seed, policy version, sigma). Sigma 0 (the default) acts
 exactly as the learner's policy, as `flywheel eval` needs.
@@ -28,7 +34,9 @@ import numpy as np
 import torch
 import zenoh
 
+from actors.runner import observation_streams
 from wire import codec
+from learner.d4pg.config import to_env_actions
 from learner.d4pg.networks import Policy
 from learner.d4pg.weights import policy_from_safetensors
 from wire.bus import sender_problem
@@ -150,15 +158,27 @@ class AgentPolicy:
         return policy_from_weights(weights)
 
     def _check_fits(self, net, spec: EnvSpec) -> None:
-        """The D4PG policy's inputs and action width are the env's (a sender's config is its own word)."""
+        """The D4PG policy's input streams and widths, action width and action bounds are the env's (a
+        sender's config is its own word)."""
         c = net.config
         problems = [] if c.action_dim == spec.action_dim else [f"action_dim {c.action_dim} != the env's {spec.action_dim}"]
-        for key, width in (("proprio", c.proprio_dim), ("privileged", c.privileged_dim)):
-            if key in c.input_keys and spec.observations.get(key) != (width,):
-                problems.append(f"{key} of {width} values != the env's {spec.observations.get(key)}")
-        problems += [f"no camera {k!r} in the env" for k in c.input_keys if k not in spec.observations]
+        vectors = dict(c.vector_widths)
+        for key, width in vectors.items():
+            if spec.observations.get(key) != (width,):
+                shape = spec.observations.get(key)
+                problems.append(f"{key} of {width} values != the env's "
+                                f"{'no such stream' if shape is None else list(shape)}")
+        problems += [f"no camera {k!r} in the env" for k in c.input_keys if k not in vectors and k not in spec.observations]
+        if not problems:
+            env_low = spec.action_low or (-1.0,) * spec.action_dim
+            env_high = spec.action_high or (1.0,) * spec.action_dim
+            low, high = c.action_bounds()
+            if not (np.allclose(low, env_low, rtol=1e-6, atol=1e-6) and np.allclose(high, env_high, rtol=1e-6, atol=1e-6)):
+                problems.append(f"actions in [{', '.join(f'{v:g}' for v in low)}] .. [{', '.join(f'{v:g}' for v in high)}] "
+                                f"!= the env's [{', '.join(f'{v:g}' for v in env_low)}] .. "
+                                f"[{', '.join(f'{v:g}' for v in env_high)}]")
         if problems:
-            raise WeightsError("policy does not fit this actor's env: " + "; ".join(problems))
+            raise WeightsError("policy does not fit this actor's env: " + "; ".join(problems)[:1000])
 
     def _checked(self, action: np.ndarray) -> np.ndarray:
         """The network's action if it is finite and of the env's width; else a zero action (counted, logged)."""
@@ -213,17 +233,23 @@ class AgentPolicy:
         self._state = []
         self._noise = np.random.default_rng(seed)
 
-    def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+    def act(self, observation) -> np.ndarray:
+        """The network's action for `observation` (the env's: a dict of streams, or a plain Box's array),
+        scaled from [-1, 1] to the bounds of its config (the env's, checked); zeros before any weights."""
         if self._net is None:
-            return np.zeros(7, np.float32)
+            width = self.env_spec.action_dim if self.env_spec is not None else 7
+            if self.env_spec is None or not self.env_spec.action_low:
+                return np.zeros(width, np.float32)
+            return to_env_actions(np.zeros(width, np.float32), self.env_spec.action_low, self.env_spec.action_high)
+        streams = observation_streams(observation)
         with torch.no_grad():
-            obs = {k: torch.from_numpy(np.array(observation[k])).unsqueeze(0) for k in self._net.config.input_keys}
+            obs = {k: torch.from_numpy(np.array(streams[k])).unsqueeze(0) for k in self._net.config.input_keys}
             action, self._state = self._net.step(obs, self._state)
         action = self._checked(action[0].numpy().astype(np.float32))
         if self.exploration_noise:
             noise = self._noise.normal(0.0, self.exploration_noise, action.shape) * self._net.keep.numpy()
             action = np.clip(action + noise, -1.0, 1.0).astype(np.float32)
-        return action
+        return to_env_actions(action, *self._net.config.action_bounds())
 
     def close(self) -> None:
         if self._sub is not None:

@@ -10,8 +10,11 @@ every checkpoint so that a checkpoint alone is enough to resume.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+import re
+from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass
+
+import numpy as np
 
 VARIANTS = ("state", "pixel")
 """Observation variants: proprio + privileged object state (fast on CPU), or cameras + proprio."""
@@ -32,6 +35,91 @@ OBJECT_POSITIONS = (slice(0, 3), slice(13, 16), slice(26, 29))
 """Red, green and blue object positions within privileged (PRIVILEGED_LAYOUT "<object>_pos")."""
 
 
+IMAGE_KINDS = ("camera", "depth", "segmentation")
+"""Stream kinds that are images (`wire.messages.StreamSpec.kind`): never part of a state vector."""
+STREAM_NAME_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+"""What a stream's name may be (`wire.messages.IDENTIFIER_RE`; not imported: configs travel without the wire)."""
+MAX_STREAMS = 64
+"""Vector streams a config may name (a peer's config is checked before any network is built)."""
+MAX_STREAM_WIDTH = 65_536
+"""Values one vector stream may hold."""
+MAX_ACTION_BOUND = 1e9
+"""Largest action bound a config may carry (an env's bounds are finite; this keeps a peer's config sane)."""
+
+
+def check_vector_streams(streams: object) -> tuple[tuple[str, int], ...]:
+    """`streams` as ((name, width), ...): distinct stream names, each width a whole number in
+    [1, MAX_STREAM_WIDTH], at most MAX_STREAMS of them; ValueError otherwise (a config also arrives from
+    peers, in weights)."""
+    if isinstance(streams, (str, bytes)) or not isinstance(streams, (list, tuple)) or len(streams) > MAX_STREAMS:
+        raise ValueError(f"streams must be a list of at most {MAX_STREAMS} [name, width] pairs, got {streams!r}"[:200])
+    out = []
+    for pair in streams:
+        if not isinstance(pair, (list, tuple)) or len(pair) != 2 or not isinstance(pair[0], str) \
+                or not STREAM_NAME_RE.match(pair[0]):
+            raise ValueError(f"streams entries must be [name, width] pairs of a stream name, got {pair!r}"[:200])
+        width = pair[1]
+        if isinstance(width, bool) or not isinstance(width, int) or not 1 <= width <= MAX_STREAM_WIDTH:
+            raise ValueError(f"stream {pair[0]!r}: width must be an integer in [1, {MAX_STREAM_WIDTH}], got {width!r}"[:200])
+        out.append((pair[0], int(width)))
+    names = [n for n, _ in out]
+    if len(set(names)) != len(names):
+        raise ValueError(f"streams must name each stream once, got {names}"[:200])
+    return tuple(out)
+
+
+def check_action_bounds(low: object, high: object, action_dim: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """(low, high) as tuples of floats: both empty ([-1, 1], the cage's), or action_dim finite numbers each,
+    |v| <= MAX_ACTION_BOUND, low < high; ValueError otherwise."""
+    values = []
+    for name, bounds in (("action_low", low), ("action_high", high)):
+        if not isinstance(bounds, (list, tuple)) or len(bounds) not in (0, action_dim) or any(
+                isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
+                or abs(v) > MAX_ACTION_BOUND for v in bounds):
+            raise ValueError(f"{name} must be empty or {action_dim} finite numbers, got {bounds!r}"[:200])
+        values.append(tuple(float(v) for v in bounds))
+    if len(values[0]) != len(values[1]):
+        raise ValueError("action_low and action_high must be given together")
+    if any(lo >= hi for lo, hi in zip(*values)):
+        raise ValueError(f"each action_low must be below its action_high, got {values[0]} and {values[1]}"[:200])
+    return values[0], values[1]
+
+
+def vector_streams_of(specs: Iterable) -> tuple[tuple[str, int], ...]:
+    """(name, width) of every 1-D stream that is not an image, in the order recorded (`wire.messages.StreamSpec`s,
+    as an episode's start declares them): the state input of an env the learner knows nothing else about."""
+    return tuple((s.name, int(s.shape[0])) for s in specs if s.kind not in IMAGE_KINDS and len(s.shape) == 1)
+
+
+def is_cage_layout(vectors: Iterable[tuple[str, int]], proprio_dim: int = 24, privileged_dim: int = 60) -> bool:
+    """True if the recorded vector streams hold the cage's proprio[proprio_dim] and privileged[privileged_dim]
+    (then a config reads them as it always has: no `streams`)."""
+    widths = dict(vectors)
+    return widths.get("proprio") == proprio_dim and widths.get("privileged") == privileged_dim
+
+
+def _is_unit(low, high) -> bool:
+    return all(v == -1 for v in low) and all(v == 1 for v in high)
+
+
+def unit_actions(actions: np.ndarray, low, high) -> np.ndarray:
+    """Actions in the env's units (..., A) -> [-1, 1] by the bounds low, high (A,) each; float32, clipped;
+    unchanged where the bounds are [-1, 1] (the cage's)."""
+    if _is_unit(low, high):
+        return actions
+    lo, hi = np.asarray(low, np.float32), np.asarray(high, np.float32)
+    return np.clip(2.0 * (np.asarray(actions, np.float32) - lo) / (hi - lo) - 1.0, -1.0, 1.0).astype(np.float32)
+
+
+def to_env_actions(unit: np.ndarray, low, high) -> np.ndarray:
+    """The policy's actions in [-1, 1] (..., A) -> [low, high] per dimension, float32; `unit` itself where the
+    bounds are [-1, 1] (the cage's)."""
+    if _is_unit(low, high):
+        return unit
+    lo, hi = np.asarray(low, np.float32), np.asarray(high, np.float32)
+    return (lo + (np.asarray(unit, np.float32) + 1.0) * 0.5 * (hi - lo)).astype(np.float32)
+
+
 def check_camera_encoder(cameras: tuple[str, ...], resnet_channels: tuple[int, ...]) -> None:
     """The settings of `learner.encoders.CameraEncoder` every pixel network shares; ValueError if wrong."""
     if not cameras or len(set(cameras)) != len(cameras):
@@ -49,7 +137,8 @@ class AgentConfig:
     """Everything needed to rebuild a D4PG-like learner."""
 
     variant: str = "state"
-    """"state" (proprio + privileged, MLP embedding) or "pixel" (cameras + proprio, ResNet + keypoints)."""
+    """"state" (proprio + privileged, or the `streams` of another env; MLP embedding) or "pixel" (cameras +
+    proprio, ResNet + keypoints; the cage only)."""
     recurrent: bool = True
     """Actor and critic with two layer-normalised LSTMs (paper); False: a feed-forward core of the same width."""
     distributional: bool = True
@@ -79,7 +168,7 @@ class AgentConfig:
     critic_loss: str = "huber"
     """TD loss of the scalar critic: "huber" (delta 1) or "mse"; unused by the distributional critic."""
     action_dim: int = 7
-    """Action width: 6 Cartesian velocities + gripper, each in [-1, 1]."""
+    """Action width: 6 Cartesian velocities + gripper, each in [-1, 1] (the cage's); another env's, its own."""
     proprio_dim: int = 24
     """Length of the "proprio" observation."""
     privileged_dim: int = 60
@@ -142,9 +231,24 @@ class AgentConfig:
     """0: PyTorch's default initialisation of the policy's last linear layer. > 0: its weights drawn
     from U(-s, s) and its bias 0, so that the first actions are near 0 (Acme D4PG's near-zero policy
     head): |a_i| <= s * sum_j |x_j| of the core's output x."""
+    streams: tuple[tuple[str, int], ...] = ()
+    """State variant of another env (`flywheel actor --env`): the 1-D streams (name, width) whose values,
+    concatenated in this order, are the input vector, as the task's stored episodes record them
+    (`vector_streams_of`). (): the cage's proprio[proprio_dim] + privileged[privileged_dim]."""
+    action_low: tuple[float, ...] = ()
+    """The env's lowest value of each action dimension, as its episodes record it. The networks act and learn
+    in [-1, 1]; the learner scales stored actions into it (`unit_actions`) and actors scale the policy's tanh
+    output back to [action_low, action_high] (`to_env_actions`). (): [-1, 1], the cage's (nothing scaled)."""
+    action_high: tuple[float, ...] = ()
+    """The env's highest value of each action dimension, as `action_low`."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "cameras", tuple(self.cameras))
+        object.__setattr__(self, "streams", check_vector_streams(self.streams))
+        if isinstance(self.action_dim, int) and not isinstance(self.action_dim, bool) and self.action_dim >= 1:
+            low, high = check_action_bounds(self.action_low, self.action_high, self.action_dim)
+            object.__setattr__(self, "action_low", low)
+            object.__setattr__(self, "action_high", high)
         if not isinstance(self.resnet_channels, (list, tuple)) or len(self.resnet_channels) > 8:
             raise ValueError(f"resnet_channels must be at most 8 stages, got {self.resnet_channels!r}"[:200])
         object.__setattr__(self, "resnet_channels", tuple(int(c) for c in self.resnet_channels))
@@ -160,6 +264,12 @@ class AgentConfig:
             raise ValueError(f"critic_loss must be one of {CRITIC_LOSSES}, got {self.critic_loss!r}")
         if self.variant == "pixel":
             check_camera_encoder(self.cameras, self.resnet_channels)
+        if self.streams and self.variant != "state":
+            raise ValueError("streams are the state variant's input; the pixel variant reads the cage's cameras "
+                             "and proprio only")
+        if self.streams and self.state_inputs != "raw":
+            raise ValueError("state_inputs 'relative' reads the cage's proprio and privileged layouts; "
+                             "another env's streams are read raw")
         if self.num_atoms < 2:
             raise ValueError(f"num_atoms must be >= 2, got {self.num_atoms}")
         if not (math.isfinite(self.v_min) and math.isfinite(self.v_max) and self.v_min < self.v_max):
@@ -203,6 +313,8 @@ class AgentConfig:
     @property
     def state_dim(self) -> int:
         """Length of the state variant's input vector."""
+        if self.streams:
+            return sum(width for _, width in self.streams)
         if self.state_inputs == "relative":
             wrench = WRIST_WRENCH.stop - WRIST_WRENCH.start
             return self.proprio_dim - wrench + self.privileged_dim + 3 * len(OBJECT_POSITIONS)
@@ -212,15 +324,40 @@ class AgentConfig:
     def input_keys(self) -> tuple[str, ...]:
         """The observation streams the networks read."""
         if self.variant == "state":
-            return ("proprio", "privileged")
+            return tuple(name for name, _ in self.streams) or ("proprio", "privileged")
         return (*self.cameras, "proprio")
 
+    @property
+    def vector_widths(self) -> tuple[tuple[str, int], ...]:
+        """(stream, width) of every vector stream the networks read, in order: what an env must give."""
+        if self.streams:
+            return self.streams
+        if self.variant == "state":
+            return (("proprio", self.proprio_dim), ("privileged", self.privileged_dim))
+        return (("proprio", self.proprio_dim),)
+
+    def action_bounds(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """(low, high) of each action dimension in the env's units; [-1, 1] where the config carries none."""
+        if self.action_low:
+            return self.action_low, self.action_high
+        return (-1.0,) * self.action_dim, (1.0,) * self.action_dim
+
     def to_json_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        """The fields as JSON; `streams`, `action_low` and `action_high` only when set, so that a cage config
+        reads exactly as before they existed (and older readers still take it)."""
+        d = {k: [list(p) for p in v] if k == "streams" else list(v) if isinstance(v, tuple) else v
+             for k, v in asdict(self).items()}
+        for name in ("streams", "action_low", "action_high"):
+            if not d[name]:
+                del d[name]
+        return d
 
     @classmethod
     def from_json_dict(cls, d: Mapping) -> AgentConfig:
         unknown = set(d) - set(cls.__dataclass_fields__)
         if unknown:
             raise ValueError(f"unknown agent config fields {sorted(unknown)}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        try:
+            return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        except TypeError as e:  # a value of the wrong kind (a string where a number belongs)
+            raise ValueError(f"bad agent config: {e}"[:300]) from None

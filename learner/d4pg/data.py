@@ -11,17 +11,19 @@ from __future__ import annotations
 
 import numpy as np
 
+from learner.d4pg.config import unit_actions
 from wire.messages import TrainingBatch
 
 
-def to_learner_batch(batch: TrainingBatch) -> dict:
-    """observation (B, L, ...), action (B, L, A), reward/discount/mask (B, L), aligned to actions."""
+def to_learner_batch(batch: TrainingBatch, action_low=(), action_high=()) -> dict:
+    """observation (B, L, ...), action (B, L, A), reward/discount/mask (B, L), aligned to actions. With
+    the env's action bounds (A,) each, actions are scaled from them into [-1, 1] (`unit_actions`)."""
     shift = lambda a: np.concatenate([a[:, 1:], np.zeros_like(a[:, :1])], axis=1)  # noqa: E731
     mask = shift(batch.mask).astype(np.float32)
     return {
         # copies: the wire's arrays are read-only views of the received bytes, which torch will not wrap
         "observation": {k: np.array(v) for k, v in batch.observations.items()},
-        "action": np.array(batch.action),
+        "action": np.array(unit_actions(batch.action, action_low, action_high)),
         "reward": shift(batch.reward) * mask,
         "discount": shift(batch.discount) * mask + (1 - mask),  # padding never terminates
         "mask": mask,

@@ -15,7 +15,10 @@ def add_parser(subparsers) -> None:
     p = subparsers.add_parser("learner", help="run the learner: fixed-ratio batches from NES, D4PG updates, "
                                               "weights broadcast to actors")
     p.add_argument("--policy-name", default="lift_green", help="actors run it as --policy agent:<name>")
-    p.add_argument("--task", default="lift_green", help="target task (its share of every batch)")
+    p.add_argument("--task", default="lift_green",
+                   help="target task (its share of every batch): the cage's, or the task of any other env's episodes "
+                        "in NES (`flywheel actor --env`): the inputs are then every value of its 1-D streams, the "
+                        "actions its recorded width and bounds, read from its first stored episode")
     p.add_argument("--reward-source", default="env", help="env | sketch:<annotator|any> | annotation:<task>:<version|latest>")
     p.add_argument("--task-share", type=float, default=0.25)
     p.add_argument("--checkpoint-dir", default="data/learner")
@@ -74,31 +77,82 @@ def loss_line(step: int, metrics: dict[str, float]) -> str:
     return f"learner: step {step} " + " ".join(f"{k}={float(v):.4g}" for k, v in sorted(metrics.items()))
 
 
-def refuse_other_layouts(session, config) -> None:
-    """UserError if the task's stored episodes come from an env other than the cage (`flywheel actor --env`):
-    the D4PG networks read the cage's proprio and privileged vectors (or its cameras) and 7 actions. Nothing
-    is refused while NES holds no episode of the task or does not answer (the learner then waits as ever)."""
+def agent_for_spec(agent, start):
+    """The `AgentConfig` whose networks fit a task's recorded spec (the `EpisodeStart` of its first stored
+    episode), and the "all of NES" filter its batches draw the rest from.
+
+    The cage's layout (proprio[proprio_dim] and privileged[privileged_dim], 7 actions in [-1, 1]): `agent`
+    itself and every episode. Another env's (`flywheel actor --env`): the state variant on every value of its
+    1-D non-image streams in the order recorded, its action width, and its bounds when they are not [-1, 1];
+    only that env's episodes. UserError, in one line, for what reads the cage's layouts alone: the pixel
+    variant and relative state inputs."""
+    from dataclasses import replace
+
+    from learner.d4pg.config import is_cage_layout, vector_streams_of
+    from wire.specs import describe
+
+    vectors = vector_streams_of(start.streams)
+    low, high = (tuple(float(v) for v in b) for b in start.action_bounds())
+    unit = all(v == -1 for v in low) and all(v == 1 for v in high)
+    if is_cage_layout(vectors, agent.proprio_dim, agent.privileged_dim) and start.action_dim == agent.action_dim \
+            and unit:
+        return agent, "complete"
+    theirs = f"task {start.task}: its episodes record {describe(start)}, not the cage's proprio[24], privileged[60] and 7 actions"
+    if agent.variant != "state":
+        raise UserError(f"{theirs}; the pixel variant reads the cage's cameras and proprio only (another env's task "
+                        "trains the state variant on its recorded streams)")
+    if agent.state_inputs != "raw":
+        raise UserError(f"{theirs}; --state-inputs relative reads the cage's proprio and privileged layouts only "
+                        "(leave it out: another env's streams are read raw)")
+    if not vectors:
+        raise UserError(f"{theirs}; the D4PG state variant needs at least one 1-D stream that is not an image")
+    try:
+        fitted = replace(agent, streams=vectors, action_dim=start.action_dim, action_low=() if unit else low,
+                         action_high=() if unit else high)
+    except ValueError as e:
+        raise UserError(f"{theirs}; {e}") from None
+    return fitted, f"env_name = '{start.env_name}' AND complete"
+
+
+def config_for_task(session, config, stop):
+    """`config` with the networks the task's recorded spec asks for (`agent_for_spec`), read from the task's
+    first stored episode. A cage task with no stored episode yet (or storage not answering) keeps the cage's
+    networks and waits for batches as ever; another env's task waits for its first episode (None if stopped
+    first)."""
+    from dataclasses import replace
+
+    from actors.cage import TASKS as CAGE_TASKS  # the cage's task names (a task of its own needs no stored spec)
     from wire.keys import Keys
     from wire.nes import NesClient, NesError
-    from wire.specs import first_episode_start, layout_problem
+    from wire.specs import first_episode_start, wait_for_first_episode_start
 
-    agent = config.agent
-    vectors = {"proprio": agent.proprio_dim}
-    if agent.variant == "state":
-        vectors["privileged"] = agent.privileged_dim
+    nes = NesClient(session, Keys(config.bus.namespace), timeout_s=5.0)
     try:
-        start = first_episode_start(NesClient(session, Keys(config.bus.namespace), timeout_s=5.0), config.task)
+        start = first_episode_start(nes, config.task)
     except NesError:
-        return
-    problem = start and layout_problem(start, vectors, agent.action_dim)
-    if problem:
-        raise UserError(f"task {config.task}: {problem}; the D4PG learner runs the cage's tasks only, another env's "
-                        f"with `flywheel online serve --task {config.task}` (docs/PLUGINS.md)")
+        start = None
+    if start is None:
+        if config.task in CAGE_TASKS:
+            return config
+        print(f"learner: waiting for the first stored episode of {config.task} (its recorded streams and actions "
+              "set the networks' inputs)", flush=True)
+        start = wait_for_first_episode_start(nes, config.task, stop)
+        if start is None:
+            return None
+    agent, all_filter = agent_for_spec(config.agent, start)
+    if agent is config.agent:
+        return config
+    low, high = agent.action_bounds()
+    print(f"learner: {config.task} from episode {start.episode_id}: inputs "
+          f"{', '.join(f'{n}[{w}]' for n, w in agent.streams)}, {agent.action_dim} actions in "
+          f"[{', '.join(f'{v:g}' for v in low)}] .. [{', '.join(f'{v:g}' for v in high)}] (the policy's tanh output "
+          f"scaled to them), batches from env {start.env_name}", flush=True)
+    return replace(config, agent=agent, all_filter=all_filter)
 
 
 def main(args: argparse.Namespace) -> int:
     from learner.rate_limiter import RateLimit
-    from learner.d4pg.service import LearnerConfig, LearnerService  # torch: only when the learner runs
+    from learner.d4pg.service import CheckpointMismatch, LearnerConfig, LearnerService  # torch: only when it runs
 
     from storage_service.sampler import REWARD_SOURCE_RE  # what storage will accept, checked before the bus opens
 
@@ -119,8 +173,13 @@ def main(args: argparse.Namespace) -> int:
         return 2
     stop = stop_event_on_signals()
     with open_session(config.bus, stop=stop) as session:
-        refuse_other_layouts(session, config)
-        service = LearnerService(config, session)
+        config = config_for_task(session, config, stop)
+        if config is None:
+            return 0
+        try:
+            service = LearnerService(config, session)
+        except CheckpointMismatch as e:
+            raise UserError(str(e)) from None
         print(f"learner: run {service.learner.run_id} at step {service.learner.steps}, policy {config.policy_name}",
               flush=True)
         bar = progress_bar(config.max_steps, "learner", "update", initial=service.learner.steps)

@@ -1,11 +1,12 @@
 """Actor and critic networks of the batch-RL agent (Sec. III, "Agent network architecture", Fig. 7).
 
-Features. State variant (ours, for fast CPU runs): proprio and privileged object state concatenated,
-through linear -> layer norm -> tanh. Pixel variant (paper): every camera through its own residual
+Features. State variant (ours, for fast CPU runs): proprio and privileged object state concatenated
+(another env's: its recorded 1-D streams, `AgentConfig.streams`), through linear -> layer norm -> tanh. Pixel variant (paper): every camera through its own residual
 network and a spatial-softmax keypoint layer (64 (x, y) keypoints, U[-0.1, 0.1] noise on the logits in
 training mode only), concatenated with the proprio embedding (linear -> layer norm -> tanh).
 
-Actor: features -> torso (linear + ReLU) -> core -> linear -> tanh, 7 actions in [-1, 1].
+Actor: features -> torso (linear + ReLU) -> core -> linear -> tanh, 7 actions in [-1, 1] (another env's
+action_dim, in [-1, 1] too: actors scale them to the env's bounds, `learner.d4pg.config.to_env_actions`).
 Critic: linear(features) and linear(action) concatenated -> torso (linear + ReLU) -> core -> K logits
 (distributional) or 1 value (scalar).
 
@@ -40,6 +41,12 @@ LSTMState = list[tuple[torch.Tensor, torch.Tensor]]
 """Per layer (h, c), each (B, core_dim); an empty list is the zero state."""
 
 
+def streams_vector(obs: Mapping[str, torch.Tensor], streams: tuple[tuple[str, int], ...]) -> torch.Tensor:
+    """The named streams' (..., width) values concatenated in order -> (..., sum of widths) float32: the state
+    variant's input vector of another env (`AgentConfig.streams`)."""
+    return torch.cat([obs[name].to(torch.float32) for name, _ in streams], dim=-1)
+
+
 def state_vector(proprio: torch.Tensor, privileged: torch.Tensor, state_inputs: str) -> torch.Tensor:
     """(..., proprio_dim), (..., privileged_dim) -> (..., state_dim) float32 input of the state variant."""
     proprio, privileged = proprio.to(torch.float32), privileged.to(torch.float32)
@@ -72,8 +79,12 @@ class ObservationEncoder(nn.Module):
         self.feature_dim = config.embed_dim + 2 * config.keypoints * len(self.cameras)
 
     def forward(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        b, t = obs["proprio"].shape[:2]
-        if self.config.variant == "state":
+        b, t = obs[self.config.input_keys[-1]].shape[:2]
+        if self.config.streams:
+            vector = streams_vector(obs, self.config.streams)
+            if self.config.normalise_inputs:
+                vector = (vector - self.vector_mean) / self.vector_std
+        elif self.config.variant == "state":
             vector = state_vector(obs["proprio"], obs["privileged"], self.config.state_inputs)
             if self.config.normalise_inputs:
                 vector = (vector - self.vector_mean) / self.vector_std

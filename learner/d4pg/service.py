@@ -67,6 +67,9 @@ class LearnerConfig:
     """After max_steps, keep answering actors with the last weights until stopped (no more updates)."""
     rate_limit: RateLimit | None = None
     """Online runs: at most `samples_per_insert` trained rows per step durable in NES (learner/rate_limiter.py)."""
+    all_filter: str = "complete"
+    """"All of NES" the rest of each batch comes from (SQL over `episodes`); another env's learner narrows it
+    to that env's episodes (`learner.d4pg.main.agent_for_spec`), whose streams its networks read."""
 
     def __post_init__(self) -> None:
         check_identifier("policy_name", self.policy_name)
@@ -76,16 +79,31 @@ class LearnerConfig:
         if self.publish_every < 1 or self.prefetch < 1 or not 0 <= self.task_share <= 1:
             raise ValueError("publish_every and prefetch must be >= 1, task_share in [0, 1]")
 
-    def sampler(self) -> dict:
-        return {
+    def sampler(self, agent: AgentConfig | None = None) -> dict:
+        """The batch request for `agent`'s networks (default `self.agent`; a resumed run's, its checkpoint's):
+        the streams they read."""
+        agent = agent or self.agent
+        request = {
             "task_filter": f"task = '{self.task}' AND complete",
             "task_share": self.task_share,
-            "batch_size": self.agent.batch_size,
-            "sequence_length": self.agent.sequence_length,
+            "batch_size": agent.batch_size,
+            "sequence_length": agent.sequence_length,
             "reward_source": self.reward_source,
-            "streams": list(self.agent.input_keys),
+            "streams": list(agent.input_keys),
             "seed": self.seed,
         }
+        if self.all_filter != "complete":
+            request["all_filter"] = self.all_filter
+        return request
+
+
+class CheckpointMismatch(ValueError):
+    """The checkpoint directory holds a run whose networks read other inputs than the task's episodes give."""
+
+
+def layout_of(agent: AgentConfig) -> tuple:
+    """What a run's networks take and give: input streams and widths, action width and bounds."""
+    return (agent.variant, agent.vector_widths, agent.action_dim, agent.action_bounds())
 
 
 class LearnerService:
@@ -100,6 +118,13 @@ class LearnerService:
             log.info("learner: new run %s", self.learner.run_id)
         else:
             log.info("learner: resumed run %s at step %d", self.learner.run_id, self.learner.steps)
+            if layout_of(self.learner.config) != layout_of(config.agent):
+                c = self.learner.config
+                raise CheckpointMismatch(
+                    f"{config.checkpoint_dir} holds run {self.learner.run_id}, whose networks read "
+                    f"{', '.join(f'{n}[{w}]' for n, w in c.vector_widths)} and act with {c.action_dim} actions, "
+                    f"not this task's {', '.join(f'{n}[{w}]' for n, w in config.agent.vector_widths)} and "
+                    f"{config.agent.action_dim}; give another --checkpoint-dir")
         self.metrics: dict[str, float] = {}
         self.published = 0
         self._published_step: int | None = None  # the learner step of the last broadcast
@@ -109,7 +134,7 @@ class LearnerService:
         self._status = session.declare_queryable(self.keys.status("learner", config.learner_id), self._on_status)
         self._token = session.liveliness().declare_token(self.keys.alive("learner", config.learner_id))
         self.nes = NesClient(session, self.keys, timeout_s=5.0)
-        self.stream = BatchStream(session, self.keys, config.sampler(), prefetch=config.prefetch, timeout_s=10.0)
+        self.stream = BatchStream(session, self.keys, config.sampler(self.learner.config), prefetch=config.prefetch, timeout_s=10.0)
         self.rate_limited = 0
         """step() calls that found the rate limit reached."""
         self._inserted, self._inserted_at = 0, float("-inf")
@@ -172,7 +197,8 @@ class LearnerService:
             batch = self.stream.next(timeout_s=1.0)
         except BatchTimeout:
             return False
-        self.metrics = self.learner.step(to_learner_batch(batch))
+        agent = self.learner.config
+        self.metrics = self.learner.step(to_learner_batch(batch, agent.action_low, agent.action_high))
         self.telemetry.learner_update(self.learner.steps, self.metrics)
         if self.learner.steps % self.config.publish_every == 0:
             self.publish()

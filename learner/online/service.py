@@ -63,7 +63,7 @@ from wire.errors import WireError
 from wire.keys import Keys
 from wire.messages import EpisodeStart, PolicyWeights, StepType, check_identifier
 from wire.nes import NesClient, NesError
-from wire.specs import first_episode_start
+from wire.specs import wait_for_first_episode_start
 from learner.online.networks import StateFeatures
 
 log = logging.getLogger(__name__)
@@ -164,15 +164,7 @@ def task_spec(nes: NesClient, task: str, stop: threading.Event, poll_interval_s:
     """The start of the task's first complete stored episode: its streams, action width and bounds are what
     the learner's inputs are built from (for an env the learner knows nothing else about). Waits for one
     until `stop` (None then); storage not answering is retried."""
-    while not stop.is_set():
-        try:
-            start = first_episode_start(nes, task)
-            if start is not None:
-                return start
-        except NesError as e:
-            log.warning("online learner: asking NES for the first episode of %s: %s", task, e)
-        stop.wait(poll_interval_s)
-    return None
+    return wait_for_first_episode_start(nes, task, stop, poll_interval_s, who="online learner")
 
 
 class OnlineLearnerService:
