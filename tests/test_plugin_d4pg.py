@@ -20,16 +20,17 @@ from actors.cage import CageEnv
 from actors.policies.agent import AgentPolicy, EnvSpec
 from actors.runner import run_episode
 from deploy.cli import main as flywheel
-from learner.d4pg.checkpoint import load_latest_checkpoint
+from learner.d4pg.checkpoint import load_latest_checkpoint, save_checkpoint
 from learner.d4pg.config import AgentConfig, to_env_actions, unit_actions, vector_streams_of
 from learner.d4pg.data import to_learner_batch
 from learner.d4pg.learning import D4PGLearner
 from learner.d4pg.main import agent_for_spec
-from learner.d4pg.service import LearnerConfig, layout_of
+from learner.d4pg.service import CheckpointMismatch, LearnerConfig, LearnerService, layout_of
 from learner.d4pg.weights import policy_from_safetensors, policy_to_safetensors
 from reward_service.networks import RewardModelConfig, build_reward_model, predict_rewards, shape_problem
 from reward_service.service import LayoutError, model_config_for_spec
 from reward_service.training import load_reward_model, reward_model_from_bytes, reward_model_to_bytes, train_reward_model
+from tests.inprocess import running_storage
 from tests.samples import start as sample_start
 from wire.bus import BusConfig
 from wire.cli import UserError
@@ -177,6 +178,16 @@ def _with_config(data: bytes, **changes) -> bytes:
     meta = json.loads(data[8:8 + int.from_bytes(data[:8], "little")])["__metadata__"]
     config = {**json.loads(meta["config"]), **changes}
     return safetensors.torch.save(safetensors.torch.load(data), metadata={**meta, "config": json.dumps(config)})
+
+
+def test_plugin_d4pg_a_checkpoint_of_other_inputs_is_refused_not_resumed(pendulum, tmp_path, port):
+    save_checkpoint(tmp_path / "ckpt", D4PGLearner(_pendulum_agent(pendulum), seed=0))
+    with running_storage(tmp_path / "nes", port, "ckpt") as storage:
+        config = LearnerConfig(bus=storage.client_bus, agent=CLI_AGENT, checkpoint_dir=tmp_path / "ckpt")
+        with pytest.raises(CheckpointMismatch) as e:
+            LearnerService(config, storage.session)
+    assert "networks read state[4] and act with 1 actions, not this task's proprio[24], privileged[60] and 7" \
+        in str(e.value) and "--checkpoint-dir" in str(e.value)
 
 
 @pytest.mark.parametrize("changes", [
