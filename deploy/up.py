@@ -45,7 +45,7 @@ from deploy.hosts import Host, check_placement, host_from_table, host_named, hos
 from deploy.supervisor import ProcessSpec, StopStage, Supervisor
 from wire.bus import BusConfig, open_session
 from wire.cli import add_deprecated_spelling
-from wire.keys import Keys
+from wire.keys import ACTOR_PATTERN_RE, Keys
 
 log = logging.getLogger(__name__)
 
@@ -218,6 +218,7 @@ class ClusterConfig:
     learner: LearnerSettings = field(default_factory=LearnerSettings)
     security: SecuritySettings = field(default_factory=SecuritySettings)
     db: str | None = None  # storage's metadata URL (`flywheel storage --db`; None: SQLite in the data dir)
+    storage_actors: tuple[str, ...] = ()  # storage's share (`flywheel storage --actors`); (): every actor
     hosts: tuple[Host, ...] = ()  # several hosts (deploy.hosts); () runs everything on this machine, on loopback
     host: str | None = None  # with hosts: the one this `up` runs (`--host`); None plans them all
     env: str | None = None  # any Gymnasium env for every actor (`flywheel actor --env`, docs/PLUGINS.md); None: the cage
@@ -236,6 +237,11 @@ class ClusterConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hosts", tuple(self.hosts))
+        if isinstance(self.storage_actors, str) or any(
+                not isinstance(p, str) or not ACTOR_PATTERN_RE.match(p) for p in self.storage_actors):
+            raise ValueError("storage_actors: a list of actor ids or patterns with $* (e.g. ['actor-0', 'robot1-$*']), "
+                             f"got {self.storage_actors!r}")
+        object.__setattr__(self, "storage_actors", tuple(self.storage_actors))
         if not self.actors:
             raise ValueError("a cluster needs at least one actor")
         if self.hosts:
@@ -400,8 +406,9 @@ def plan(config: ClusterConfig, data_dir: Path) -> list[ProcessSpec]:
     endpoint = config.endpoint
     client = ("--connect", endpoint, "--namespace", config.namespace)
     db = ("--db", config.db) if config.db else ()
+    share = ("--actors", ",".join(config.storage_actors)) if config.storage_actors else ()
     specs = [ProcessSpec("storage", "storage", ("storage", "--data-dir", str(data_dir), "--listen", endpoint,
-                                                "--namespace", config.namespace, *db), False)]
+                                                "--namespace", config.namespace, *db, *share), False)]
     if config.sketcher.enabled:
         specs.append(ProcessSpec("sketcher", "sketcher", (
             "oracle-sketch", "--follow", "--task", config.task, "--annotators", str(config.sketcher.annotators),

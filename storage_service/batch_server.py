@@ -9,6 +9,9 @@ replies, each one encoded TrainingBatch, or one reply error with the reason (a b
 subset, a malformed request). Samplers are cached per config (canonical JSON), so a learner's
 successive requests continue one random stream and reuse its episode cache. Queries are answered
 on one worker thread, never on Zenoh's, so sampling and file reads never stall the session.
+
+With several storages on one database (docs/CLUSTER.md), one of them answers (`answers`), drawing from
+every storage's episodes: those whose files another storage holds are fetched from it (`fetch`).
 """
 
 from __future__ import annotations
@@ -19,13 +22,15 @@ import logging
 import queue
 import threading
 from dataclasses import asdict
+from collections.abc import Callable
 from pathlib import Path
 
 import zenoh
 
-from storage_service.metadata import MetadataStore
+from storage_service.metadata import EpisodeRow, MetadataStore
 from storage_service.sampler import FixedRatioSampler, SamplerConfig, SamplerError
 from wire import codec
+from wire.episode_file import EpisodeData
 from wire.keys import Keys
 
 log = logging.getLogger(__name__)
@@ -35,8 +40,15 @@ MAX_REQUEST_BYTES = 64 * 1024
 
 class BatchServer:
     def __init__(self, session: zenoh.Session, keys: Keys, metadata: MetadataStore, data_dir: str | Path, *,
-                 max_batches_per_query: int = 64, max_samplers: int = 8, queue_size: int = 64) -> None:
+                 max_batches_per_query: int = 64, max_samplers: int = 8, queue_size: int = 64,
+                 storage_id: str = "", answers: Callable[[], bool] = lambda: True,
+                 fetch: Callable[[EpisodeRow], EpisodeData] | None = None) -> None:
+        """storage_id: this storage's (rows of others are read through `fetch`); answers: whether this
+        storage answers batch requests now (with several storages sharing the rows, one does)."""
         self.session = session
+        self.storage_id = storage_id
+        self.answers = answers
+        self.fetch = fetch
         self.keys = keys
         self.metadata = metadata
         self.data_dir = Path(data_dir)
@@ -51,6 +63,8 @@ class BatchServer:
 
     def _on_query(self, query: zenoh.Query) -> None:
         # Zenoh's thread: hand over and return at once.
+        if not self.answers():
+            return  # another storage sharing these rows answers
         try:
             self._queries.put_nowait(query)
         except queue.Full:
@@ -101,7 +115,8 @@ class BatchServer:
         key = json.dumps(asdict(config), sort_keys=True)
         sampler = self._samplers.get(key)
         if sampler is None:
-            sampler = FixedRatioSampler(self.metadata, self.data_dir, config)  # raises for a bad filter
+            sampler = FixedRatioSampler(self.metadata, self.data_dir, config,  # raises for a bad filter
+                                        storage_id=self.storage_id, fetch=self.fetch)
             self._samplers[key] = sampler
             while len(self._samplers) > self.max_samplers:
                 self._samplers.popitem(last=False)

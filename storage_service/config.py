@@ -7,6 +7,7 @@ from pathlib import Path
 
 from storage_service.assembler import PartialLimits
 from wire.bus import BusConfig
+from wire.keys import ACTOR_PATTERN_RE
 from wire.messages import check_identifier
 
 
@@ -19,7 +20,11 @@ class StorageConfig:
     db_url: str | None = None
     """Metadata database: None for SQLite under data_dir, or postgresql://user@host:port/db."""
     storage_id: str = "storage-0"
-    """Names this process on the bus (liveliness, status, errors)."""
+    """Names this process on the bus (liveliness, status, errors) and in the metadata: each episode row
+    records the storage holding its file (several storages may share one PostgreSQL; docs/CLUSTER.md)."""
+    actors: tuple[str, ...] = ("*",)
+    """This storage's share of the episodes: the actors (ids, or patterns with `$*`) whose episode keys it
+    ingests and acknowledges; ("*",) is every actor. Storages sharing a database must have disjoint shares."""
     incomplete_after_s: float = 120.0
     """A partial episode not heard of for this long is recorded as incomplete."""
     queue_size: int = 1024
@@ -45,6 +50,15 @@ class StorageConfig:
 
     def __post_init__(self) -> None:
         check_identifier("storage_id", self.storage_id)
+        if isinstance(self.actors, str) or not self.actors or len(set(self.actors)) != len(self.actors):
+            raise ValueError("actors must be a non-empty list of distinct actor ids or patterns")
+        object.__setattr__(self, "actors", tuple(self.actors))
+        for pattern in self.actors:
+            if not isinstance(pattern, str) or not ACTOR_PATTERN_RE.match(pattern):
+                raise ValueError(f"actors: {pattern!r} is not an actor id, `*`, or a pattern with `$*` such as "
+                                 "'robot1-$*' (letters, digits, _ . - and $*, at most 64 characters)")
+        if "*" in self.actors and len(self.actors) > 1:
+            raise ValueError("actors: `*` (every actor) already holds the other patterns given with it")
         object.__setattr__(self, "data_dir", Path(self.data_dir))
         if self.incomplete_after_s <= 0 or self.poll_timeout_s <= 0:
             raise ValueError("incomplete_after_s and poll_timeout_s must be positive")

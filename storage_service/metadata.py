@@ -20,7 +20,7 @@ import operator
 import sqlite3
 import threading
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import astuple, dataclass, fields
 from pathlib import Path
@@ -58,7 +58,8 @@ from wire.messages import EPISODE_ID_RE, EpisodeEnd, EpisodeStart, EpisodeType
 
 __all__ = [
     "EpisodeRow", "MetadataStore", "MetadataError", "QueryError", "QueryResult", "QueryTimeout", "ReadOnlyViolation",
-    "RewardModelRow", "SchemaTooNewError", "SketchRow", "PolicyRow", "UnknownEpisodeError", "open_metadata",
+    "RewardModelRow", "SchemaTooNewError", "SketchRow", "PolicyRow", "StorageConflict", "StorageRow",
+    "UnknownEpisodeError", "open_metadata",
     "SCHEMA_VERSION", "SQLITE_FILENAME", "MIGRATIONS", "current_version", "sqlite_url", "with_search_path",
 ]
 
@@ -101,6 +102,7 @@ class EpisodeRow:
     policy_config_json: str = "{}"  # the acting policy's settings, a JSON object (schema v4)
     content_sha256: str | None = None  # digest of the messages stored (assembler's ReadyEpisode; schema v5)
     writer_role: str = "unverified"  # the role that signed its messages (wire.signing; schema v6)
+    storage_id: str = ""  # the storage service holding its file ('' for rows from before schema v8)
 
     def __post_init__(self) -> None:
         if not isinstance(self.episode_id, str) or not EPISODE_ID_RE.match(self.episode_id):
@@ -119,7 +121,7 @@ class EpisodeRow:
     def from_messages(
         cls, start: EpisodeStart, end: EpisodeEnd | None, *, file_path: str, file_bytes: int, complete: bool,
         stored_time_ns: int, num_steps: int | None = None, content_sha256: str | None = None,
-        writer_role: str = "unverified",
+        writer_role: str = "unverified", storage_id: str = "",
     ) -> EpisodeRow:
         """The row for an episode stored from `start` (and `end`, when it arrived).
 
@@ -139,6 +141,7 @@ class EpisodeRow:
             end_reason=str(end.end_reason) if end else None,
             complete=complete, file_path=str(file_path), file_bytes=int(file_bytes), stored_time_ns=int(stored_time_ns),
             policy_config_json=start.policy_config_json, content_sha256=content_sha256, writer_role=writer_role,
+            storage_id=storage_id,
         )
 
 
@@ -163,6 +166,22 @@ class RewardModelRow:
     num_sketches: int
     metrics: dict
     created_time_ns: int
+
+
+@dataclass(frozen=True)
+class StorageRow:
+    """One row of `storages` (schema v8): a storage service sharing this database, and what it ingests."""
+
+    storage_id: str
+    namespace: str
+    actors: tuple[str, ...]  # the actor-id patterns of the episode keys it subscribes to (wire.keys)
+    host: str
+    data_dir: str
+    registered_time_ns: int
+
+
+class StorageConflict(MetadataError):
+    """Another storage service registered in this database would own some of the same episodes."""
 
 
 @dataclass(frozen=True)
@@ -353,8 +372,11 @@ class MetadataStore:
 
     def record_episodes(self, rows: Iterable[EpisodeRow]) -> None:
         """Bulk insert of new episodes in one transaction (imports, benchmarks); any existing id is an error."""
-        sql = f"INSERT INTO episodes ({', '.join(EPISODE_COLUMNS)}) VALUES ({', '.join('?' * len(EPISODE_COLUMNS))})"
-        self._db.executemany(sql, [_EPISODE_VALUES(r) for r in rows])
+        rows = list(rows)
+        # Rows that name no storage leave storage_id to its default, so stores before schema v8 take them too.
+        columns = EPISODE_COLUMNS if any(r.storage_id for r in rows) else EPISODE_COLUMNS[:-1]
+        sql = f"INSERT INTO episodes ({', '.join(columns)}) VALUES ({', '.join('?' * len(columns))})"
+        self._db.executemany(sql, [_EPISODE_VALUES(r)[:len(columns)] for r in rows])
 
     def get_episode(self, episode_id: str) -> EpisodeRow | None:
         with self._db.reading() as ex:
@@ -415,6 +437,23 @@ class MetadataStore:
         blob = _pack(values, "sketch values", unit_interval=True)
         with self._db.transaction() as ex:
             self._require_episode(ex, episode_id)
+            cursor = ex("INSERT INTO reward_sketches (episode_id, annotator, task, step_values, created_time_ns, "
+                        "writer_role) VALUES (?, ?, ?, ?, ?, ?) RETURNING id",
+                        (episode_id, annotator, task, blob, time.time_ns(), writer_role))
+            return int(cursor.fetchone()[0])
+
+    def add_sketch_once(self, episode_id: str, annotator: str, task: str, values: np.ndarray,
+                        writer_role: str = "unverified") -> int | None:
+        """`add_sketch`, unless the annotator's sketches of the episode hold these values already (a
+        resubmission): then None. Check and insert are one transaction serialised against every other
+        writer's, so two storage services recording one sketch at once store it once."""
+        blob = _pack(values, "sketch values", unit_interval=True)
+        with self._db.transaction(exclusive=True) as ex:
+            self._require_episode(ex, episode_id)
+            earlier = ex("SELECT step_values FROM reward_sketches WHERE episode_id = ? AND annotator = ?",
+                         (episode_id, annotator)).fetchall()
+            if any(bytes(r[0]) == blob for r in earlier):
+                return None
             cursor = ex("INSERT INTO reward_sketches (episode_id, annotator, task, step_values, created_time_ns, "
                         "writer_role) VALUES (?, ?, ?, ?, ?, ?) RETURNING id",
                         (episode_id, annotator, task, blob, time.time_ns(), writer_role))
@@ -490,6 +529,33 @@ class MetadataStore:
             r = ex("SELECT name, version, learner_step, sha256, created_time_ns FROM policies WHERE name = ? "
                    "ORDER BY version DESC LIMIT 1", (name,)).fetchone()
         return PolicyRow(r[0], int(r[1]), int(r[2]), r[3], int(r[4])) if r else None
+
+    # -- the storage services sharing this database
+
+    def register_storage(self, row: StorageRow,
+                         conflict: Callable[[StorageRow, StorageRow], str | None]) -> list[StorageRow]:
+        """Record `row` (replacing this storage's earlier registration) unless it conflicts with another's.
+
+        `conflict(row, other)` says why `row` cannot stand beside `other` (e.g. their actor shares
+        overlap) or None. It runs on every other registration inside one transaction serialised against
+        every other opener (as migrations are), so two services starting at once cannot both pass.
+        Raises StorageConflict with the first reason; returns the other registrations.
+        """
+        with self._db.transaction(exclusive=True) as ex:
+            others = [StorageRow(r[0], r[1], tuple(json.loads(r[2])), r[3], r[4], int(r[5])) for r in ex(
+                "SELECT storage_id, namespace, actors, host, data_dir, registered_time_ns FROM storages "
+                "WHERE storage_id <> ? ORDER BY storage_id", (row.storage_id,)).fetchall()]
+            for other in others:
+                reason = conflict(row, other)
+                if reason:
+                    raise StorageConflict(reason)
+            ex("INSERT INTO storages (storage_id, namespace, actors, host, data_dir, registered_time_ns) "
+               "VALUES (?, ?, ?, ?, ?, ?) ON CONFLICT (storage_id) DO UPDATE SET namespace = excluded.namespace, "
+               "actors = excluded.actors, host = excluded.host, data_dir = excluded.data_dir, "
+               "registered_time_ns = excluded.registered_time_ns",
+               (row.storage_id, row.namespace, json.dumps(list(row.actors)), row.host, row.data_dir,
+                row.registered_time_ns))
+        return others
 
     # -- queries and upkeep
 

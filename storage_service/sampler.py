@@ -9,7 +9,9 @@ offers starts 0 .. T - 2 (each window holds at least one transition), so an epis
 weight T - 1 and a start uniformly within it. A window of L steps running past the episode's end is
 padded (mask 0, zeros). Episodes are read from their files on demand and kept in an LRU of
 `cache_episodes`; the store is never loaded whole. The id lists are re-queried every
-`refresh_every_s`, so new episodes, sketches and annotations join.
+`refresh_every_s`, so new episodes, sketches and annotations join. With several storages on one
+database, an episode whose file another storage holds is read through `fetch` (from that storage, over
+the bus); while it cannot be (that storage is down), the episode sits out until the next refresh.
 """
 
 from __future__ import annotations
@@ -24,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from storage_service.metadata import MetadataStore
-from wire.episode_file import read_episode_file
+from storage_service.metadata import EpisodeRow, MetadataStore
+from wire.episode_file import EpisodeData, read_episode_file
 from wire.messages import EPISODE_ID_RE, IDENTIFIER_RE, TrainingBatch
 
 log = logging.getLogger(__name__)
@@ -39,6 +41,10 @@ MAX_CANDIDATES = 1_000_000  # episode ids held per subset
 
 class SamplerError(ValueError):
     """The sampler cannot produce batches for this config (bad filter, empty subset, bad source)."""
+
+
+class EpisodeUnavailable(Exception):
+    """An episode's file is held by another storage that cannot hand it over now (not running, no answer)."""
 
 
 class SamplerEmpty(SamplerError):
@@ -188,9 +194,15 @@ class FixedRatioSampler:
     """Samples TrainingBatches from the store; not thread-safe (the batch server holds a lock per sampler)."""
 
     def __init__(self, metadata: MetadataStore, data_dir: str | Path, config: SamplerConfig, *,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, storage_id: str = "",
+                 fetch: Callable[[EpisodeRow], EpisodeData] | None = None) -> None:
+        """storage_id, fetch: the files of rows stored by another storage (`row.storage_id` neither
+        `storage_id` nor '') and of rows from before schema v8 not under `data_dir` are read by `fetch`."""
         self.metadata = metadata
         self.data_dir = Path(data_dir)
+        self.storage_id = storage_id
+        self.fetch = fetch
+        self._unavailable: set[str] = set()  # excluded until the next refresh: their storage is away
         self.config = config
         self._clock = clock
         self._rng = np.random.default_rng(config.seed)
@@ -205,6 +217,8 @@ class FixedRatioSampler:
     # --- candidate lists ---------------------------------------------------------------------------
     def refresh(self) -> None:
         """Re-query both subsets; raise SamplerError if a filter is bad or a needed subset is empty."""
+        self._excluded -= self._unavailable  # their storage may be back
+        self._unavailable.clear()
         source = REWARD_SOURCE_RE.match(self.config.reward_source)
         if source["task"] is not None and source["version"] == "latest":
             model = self.metadata.latest_reward_model(source["task"])
@@ -290,6 +304,12 @@ class FixedRatioSampler:
             return self._cache[episode_id]
         try:
             episode = self._load(episode_id)
+        except EpisodeUnavailable as e:
+            log.warning("sampler: leaving out episode %s until the next refresh: %s", episode_id, e)
+            self._excluded.add(episode_id)
+            self._unavailable.add(episode_id)
+            self.stats["episodes_unavailable"] += 1
+            return None
         except Exception as e:  # a missing or corrupt file, a reward of the wrong length, other shapes
             log.warning("sampler: excluding episode %s: %s", episode_id, e)
             self._excluded.add(episode_id)
@@ -304,7 +324,12 @@ class FixedRatioSampler:
         row = self.metadata.get_episode(episode_id)  # the file path storage wrote, not one a filter returned
         if row is None or not row.file_path:
             raise FileNotFoundError("no data file")
-        data = read_episode_file(self.data_dir / row.file_path)
+        local = self.data_dir / row.file_path
+        if self.fetch is not None and row.storage_id != self.storage_id and (row.storage_id or not local.is_file()):
+            data = self.fetch(row)  # another storage holds the file
+            self.stats["episodes_fetched"] += 1
+        else:
+            data = read_episode_file(local)
         self.stats["episodes_loaded"] += 1
         steps = data.steps
         if steps is None or steps.num_steps < 2 or steps.num_steps != row.num_steps:

@@ -224,6 +224,25 @@ def _v7_statements(d: Dialect) -> list[str]:
             "FOR EACH ROW EXECUTE FUNCTION episode_counts_apply()"]
 
 
+# Several storage services on one database (docs/CLUSTER.md, "Several storage services"): each episode row
+# names the storage that holds its file (`storage_id`; '' for rows stored before this step, which belong to
+# the storage whose data directory holds the file), and `storages` holds each service's registration: its
+# namespace and the share of the actors' episode keys it ingests, checked at start-up against every other
+# registration so that no two storages ever both own an episode.
+_V8_STORAGES = """
+ALTER TABLE episodes ADD COLUMN storage_id TEXT NOT NULL DEFAULT '';
+CREATE INDEX episodes_storage ON episodes (storage_id, episode_id);
+CREATE TABLE storages (
+    storage_id TEXT PRIMARY KEY,
+    namespace TEXT NOT NULL,
+    actors TEXT NOT NULL,
+    host TEXT NOT NULL,
+    data_dir TEXT NOT NULL,
+    registered_time_ns BIGINT NOT NULL
+)
+"""
+
+
 def _statements(script: str) -> Callable[[Dialect], list[str]]:
     return lambda d: [s.strip().format(blob=d.blob, autoid=d.autoid) for s in script.split(";") if s.strip()]
 
@@ -269,6 +288,8 @@ MIGRATIONS: tuple[Migration, ...] = (
               _statements(_V6_WRITER)),
     Migration(7, "indexes for a million episodes and more (joins by id, what samplers and learners draw) and "
                  "episode_counts kept by triggers", _v7_statements),
+    Migration(8, "the storage holding each episode's file (storage_id) and the storages' registrations (storages)",
+              _statements(_V8_STORAGES)),
 )
 assert [m.version for m in MIGRATIONS] == list(range(1, len(MIGRATIONS) + 1)), "migrations must be numbered 1..N"
 SCHEMA_VERSION = MIGRATIONS[-1].version

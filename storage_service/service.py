@@ -20,25 +20,27 @@ import logging
 import os
 import queue
 import signal
+import socket
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import numpy as np
 import zenoh
 
 from storage_service.assembler import EpisodeAssembler, EpisodeRejected, Partial, ReadyEpisode
 from storage_service.batch_server import BatchServer
 from storage_service.config import StorageConfig
-from storage_service.metadata import EpisodeRow, MetadataStore, open_metadata
+from storage_service.metadata import EpisodeRow, MetadataStore, StorageConflict, StorageRow, open_metadata
+from storage_service.sampler import EpisodeUnavailable
 from wire import codec
 from wire.access import roles_allowed
 from wire.bus import attachment_bytes, put_data, sender_of
 from wire.episode_file import EpisodeFileWriter
 from wire.errors import WireError
 from wire.keys import Keys
-from wire.nes import encode_query_reply
+from wire.episode_file import EpisodeData
+from wire.nes import NesClient, NesError, encode_query_reply
 from wire.messages import (
     EPISODE_ID_RE,
     Ack,
@@ -62,6 +64,8 @@ MAX_QUERY_ROWS = 100_000
 EPISODE_WRITERS = roles_allowed("episodes")  # the signers storage takes episode data from (with certificates)
 RECORD_WRITERS = roles_allowed("nes-record")  # and NES records from
 RECENT_IDS = 4096  # episode ids known stored (with their content digests), to answer resends without a query
+SAME_ID_WAIT_S = 5.0  # how long a storage waits for another process's token of its own id to go (a restart)
+REMOTE_FETCH_TIMEOUT_S = 10.0  # a batch's episode fetched from the storage holding it
 
 
 def episode_path(episodes_dir: Path, episode_id: str) -> Path:
@@ -119,6 +123,75 @@ class Inbox:
         return len(self._items)
 
 
+def share_conflict(mine: StorageRow, other: StorageRow) -> str | None:
+    """Why storage `mine` cannot share a database with `other`, or None: one database holds one namespace's
+    store, and no actor id may fall in both storages' shares (its episodes would be stored twice)."""
+    retire = (f"if {other.storage_id} is retired for good, move its files and rows first, then "
+              f"DELETE FROM storages WHERE storage_id = '{other.storage_id}'")
+    where = f"registered in this database from {other.host}:{other.data_dir}"
+    if other.namespace != mine.namespace:
+        return (f"storage {other.storage_id} ({where}) serves namespace {other.namespace!r}, not {mine.namespace!r}: "
+                f"one database or PostgreSQL schema holds one namespace's store; give this one its own ({retire})")
+    keys = Keys(mine.namespace)
+    for a in mine.actors:
+        for b in other.actors:
+            if zenoh.KeyExpr(keys.episodes_of(a)).intersects(zenoh.KeyExpr(keys.episodes_of(b))):
+                return (f"storage {mine.storage_id}'s share --actors {','.join(mine.actors)} overlaps storage "
+                        f"{other.storage_id}'s --actors {','.join(other.actors)} ({where}): an actor id that "
+                        f"{a!r} and {b!r} both match would have its episodes stored by both; give every storage a "
+                        f"disjoint share ({retire})")
+    return None
+
+
+class StoragePeers:
+    """The storage services alive in this namespace, from their liveliness tokens (this one included).
+
+    The rows are shared, so one answer is the whole answer: the storage with the smallest id answers
+    nes/query, nes/record and nes/batches (`answers_queries`), and the others stay silent. A fetch is
+    answered by the storage holding the file (`alive` says whether an owner is there to answer).
+    """
+
+    def __init__(self, session: zenoh.Session, keys: Keys, own_id: str) -> None:
+        self.own_id = own_id
+        self._prefix = f"{keys.prefix}/alive/storage/"
+        self._lock = threading.Lock()
+        self._alive: set[str] = set()
+        self._sub = session.liveliness().declare_subscriber(f"{self._prefix}*", self._on_token, history=True)
+        for reply in session.liveliness().get(f"{self._prefix}*", timeout=2.0):
+            if reply.ok is not None:
+                self._change(str(reply.ok.key_expr), True)
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        self._change(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+    def _change(self, key: str, alive: bool) -> None:
+        name = key[len(self._prefix):] if key.startswith(self._prefix) else ""
+        if name:
+            with self._lock:
+                (self._alive.add if alive else self._alive.discard)(name)
+
+    def others(self) -> set[str]:
+        """The ids of the other storages alive now (another process holding this one's id among them)."""
+        with self._lock:
+            return set(self._alive) - {self.own_id}
+
+    def same_id_alive(self) -> bool:
+        """Whether another process holds this storage's id (before this one declares its own token)."""
+        with self._lock:
+            return self.own_id in self._alive
+
+    def alive(self, storage_id: str) -> bool:
+        with self._lock:
+            return storage_id == self.own_id or storage_id in self._alive
+
+    def answers_queries(self) -> bool:
+        with self._lock:
+            return all(self.own_id <= other for other in self._alive)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
 class StorageService:
     def __init__(self, config: StorageConfig, session: zenoh.Session, metadata: MetadataStore,
                  telemetry: Telemetry | None = None) -> None:
@@ -138,6 +211,8 @@ class StorageService:
         kill_at = os.environ.get("FLYWHEEL_STORAGE_KILL_AT")
         self._kill_at = (kill_at.split(":")[0], int(kill_at.split(":")[1])) if kill_at else None
         self._fault_hits = 0
+        self.peers = StoragePeers(session, self.keys, config.storage_id)
+        self._register()  # refused (StorageConflict) before anything else starts
         config.episodes_dir.mkdir(parents=True, exist_ok=True)
         removed = remove_temporary_files(config.episodes_dir)
         if removed:
@@ -153,14 +228,61 @@ class StorageService:
         self._query_workers = ThreadPoolExecutor(config.query_threads, thread_name_prefix="storage-query")
         self._query_backlog = 5 * config.query_threads  # running + waiting; beyond, a query is refused "busy"
         self._query_slots = threading.BoundedSemaphore(self._query_backlog)
-        self._sub = session.declare_subscriber(self.keys.all_episodes(), self._on_sample)
+        # Its share of the actors' episode keys, and only that: the hub routes each episode to one storage.
+        self._subs = [session.declare_subscriber(self.keys.episodes_of(p), self._on_sample) for p in config.actors]
         self._status = session.declare_queryable(self.keys.status("storage", config.storage_id), self._on_status)
         self._nes_query = session.declare_queryable(self.keys.nes_query(), self._on_nes_query)
         self._nes_episode = session.declare_queryable(self.keys.nes_episode(), self._on_nes_episode)
         self._nes_record = session.declare_queryable(self.keys.nes_record(), self._on_nes_record)
-        self.batches = BatchServer(session, self.keys, metadata, config.data_dir)  # fixed-ratio training batches
+        self.batches = BatchServer(session, self.keys, metadata, config.data_dir,  # fixed-ratio training batches
+                                   storage_id=config.storage_id, answers=self.peers.answers_queries,
+                                   fetch=self._fetch_remote)
         # Declared last: actors resend unacknowledged episodes when they see this token.
         self._token = session.liveliness().declare_token(self.keys.alive("storage", config.storage_id))
+
+    def _register(self) -> None:
+        """Refuse to start beside another process of this id, or beside a storage (registered in the
+        metadata, running or not) whose share of the actors overlaps this one's; then record this one."""
+        config, keys = self.config, self.keys
+        for i, a in enumerate(config.actors):
+            for b in config.actors[i + 1:]:
+                if zenoh.KeyExpr(keys.episodes_of(a)).intersects(zenoh.KeyExpr(keys.episodes_of(b))):
+                    raise StorageConflict(f"--actors {a!r} and {b!r} overlap: an actor both match would be "
+                                          "received twice; give patterns that match disjoint actor ids")
+        deadline = time.monotonic() + SAME_ID_WAIT_S  # a restarted storage's old session may linger a moment
+        while self.peers.same_id_alive():
+            if time.monotonic() > deadline:
+                raise StorageConflict(f"a storage with id {config.storage_id!r} is already running in namespace "
+                                      f"{config.bus.namespace!r}; give each storage its own --storage-id")
+            time.sleep(0.1)
+        row = StorageRow(config.storage_id, config.bus.namespace, config.actors, socket.gethostname(),
+                         str(config.data_dir.resolve()), time.time_ns())
+        others = self.metadata.register_storage(row, share_conflict)
+        if others:
+            log.info("storage %s: shares this database with %s; ingests actors %s", config.storage_id,
+                     ", ".join(o.storage_id for o in others), ",".join(config.actors))
+
+    def _owns_file(self, row: EpisodeRow) -> bool:
+        """Whether this storage holds the row's file: its own, or one stored before schema v8 found here."""
+        if row.storage_id == self.config.storage_id:
+            return True
+        return row.storage_id == "" and (self.config.data_dir / row.file_path).is_file()
+
+    def _fetch_remote(self, row: EpisodeRow) -> EpisodeData:
+        """A batch's episode whose file another storage holds, fetched from it over the bus (docs/CLUSTER.md).
+        Raises EpisodeUnavailable while that storage is not running or does not answer."""
+        if row.storage_id and not self.peers.alive(row.storage_id):
+            raise EpisodeUnavailable(f"its file is held by storage {row.storage_id}, which is not running")
+        if not row.storage_id and not self.peers.others():
+            raise FileNotFoundError(f"no data file {row.file_path} in this store")
+        try:
+            data = NesClient(self.session, self.keys, timeout_s=REMOTE_FETCH_TIMEOUT_S).fetch_episode(row.episode_id)
+        except NesError as e:
+            if str(e).startswith("no storage answered"):
+                raise EpisodeUnavailable(str(e)) from None
+            raise
+        self._count("episodes_fetched_for_batches")
+        return data
 
     # --- Zenoh threads -------------------------------------------------------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -173,6 +295,8 @@ class StorageService:
     def _on_nes_query(self, query: zenoh.Query) -> None:
         # Zenoh runs a link's callbacks one at a time: answering here would make every query (and the
         # rest of that link's traffic) wait behind a slow one. A worker answers; the query stays open.
+        if not self.peers.answers_queries():
+            return  # another storage sharing these rows answers (StoragePeers)
         if not self._query_slots.acquire(blocking=False):
             self._count("queries_refused")
             query.reply_err(f"busy: {self._query_backlog} queries running or waiting; try again".encode())
@@ -226,6 +350,12 @@ class StorageService:
             row = self.metadata.get_episode(episode_id)
             if row is None or not row.file_path:
                 raise FileNotFoundError(f"episode {episode_id} has no data file in this store")
+            if not self._owns_file(row):  # another storage holds it: that one answers
+                if row.storage_id and not self.peers.alive(row.storage_id):
+                    raise FileNotFoundError(f"episode {episode_id} is held by storage {row.storage_id}, which is "
+                                            "not running (its file is in that storage's data directory)")
+                if row.storage_id or self.peers.others():
+                    return
             query.reply(query.key_expr, (self.config.data_dir / row.file_path).read_bytes())
         except Exception as e:
             self._count("queries_refused")
@@ -233,6 +363,8 @@ class StorageService:
 
     def _on_nes_record(self, query: zenoh.Query) -> None:
         """Store a RewardSketch, RewardModelRecord, RewardAnnotation or PolicyWeights; reply {"status": ...}."""
+        if not self.peers.answers_queries():
+            return  # another storage sharing these rows records it (StoragePeers)
         try:
             if query.payload is None:
                 raise WireError("message", "empty request")
@@ -275,19 +407,20 @@ class StorageService:
             row = self.metadata.get_episode(sketch.episode_id)
             if row is not None and row.num_steps is not None and row.num_steps != len(sketch.values):
                 raise WireError("values", f"{len(sketch.values)} values for an episode of {row.num_steps} steps")
-            earlier = self.metadata.sketches(sketch.episode_id)
-            if any(s.annotator == sketch.annotator and np.array_equal(s.values, sketch.values) for s in earlier):
-                self._sketch_ids.add(sketch.sketch_id)
-                return False  # a resubmission after a lost reply (ids are not stored; the values are)
-            self.metadata.add_sketch(sketch.episode_id, sketch.annotator, sketch.task, sketch.values, writer_role)
+            # None: a resubmission after a lost reply (ids are not stored; the values are), here or through
+            # another storage sharing the database (the check is the database's, in one transaction)
+            stored = self.metadata.add_sketch_once(sketch.episode_id, sketch.annotator, sketch.task, sketch.values,
+                                                   writer_role) is not None
             self._sketch_ids.add(sketch.sketch_id)
-            return True
+            return stored
 
     def status(self) -> dict:
         with self._stats_lock:
             stats = dict(self.stats)
             rejections = dict(self.rejections)
-        return {**stats, "rejected_by_reason": rejections, "partial_episodes": len(self.assembler),
+        return {**stats, "storage_id": self.config.storage_id, "actors": list(self.config.actors),
+                "answers_queries": self.peers.answers_queries(), "rejected_by_reason": rejections,
+                "partial_episodes": len(self.assembler),
                 "partial_bytes": self.assembler.nbytes, "inbox": len(self._inbox), "inbox_bytes": self._inbox.nbytes}
 
     # --- the ingest loop ------------------------------------------------------------------------------
@@ -427,11 +560,14 @@ class StorageService:
         row = EpisodeRow.from_messages(
             ready.start, ready.end, file_path=str(path.relative_to(self.config.data_dir)),
             file_bytes=path.stat().st_size, complete=ready.complete, stored_time_ns=time.time_ns(),
-            content_sha256=ready.content_sha256, writer_role=ready.writer_role,
+            content_sha256=ready.content_sha256, writer_role=ready.writer_role, storage_id=self.config.storage_id,
         )
         inserted = self.metadata.record_episode(row)
         self._fault("after_row")
         if not inserted:  # another writer of this database stored the id first (checked before, in ingest)
+            winner = self.metadata.get_episode(episode_id)
+            if winner is not None and winner.storage_id != self.config.storage_id:
+                path.unlink(missing_ok=True)  # the first stored episode stands, in the other storage's files
             self._answer_if_stored(actor_id, ready)
             return
         self._remember(episode_id, ready.content_sha256)
@@ -487,7 +623,7 @@ class StorageService:
             self._count("dropped_partials", 1)
             return
         row = EpisodeRow.from_messages(partial.start, None, file_path="", file_bytes=0, complete=False,
-                                       stored_time_ns=time.time_ns(),
+                                       stored_time_ns=time.time_ns(), storage_id=self.config.storage_id,
                                        writer_role=partial.sender.role if partial.sender else "unverified")
         self.metadata.record_episode(row)
         self._count("recorded_incomplete", 1)
@@ -500,7 +636,9 @@ class StorageService:
         for t in self._committers:
             t.join(timeout=60)
         self._token.undeclare()
-        self._sub.undeclare()
+        for sub in self._subs:
+            sub.undeclare()
+        self.peers.close()
         self._status.undeclare()
         self._nes_query.undeclare()
         self._query_workers.shutdown(wait=True, cancel_futures=True)

@@ -102,7 +102,8 @@ def row(seed: int = 0, *, complete: bool = True, ended: bool = True, **changes) 
 
 def record_as_before_v4(store, rows) -> None:
     """Insert episode rows as code older than migration 4 did: without the policy_config_json column."""
-    columns = [c for c in EPISODE_COLUMNS if c not in ("policy_config_json", "content_sha256", "writer_role")]  # v4 on
+    later = ("policy_config_json", "content_sha256", "writer_role", "storage_id")  # columns of migration 4 on
+    columns = [c for c in EPISODE_COLUMNS if c not in later]
     with store._db.transaction() as ex:
         for r in rows:
             ex(f"INSERT INTO episodes ({', '.join(columns)}) VALUES ({', '.join('?' * len(columns))})",

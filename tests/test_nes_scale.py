@@ -48,8 +48,8 @@ def test_migration_7_adds_indexes_and_counts_to_an_old_store_and_changes_no_resu
         assert not V7_INDEXES & _indexes(old)
         before = _results(old, names, ids)
         scan_counts = old.query(SCAN_COUNTS_SQL).rows
-    with open_metadata(db_url, tmp_path) as new:
-        assert new.schema_version == SCHEMA_VERSION == 7
+    with open_metadata(db_url, tmp_path, migrations=MIGRATIONS[:7]) as new:  # v8 adds a column to SELECT *
+        assert new.schema_version == 7 <= SCHEMA_VERSION
         assert V7_INDEXES <= _indexes(new)
         assert _results(new, names, ids) == before
         assert new.query(COUNTS_SQL).rows == scan_counts

@@ -17,6 +17,9 @@ ROOT = "flywheel"
 NAMESPACE_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,62}$")
 ROLE_RE = re.compile(r"^[a-z][a-z0-9_]{0,31}$")
 EPISODE_PARTS = ("start", "steps", "end")
+ACTOR_PATTERN_RE = re.compile(r"^(\*|(?!\$\*$)(?!.*\$\*\$\*)(?=.{1,64}$)[A-Za-z0-9_.-]*(\$\*[A-Za-z0-9_.-]*)*)$")
+"""A storage's share of the actors (`flywheel storage --actors`): `*` (every actor), an actor id, or an
+actor id pattern with Zenoh's sub-chunk wildcard `$*` (`robot1-$*`: every id that begins `robot1-`)."""
 BATCH_NUMBER_RE = re.compile(r"[0-9]{1,7}")
 """The `<n>` of `steps/<n>`: ASCII digits only (str.isdigit also takes "²", which int() refuses, and "٣")."""
 
@@ -64,6 +67,12 @@ class Keys:
 
     def all_episodes(self) -> str:
         return f"{self.prefix}/episodes/**"
+
+    def episodes_of(self, actor_pattern: str) -> str:
+        """The episode keys of the actors `actor_pattern` (ACTOR_PATTERN_RE) matches; `*`: every actor's."""
+        if actor_pattern == "*":
+            return self.all_episodes()
+        return f"{self.prefix}/episodes/{_segment('actor pattern', actor_pattern, ACTOR_PATTERN_RE)}/**"
 
     def _episode(self, actor_id: str, episode_id: str) -> str:
         actor = _segment("actor_id", actor_id)

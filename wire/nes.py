@@ -72,11 +72,16 @@ class NesClient:
         self.timeout_s = timeout_s
 
     def _ask(self, key: str, payload: bytes) -> bytes:
-        # signed with this session's certificate where the key is a signed request (nes/record)
+        # signed with this session's certificate where the key is a signed request (nes/record).
+        # The first answer is the answer; with several storages (docs/CLUSTER.md) a refusal from one that
+        # does not hold an episode gives way to the holder's answer, so every reply is looked at.
+        error = None
         for reply in get_signed(self.session, key, payload, self.timeout_s):
             if reply.ok is not None:
                 return reply.ok.payload.to_bytes()
-            raise NesError(reply.err.payload.to_string())
+            error = error or reply.err.payload.to_string()
+        if error is not None:
+            raise NesError(error)
         raise NesError(f"no storage answered on {key} within {self.timeout_s} s")
 
     def query(self, sql: str, params: Sequence = (), *, max_rows: int = 10_000, max_bytes: int | None = None) -> Rows:
