@@ -532,19 +532,25 @@ class MetadataStore:
 
     # -- the storage services sharing this database
 
-    def register_storage(self, row: StorageRow,
-                         conflict: Callable[[StorageRow, StorageRow], str | None]) -> list[StorageRow]:
+    def register_storage(self, row: StorageRow, conflict: Callable[[StorageRow, StorageRow], str | None],
+                         takes_over: Callable[[StorageRow], bool] = lambda other: False) -> list[StorageRow]:
         """Record `row` (replacing this storage's earlier registration) unless it conflicts with another's.
 
-        `conflict(row, other)` says why `row` cannot stand beside `other` (e.g. their actor shares
-        overlap) or None. It runs on every other registration inside one transaction serialised against
-        every other opener (as migrations are), so two services starting at once cannot both pass.
-        Raises StorageConflict with the first reason; returns the other registrations.
+        `takes_over(other)` says whether `row` is `other` under a new id (e.g. the same host and data
+        directory, the old id not running): then `other`'s episode rows pass to `row.storage_id` and its
+        registration goes. `conflict(row, other)` says why `row` cannot stand beside each remaining
+        `other` (e.g. their actor shares overlap) or None. Both run inside one transaction serialised
+        against every other opener (as migrations are), so two services starting at once cannot both
+        pass. Raises StorageConflict with the first reason; returns the other registrations.
         """
         with self._db.transaction(exclusive=True) as ex:
             others = [StorageRow(r[0], r[1], tuple(json.loads(r[2])), r[3], r[4], int(r[5])) for r in ex(
                 "SELECT storage_id, namespace, actors, host, data_dir, registered_time_ns FROM storages "
                 "WHERE storage_id <> ? ORDER BY storage_id", (row.storage_id,)).fetchall()]
+            for old in [o for o in others if takes_over(o)]:
+                ex("UPDATE episodes SET storage_id = ? WHERE storage_id = ?", (row.storage_id, old.storage_id))
+                ex("DELETE FROM storages WHERE storage_id = ?", (old.storage_id,))
+                others.remove(old)
             for other in others:
                 reason = conflict(row, other)
                 if reason:

@@ -257,7 +257,8 @@ class StorageService:
             time.sleep(0.1)
         row = StorageRow(config.storage_id, config.bus.namespace, config.actors, socket.gethostname(),
                          str(config.data_dir.resolve()), time.time_ns())
-        others = self.metadata.register_storage(row, share_conflict)
+        others = self.metadata.register_storage(row, share_conflict, lambda other: (  # this storage, renamed
+            (other.host, other.data_dir) == (row.host, row.data_dir) and not self.peers.alive(other.storage_id)))
         if others:
             log.info("storage %s: shares this database with %s; ingests actors %s", config.storage_id,
                      ", ".join(o.storage_id for o in others), ",".join(config.actors))

@@ -84,6 +84,21 @@ def test_multistore_registry_refuses_overlapping_shares_and_other_namespaces(bac
                                                            ("storage-2", ["z$*", "c2"])]
 
 
+def test_multistore_a_storage_renamed_in_its_own_data_dir_takes_over_its_rows(tmp_path):
+    with open_metadata(None, tmp_path) as store:
+        bench_query.load(store, 5, seed=2)
+        store.register_storage(registration("storage-0", ("*",)), share_conflict)
+        with store._db.transaction() as ex:  # as storage-0 stored them
+            ex("UPDATE episodes SET storage_id = 'storage-0'")
+        renamed = StorageRow("nes1", "t", ("*",), "host", "/srv/storage-0", time.time_ns())  # same place, new id
+        store.register_storage(renamed, share_conflict,
+                               lambda other: (other.host, other.data_dir) == (renamed.host, renamed.data_dir))
+        assert store.query("SELECT storage_id, count(*) FROM episodes GROUP BY storage_id").rows == [("nes1", 5)]
+        assert store.query("SELECT storage_id FROM storages").rows == [("nes1",)]
+        with pytest.raises(StorageConflict, match="overlaps storage nes1's"):  # elsewhere: another storage
+            store.register_storage(registration("storage-0", ("*",)), share_conflict, lambda other: False)
+
+
 def test_multistore_actor_shares_are_checked_and_keyed():
     bus = BusConfig(namespace="t", listen=("tcp/127.0.0.1:7447",))
     assert StorageConfig(bus=bus).actors == ("*",)
@@ -179,13 +194,14 @@ def test_multistore_two_storages_one_postgresql_own_their_shares_and_survive_a_s
         assert "overlaps storage storage-0's --actors a$*" in c.log("storage-2"), c.log("storage-2")[-2000:]
         assert "a storage with id 'storage-1' is already running" in c.log("storage-1")
 
-        actors = {"a0": c.actor("a0", 4, seed=1), "b0": c.actor("b0", 8, seed=2), "b1": c.actor("b1", 3, seed=3)}
+        actors = {"a0": c.actor("a0", 4, seed=1), "b1": c.actor("b1", 3, seed=3)}
         wait_for(lambda: {"storage-0", "storage-1"} <= {r[0] for r in storage_rows(c).values() if r[1]}, 120,
                  "complete episodes stored by both storages")
         with open_session(BusConfig(namespace=c.namespace, connect=(c.endpoint,))) as session:
             check_serving(c, session, dirs, {"storage-0", "storage-1"})
 
-            c.kill(s1)  # SIGKILL: b0's and b1's episodes wait in their spools meanwhile
+            c.kill(s1)  # SIGKILL: b0's (and b1's) episodes wait in their spools meanwhile
+            actors["b0"] = c.actor("b0", 6, seed=2)  # all its episodes begin while storage-1 is down
             waiting = wait_for(lambda: [p.stem for p in c.produced("b0") if p.stem not in storage_rows(c)], 120,
                                "b0 to finish an episode that storage-1, down, cannot store")
             assert any(waiting[0] in p.name for p in c.spool_files("b0")), (waiting, c.spool_files("b0"))
@@ -204,7 +220,7 @@ def test_multistore_two_storages_one_postgresql_own_their_shares_and_survive_a_s
 
         rows = storage_rows(c)
         produced = {p.stem: a for a in actors for p in c.produced(a)}
-        assert len(produced) == 4 + 8 + 3
+        assert len(produced) == 4 + 6 + 3
         assert sum(acknowledged(c, a) for a in actors) == len(rows) == len(produced)  # each stored once, none lost
         assert set(rows) == set(produced) and all(r[1] for r in rows.values())
         for eid, (owner, _, file_path, actor_id) in rows.items():

@@ -189,3 +189,14 @@ def test_online_actor_config_schema_table():
     assert {r[0].strip("`") for r in rows} == {f.name for f in dataclasses.fields(OnlineActorConfig)}
     features = next(r for r in rows if r[0] == "`features`")[2]
     assert set(re.findall(r'"(\w+)"', features)) == {f.name for f in dataclasses.fields(StateFeatures)}
+
+
+def test_several_storages_keys_as_documented():
+    text = " ".join(section(r"2\.3 Several storage services").split())
+    keys = Keys("ns")
+    assert "`flywheel/<ns>/episodes/P/**`" in text
+    assert keys.episodes_of("robot2-$*") == "flywheel/ns/episodes/robot2-$*/**"
+    assert "the default `*` subscribes to `flywheel/<ns>/episodes/**`" in text
+    assert keys.episodes_of("*") == keys.all_episodes() == "flywheel/ns/episodes/**"
+    assert "`flywheel/<ns>/alive/storage/<storage-id>`" in text
+    assert keys.alive("storage", "s1") == "flywheel/ns/alive/storage/s1"
