@@ -36,10 +36,9 @@ from storage_service.sampler import EpisodeUnavailable
 from wire import codec
 from wire.access import roles_allowed
 from wire.bus import attachment_bytes, put_data, sender_of
-from wire.episode_file import EpisodeFileWriter
+from wire.episode_file import EpisodeData, EpisodeFileWriter
 from wire.errors import WireError
 from wire.keys import Keys
-from wire.episode_file import EpisodeData
 from wire.nes import NesClient, NesError, encode_query_reply
 from wire.messages import (
     EPISODE_ID_RE,

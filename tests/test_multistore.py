@@ -99,6 +99,39 @@ def test_multistore_a_storage_renamed_in_its_own_data_dir_takes_over_its_rows(tm
             store.register_storage(registration("storage-0", ("*",)), share_conflict, lambda other: False)
 
 
+def test_multistore_sampler_fetches_other_storages_episodes_and_leaves_out_an_absent_owners_until_refresh(tmp_path):
+    from storage_service.sampler import EpisodeUnavailable, FixedRatioSampler, SamplerConfig
+    from tests.test_sampler import add_episode
+
+    here, there = tmp_path / "nes0", tmp_path / "nes1"
+    now = [0.0]
+    with open_metadata(None, here) as metadata:
+        ids = [add_episode(metadata, here, 6 + i, seed=i, task="reach") for i in range(8)]
+        theirs = set(ids[4:])
+        for eid in theirs:  # stored by storage-1: its file in its data dir, its id on the row
+            row = metadata.get_episode(eid)
+            (there / row.file_path).parent.mkdir(parents=True, exist_ok=True)
+            (here / row.file_path).rename(there / row.file_path)
+        with metadata._db.transaction() as ex:
+            ex(f"UPDATE episodes SET storage_id = 'storage-1' WHERE episode_id IN ({','.join('?' * 4)})", tuple(theirs))
+            ex("UPDATE episodes SET storage_id = 'storage-0' WHERE storage_id = ''")
+        up = [False]
+
+        def fetch(row):  # what the storage's fetch over the bus hands back: the owner's file, when it runs
+            if not up[0]:
+                raise EpisodeUnavailable("storage-1 is not running")
+            return read_episode_file(there / row.file_path)
+
+        sampler = FixedRatioSampler(metadata, here, SamplerConfig(task_filter="task = 'reach'", batch_size=16,
+                                                                   sequence_length=3, refresh_every_s=30.0),
+                                    clock=lambda: now[0], storage_id="storage-0", fetch=fetch)
+        drawn = {e for _ in range(5) for e in sampler.sample().episode_ids}
+        assert drawn and not drawn & theirs and sampler.stats["episodes_unavailable"] >= 1
+        up[0], now[0] = True, 31.0  # storage-1 is back; at the next refresh its episodes rejoin
+        drawn = {e for _ in range(5) for e in sampler.sample().episode_ids}
+        assert drawn & theirs and drawn - theirs and sampler.stats["episodes_fetched"] >= 1
+
+
 def test_multistore_actor_shares_are_checked_and_keyed():
     bus = BusConfig(namespace="t", listen=("tcp/127.0.0.1:7447",))
     assert StorageConfig(bus=bus).actors == ("*",)
