@@ -122,12 +122,15 @@ class Inbox:
         return len(self._items)
 
 
-def share_conflict(mine: StorageRow, other: StorageRow) -> str | None:
-    """Why storage `mine` cannot share a database with `other`, or None: one database holds one namespace's
-    store, and no actor id may fall in both storages' shares (its episodes would be stored twice)."""
-    retire = (f"if {other.storage_id} is retired for good, move its files and rows first, then "
+def share_conflict(mine: StorageRow, other: StorageRow, running: bool = False) -> str | None:
+    """Why storage `mine` cannot share a database with `other` (or, `running`, a bus), or None: one database
+    holds one namespace's store, and no actor id may fall in both storages' shares (its episodes would be
+    stored twice)."""
+    retire = (f"or stop {other.storage_id} first" if running else
+              f"if {other.storage_id} is retired for good, move its files and rows first, then "
               f"DELETE FROM storages WHERE storage_id = '{other.storage_id}'")
-    where = f"registered in this database from {other.host}:{other.data_dir}"
+    where = (f"running in this namespace, from {other.host}:{other.data_dir}" if running else
+             f"registered in this database from {other.host}:{other.data_dir}")
     if other.namespace != mine.namespace:
         return (f"storage {other.storage_id} ({where}) serves namespace {other.namespace!r}, not {mine.namespace!r}: "
                 f"one database or PostgreSQL schema holds one namespace's store; give this one its own ({retire})")
@@ -256,11 +259,27 @@ class StorageService:
             time.sleep(0.1)
         row = StorageRow(config.storage_id, config.bus.namespace, config.actors, socket.gethostname(),
                          str(config.data_dir.resolve()), time.time_ns())
+        for other in self._running_storages():  # whatever database they use (a wrong --db is caught here)
+            reason = share_conflict(row, other, running=True)
+            if reason:
+                raise StorageConflict(reason)
         others = self.metadata.register_storage(row, share_conflict, lambda other: (  # this storage, renamed
             (other.host, other.data_dir) == (row.host, row.data_dir) and not self.peers.alive(other.storage_id)))
         if others:
             log.info("storage %s: shares this database with %s; ingests actors %s", config.storage_id,
                      ", ".join(o.storage_id for o in others), ",".join(config.actors))
+
+    def _running_storages(self) -> list[StorageRow]:
+        """The other storages running in this namespace, with their shares, from their status queryables (a
+        storage from before shares reports none: it ingests every actor)."""
+        running = []
+        for other in sorted(self.peers.others()):
+            for reply in self.session.get(self.keys.status("storage", other), timeout=5.0):
+                if reply.ok is not None:
+                    status = json.loads(reply.ok.payload.to_bytes())
+                    running.append(StorageRow(other, self.config.bus.namespace, tuple(status.get("actors", ["*"])),
+                                              status.get("host", "?"), status.get("data_dir", "?"), 0))
+        return running
 
     def _owns_file(self, row: EpisodeRow) -> bool:
         """Whether this storage holds the row's file: its own, or one stored before schema v8 found here."""
@@ -419,6 +438,7 @@ class StorageService:
             stats = dict(self.stats)
             rejections = dict(self.rejections)
         return {**stats, "storage_id": self.config.storage_id, "actors": list(self.config.actors),
+                "host": socket.gethostname(), "data_dir": str(self.config.data_dir.resolve()),
                 "answers_queries": self.peers.answers_queries(), "rejected_by_reason": rejections,
                 "partial_episodes": len(self.assembler),
                 "partial_bytes": self.assembler.nbytes, "inbox": len(self._inbox), "inbox_bytes": self._inbox.nbytes}

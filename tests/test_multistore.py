@@ -221,11 +221,16 @@ def test_multistore_two_storages_one_postgresql_own_their_shares_and_survive_a_s
         wait_for(lambda: c.storage_status("storage-0", timeout_s=1.0), 60, "storage-0 to answer")
         s1 = second_storage()
         wait_for(lambda: c.storage_status("storage-1", timeout_s=1.0), 60, "storage-1 to answer")
-        # refused at start: a share overlapping storage-0's, and a second process with storage-1's id
+        # refused at start: a share overlapping storage-0's, a second process with storage-1's id, and a share
+        # overlapping storage-1's from a storage given another database (its own SQLite) by mistake
         overlap, same_id = second_storage("storage-2", "a1"), second_storage("storage-1", "c$*")
-        assert overlap.wait(timeout=90) == 2 and same_id.wait(timeout=90) == 2
+        elsewhere = c._spawn(["storage", "--data-dir", str(tmp_path / "nes3"), "--namespace", c.namespace,
+                              "--connect", c.endpoint, "--storage-id", "storage-3", "--actors", "b0"], "storage-3")
+        assert overlap.wait(timeout=90) == 2 and same_id.wait(timeout=90) == 2 and elsewhere.wait(timeout=90) == 2
         assert "overlaps storage storage-0's --actors a$*" in c.log("storage-2"), c.log("storage-2")[-2000:]
         assert "a storage with id 'storage-1' is already running" in c.log("storage-1")
+        assert "overlaps storage storage-1's --actors b$* (running in this namespace" in c.log("storage-3")
+        assert c.rows("SELECT storage_id FROM storages ORDER BY 1") == [("storage-0",), ("storage-1",)]
 
         actors = {"a0": c.actor("a0", 4, seed=1), "b1": c.actor("b1", 3, seed=3)}
         wait_for(lambda: {"storage-0", "storage-1"} <= {r[0] for r in storage_rows(c).values() if r[1]}, 120,
