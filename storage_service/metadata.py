@@ -181,7 +181,8 @@ class StorageRow:
 
 
 class StorageConflict(MetadataError):
-    """Another storage service registered in this database would own some of the same episodes."""
+    """Another storage service (registered in this database, or running in the namespace) would own some of
+    the same episodes, or holds this one's id."""
 
 
 @dataclass(frozen=True)
