@@ -26,6 +26,7 @@ COMMANDS = (
     ("storage_service.datasets.cli", "add_parsers", ("export", "import")),
     ("reward_service.main", "add_parsers", ("reward", "oracle-sketch", "reward-metrics")),
     ("reward_service.sketch_cli", "add_parser", ("sketch",)),
+    ("learner.pve.main", "add_parser", ("encoder",)),
     ("deploy.rerun_screenshot", "add_parser", ("rerun-screenshot",)),
 )
 """Every subcommand's module is imported only to parse its own command line (or for --help): building all
@@ -33,7 +34,7 @@ of them imports MuJoCo, the cage and the rest, about 3 s on a busy machine, whic
 it started (the sketch page answered only after it)."""
 BENCHES = ("actors.bench", "storage_service.bench_ingest", "storage_service.bench_query",
            "reward_service.bench_annotate", "learner.d4pg.bench", "learner.d4pg.bench_broadcast",
-           "learner.online.bench", "deploy.bench_telemetry", "deploy.bench_soak")
+           "learner.online.bench", "learner.pve.bench", "deploy.bench_telemetry", "deploy.bench_soak")
 """The modules of `flywheel bench`'s benchmarks, each with an `add_parser`."""
 
 
