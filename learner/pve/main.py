@@ -61,7 +61,7 @@ def add_parser(subparsers) -> None:
                                                                         f"(default {t.max_frames})")
     p.add_argument("--seed", type=int, default=t.seed)
     p.add_argument("--threads", type=positive_int, default=1,
-                   help="torch threads (default 1: on a shared or busy CPU, two threads measured 4 to 70 times slower "
+                   help="torch threads (default 1: on a shared or busy CPU, two threads measured 7 to 70 times slower "
                         "per step than one)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object as the last line")
     add_bus_arguments(p, listen_by_default=False)
