@@ -147,3 +147,7 @@ def test_block_timeout_flag_becomes_the_bus_config_and_zenohs_microseconds():
         == 15_000_000
     with pytest.raises(WireError, match="bus.block_timeout_ms"):
         bus_config(p.parse_args(["--block-timeout-ms", "50"]))
+    assert bus_config(p.parse_args([])).shared_memory
+    no_shm = bus_config(p.parse_args(["--no-shared-memory"]))
+    assert not no_shm.shared_memory
+    assert json.loads(no_shm.to_zenoh().get_json("transport/shared_memory/enabled")) is False

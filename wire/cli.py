@@ -106,6 +106,9 @@ def add_bus_arguments(p: argparse.ArgumentParser, *, listen_by_default: bool) ->
     g.add_argument("--multicast-scouting", action="store_true", help="find peers by multicast (off by default)")
     g.add_argument("--max-message-bytes", type=int, default=64 * 1024 * 1024,
                    help="largest message accepted (default 64 MiB)")
+    g.add_argument("--no-shared-memory", dest="shared_memory", action="store_false",
+                   help="no Zenoh shared memory for large payloads between processes of this host (each peer's "
+                        "16 MB segment is otherwise mapped for the process's life; docs/BENCHMARKS.md, soak)")
     g.add_argument("--block-timeout-ms", type=int, default=BusConfig.block_timeout_ms, metavar="MS",
                    help="how long a reliable put waits on a stalled consumer before the link is closed and "
                         f"re-made (default {BusConfig.block_timeout_ms}; docs/PROTOCOL.md)")
@@ -149,6 +152,7 @@ def bus_config(args: argparse.Namespace) -> BusConfig:
     config = BusConfig(namespace=args.namespace, mode=mode, listen=tuple(listen), connect=tuple(connect),
                        multicast_scouting=args.multicast_scouting, max_message_bytes=args.max_message_bytes,
                        block_timeout_ms=getattr(args, "block_timeout_ms", BusConfig.block_timeout_ms),
+                       shared_memory=getattr(args, "shared_memory", BusConfig.shared_memory),
                        tls_ca=args.tls_ca, tls_cert=args.tls_cert, tls_key=args.tls_key,
                        tls_verify_name=args.tls_verify_name, user=args.user, password=read_password(args.password_file),
                        users_file=args.users_file, access_control=args.access_control,
