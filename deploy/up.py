@@ -45,7 +45,7 @@ from deploy.hosts import Host, check_placement, host_from_table, host_named, hos
 from deploy.supervisor import ProcessSpec, StopStage, Supervisor
 from wire.bus import BusConfig, open_session
 from wire.cli import add_deprecated_spelling
-from wire.keys import Keys
+from wire.keys import ACTOR_PATTERN_RE, Keys
 
 log = logging.getLogger(__name__)
 
@@ -218,6 +218,7 @@ class ClusterConfig:
     learner: LearnerSettings = field(default_factory=LearnerSettings)
     security: SecuritySettings = field(default_factory=SecuritySettings)
     db: str | None = None  # storage's metadata URL (`flywheel storage --db`; None: SQLite in the data dir)
+    storage_actors: tuple[str, ...] = ()  # storage's share (`flywheel storage --actors`); (): every actor
     hosts: tuple[Host, ...] = ()  # several hosts (deploy.hosts); () runs everything on this machine, on loopback
     host: str | None = None  # with hosts: the one this `up` runs (`--host`); None plans them all
     env: str | None = None  # any Gymnasium env for every actor (`flywheel actor --env`, docs/PLUGINS.md); None: the cage
@@ -236,6 +237,11 @@ class ClusterConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hosts", tuple(self.hosts))
+        if isinstance(self.storage_actors, str) or any(
+                not isinstance(p, str) or not ACTOR_PATTERN_RE.match(p) for p in self.storage_actors):
+            raise ValueError("storage_actors: a list of actor ids or patterns with $* (e.g. ['actor-0', 'robot1-$*']), "
+                             f"got {self.storage_actors!r}")
+        object.__setattr__(self, "storage_actors", tuple(self.storage_actors))
         if not self.actors:
             raise ValueError("a cluster needs at least one actor")
         if self.hosts:
@@ -255,7 +261,7 @@ class ClusterConfig:
                 raise ValueError(f"actors: episodes must be at least 1 or 'forever', got {group.episodes}")
         online = self.learner.enabled and self.learner.kind == "online"
         if self.env is not None:
-            self._check_plugin_env(online)
+            self._check_plugin_env()
         elif online and self.task not in ONLINE_TASKS:
             raise ValueError(f"the online learner runs {', '.join(ONLINE_TASKS)}, not {self.task!r}")
         if online and any(g.policy in ("agent", "intervene") for g in self.actors):
@@ -263,15 +269,15 @@ class ClusterConfig:
         if not online and any(g.policy == "online" for g in self.actors):
             raise ValueError("'online' actors need [learner] kind = 'online'")
 
-    def _check_plugin_env(self, online: bool) -> None:
-        """Another env has no progress measure to sketch from, no cage layouts for rewards or D4PG, no experts."""
-        if self.sketcher.enabled or self.reward.enabled:
-            raise ValueError("with env, turn off [sketcher] and [reward] (enabled = false): they need the cage")
-        if self.learner.enabled and not online:
-            raise ValueError("with env, the learner is [learner] kind = 'online' (D4PG reads the cage's layouts)")
+    def _check_plugin_env(self) -> None:
+        """Another env has no progress measure to sketch from and no scripted experts; its rewards come from
+        people's sketches (`flywheel sketch`), the reward service and D4PG reading its recorded streams."""
+        if self.sketcher.enabled:
+            raise ValueError("with env, turn off [sketcher] (enabled = false): the oracle sketcher draws from the "
+                             "cage's progress measure; people sketch the env's episodes at `flywheel sketch`")
         for group in self.actors:
-            if group.policy in SCRIPTED or group.policy.partition(":")[0] in ("agent", "intervene"):
-                raise ValueError(f"with env, actors run 'online' or your own policy, not {group.policy!r}")
+            if group.policy in SCRIPTED or group.policy.partition(":")[0] == "intervene":
+                raise ValueError(f"with env, actors run 'online', 'agent' or your own policy, not {group.policy!r}")
 
     def policy_of(self, group: ActorGroup) -> str:
         """`agent` / `online` alone mean the (online) learner's policy for the cluster's task."""
@@ -400,8 +406,9 @@ def plan(config: ClusterConfig, data_dir: Path) -> list[ProcessSpec]:
     endpoint = config.endpoint
     client = ("--connect", endpoint, "--namespace", config.namespace)
     db = ("--db", config.db) if config.db else ()
+    share = ("--actors", ",".join(config.storage_actors)) if config.storage_actors else ()
     specs = [ProcessSpec("storage", "storage", ("storage", "--data-dir", str(data_dir), "--listen", endpoint,
-                                                "--namespace", config.namespace, *db), False)]
+                                                "--namespace", config.namespace, *db, *share), False)]
     if config.sketcher.enabled:
         specs.append(ProcessSpec("sketcher", "sketcher", (
             "oracle-sketch", "--follow", "--task", config.task, "--annotators", str(config.sketcher.annotators),

@@ -20,7 +20,7 @@ import operator
 import sqlite3
 import threading
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import astuple, dataclass, fields
 from pathlib import Path
@@ -59,7 +59,8 @@ from wire.messages import EPISODE_ID_RE, EpisodeEnd, EpisodeStart, EpisodeType
 
 __all__ = [
     "EpisodeRow", "MetadataStore", "MetadataError", "QueryError", "QueryResult", "QueryTimeout", "ReadOnlyViolation",
-    "RewardModelRow", "SchemaTooNewError", "SketchRow", "PolicyRow", "UnknownEpisodeError", "open_metadata",
+    "RewardModelRow", "SchemaTooNewError", "SketchRow", "PolicyRow", "StorageConflict", "StorageRow",
+    "UnknownEpisodeError", "open_metadata",
     "SCHEMA_VERSION", "SQLITE_FILENAME", "MIGRATIONS", "current_version", "sqlite_url", "with_search_path",
 ]
 
@@ -102,6 +103,7 @@ class EpisodeRow:
     policy_config_json: str = "{}"  # the acting policy's settings, a JSON object (schema v4)
     content_sha256: str | None = None  # digest of the messages stored (assembler's ReadyEpisode; schema v5)
     writer_role: str = "unverified"  # the role that signed its messages (wire.signing; schema v6)
+    storage_id: str = ""  # the storage service holding its file ('' for rows from before schema v8)
 
     def __post_init__(self) -> None:
         if not isinstance(self.episode_id, str) or not EPISODE_ID_RE.match(self.episode_id):
@@ -120,7 +122,7 @@ class EpisodeRow:
     def from_messages(
         cls, start: EpisodeStart, end: EpisodeEnd | None, *, file_path: str, file_bytes: int, complete: bool,
         stored_time_ns: int, num_steps: int | None = None, content_sha256: str | None = None,
-        writer_role: str = "unverified",
+        writer_role: str = "unverified", storage_id: str = "",
     ) -> EpisodeRow:
         """The row for an episode stored from `start` (and `end`, when it arrived).
 
@@ -140,6 +142,7 @@ class EpisodeRow:
             end_reason=str(end.end_reason) if end else None,
             complete=complete, file_path=str(file_path), file_bytes=int(file_bytes), stored_time_ns=int(stored_time_ns),
             policy_config_json=start.policy_config_json, content_sha256=content_sha256, writer_role=writer_role,
+            storage_id=storage_id,
         )
 
 
@@ -164,6 +167,23 @@ class RewardModelRow:
     num_sketches: int
     metrics: dict
     created_time_ns: int
+
+
+@dataclass(frozen=True)
+class StorageRow:
+    """One row of `storages` (schema v8): a storage service sharing this database, and what it ingests."""
+
+    storage_id: str
+    namespace: str
+    actors: tuple[str, ...]  # the actor-id patterns of the episode keys it subscribes to (wire.keys)
+    host: str
+    data_dir: str
+    registered_time_ns: int
+
+
+class StorageConflict(MetadataError):
+    """Another storage service (registered in this database, or running in the namespace) would own some of
+    the same episodes, or holds this one's id."""
 
 
 @dataclass(frozen=True)
@@ -297,7 +317,7 @@ class _PostgresBackend:
             cursor.executemany(POSTGRES.sql(sql), rows)
 
     def insert_rows(self, table: str, columns: tuple[str, ...], rows: Iterable[tuple]) -> None:
-        """New rows in one transaction, as one COPY: one statement, so the statement triggers (schema v8)
+        """New rows in one transaction, as one COPY: one statement, so the statement triggers (schema v9)
         update each of episode_counts' rows once, not once per row."""
         with self.lock, self.conn.transaction(), self.conn.cursor() as cursor:
             with cursor.copy(f"COPY {table} ({', '.join(columns)}) FROM STDIN") as copy:
@@ -369,7 +389,10 @@ class MetadataStore:
         """Bulk insert of new episodes in one transaction (imports, benchmarks); any existing id is an error.
 
         On PostgreSQL one COPY; episode_counts are exact afterwards on both backends."""
-        self._db.insert_rows("episodes", EPISODE_COLUMNS, (_EPISODE_VALUES(r) for r in rows))
+        rows = list(rows)
+        # Rows that name no storage leave storage_id to its default, so stores before schema v8 take them too.
+        columns = EPISODE_COLUMNS if any(r.storage_id for r in rows) else EPISODE_COLUMNS[:-1]
+        self._db.insert_rows("episodes", columns, (_EPISODE_VALUES(r)[:len(columns)] for r in rows))
 
     def get_episode(self, episode_id: str) -> EpisodeRow | None:
         with self._db.reading() as ex:
@@ -430,6 +453,23 @@ class MetadataStore:
         blob = _pack(values, "sketch values", unit_interval=True)
         with self._db.transaction() as ex:
             self._require_episode(ex, episode_id)
+            cursor = ex("INSERT INTO reward_sketches (episode_id, annotator, task, step_values, created_time_ns, "
+                        "writer_role) VALUES (?, ?, ?, ?, ?, ?) RETURNING id",
+                        (episode_id, annotator, task, blob, time.time_ns(), writer_role))
+            return int(cursor.fetchone()[0])
+
+    def add_sketch_once(self, episode_id: str, annotator: str, task: str, values: np.ndarray,
+                        writer_role: str = "unverified") -> int | None:
+        """`add_sketch`, unless the annotator's sketches of the episode hold these values already (a
+        resubmission): then None. Check and insert are one transaction serialised against every other
+        writer's, so two storage services recording one sketch at once store it once."""
+        blob = _pack(values, "sketch values", unit_interval=True)
+        with self._db.transaction(exclusive=True) as ex:
+            self._require_episode(ex, episode_id)
+            earlier = ex("SELECT step_values FROM reward_sketches WHERE episode_id = ? AND annotator = ?",
+                         (episode_id, annotator)).fetchall()
+            if any(bytes(r[0]) == blob for r in earlier):
+                return None
             cursor = ex("INSERT INTO reward_sketches (episode_id, annotator, task, step_values, created_time_ns, "
                         "writer_role) VALUES (?, ?, ?, ?, ?, ?) RETURNING id",
                         (episode_id, annotator, task, blob, time.time_ns(), writer_role))
@@ -505,6 +545,39 @@ class MetadataStore:
             r = ex("SELECT name, version, learner_step, sha256, created_time_ns FROM policies WHERE name = ? "
                    "ORDER BY version DESC LIMIT 1", (name,)).fetchone()
         return PolicyRow(r[0], int(r[1]), int(r[2]), r[3], int(r[4])) if r else None
+
+    # -- the storage services sharing this database
+
+    def register_storage(self, row: StorageRow, conflict: Callable[[StorageRow, StorageRow], str | None],
+                         takes_over: Callable[[StorageRow], bool] = lambda other: False) -> list[StorageRow]:
+        """Record `row` (replacing this storage's earlier registration) unless it conflicts with another's.
+
+        `takes_over(other)` says whether `row` is `other` under a new id (e.g. the same host and data
+        directory, the old id not running): then `other`'s episode rows pass to `row.storage_id` and its
+        registration goes. `conflict(row, other)` says why `row` cannot stand beside each remaining
+        `other` (e.g. their actor shares overlap) or None. Both run inside one transaction serialised
+        against every other opener (as migrations are), so two services starting at once cannot both
+        pass. Raises StorageConflict with the first reason; returns the other registrations.
+        """
+        with self._db.transaction(exclusive=True) as ex:
+            others = [StorageRow(r[0], r[1], tuple(json.loads(r[2])), r[3], r[4], int(r[5])) for r in ex(
+                "SELECT storage_id, namespace, actors, host, data_dir, registered_time_ns FROM storages "
+                "WHERE storage_id <> ? ORDER BY storage_id", (row.storage_id,)).fetchall()]
+            for old in [o for o in others if takes_over(o)]:
+                ex("UPDATE episodes SET storage_id = ? WHERE storage_id = ?", (row.storage_id, old.storage_id))
+                ex("DELETE FROM storages WHERE storage_id = ?", (old.storage_id,))
+                others.remove(old)
+            for other in others:
+                reason = conflict(row, other)
+                if reason:
+                    raise StorageConflict(reason)
+            ex("INSERT INTO storages (storage_id, namespace, actors, host, data_dir, registered_time_ns) "
+               "VALUES (?, ?, ?, ?, ?, ?) ON CONFLICT (storage_id) DO UPDATE SET namespace = excluded.namespace, "
+               "actors = excluded.actors, host = excluded.host, data_dir = excluded.data_dir, "
+               "registered_time_ns = excluded.registered_time_ns",
+               (row.storage_id, row.namespace, json.dumps(list(row.actors)), row.host, row.data_dir,
+                row.registered_time_ns))
+        return others
 
     # -- queries and upkeep
 

@@ -48,8 +48,8 @@ def test_migration_7_adds_indexes_and_counts_to_an_old_store_and_changes_no_resu
         assert not V7_INDEXES & _indexes(old)
         before = _results(old, names, ids)
         scan_counts = old.query(SCAN_COUNTS_SQL).rows
-    with open_metadata(db_url, tmp_path) as new:
-        assert new.schema_version == SCHEMA_VERSION >= 8
+    with open_metadata(db_url, tmp_path, migrations=MIGRATIONS[:7]) as new:  # v8 adds a column to SELECT *
+        assert new.schema_version == 7 <= SCHEMA_VERSION
         assert V7_INDEXES <= _indexes(new)
         assert _results(new, names, ids) == before
         assert new.query(COUNTS_SQL).rows == scan_counts
@@ -142,7 +142,7 @@ def _assert_counts_exact(store) -> None:
 
 
 def test_episode_counts_exact_after_bulk_loads_and_per_episode_writes(db_url, tmp_path):  # noqa: F811
-    """Bulk loads (record_episodes: one COPY on PostgreSQL, counted once per statement since schema v8)
+    """Bulk loads (record_episodes: one COPY on PostgreSQL, counted once per statement since schema v9)
     and storage's one-episode writes, on a store migrated from v7 with counts already in it."""
     with open_metadata(db_url, tmp_path, migrations=MIGRATIONS[:7]) as old:
         bench_query.load(old, 1500, seed=5)
@@ -167,7 +167,7 @@ def test_episode_counts_exact_after_bulk_loads_and_per_episode_writes(db_url, tm
 
 
 def test_postgres_keeps_counts_with_statement_triggers(pg_schema_url, tmp_path):  # noqa: F811
-    """Schema v8: no per-row trigger on episodes (a bulk load updated each counts row once per episode)."""
+    """Schema v9: no per-row trigger on episodes (a bulk load updated each counts row once per episode)."""
     with open_metadata(pg_schema_url(), tmp_path) as store:
         rows = store.query("SELECT t.tgname, (t.tgtype & 1) = 1 AS per_row FROM pg_trigger t "
                            "JOIN pg_class c ON c.oid = t.tgrelid JOIN pg_namespace n ON n.oid = c.relnamespace "
