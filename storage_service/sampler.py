@@ -79,6 +79,10 @@ class SamplerConfig:
     """Decoded episodes kept in memory (LRU)."""
     seed: int = 0
     """Seeds the sampler's generator: the same store and config give the same batches."""
+    safety_terminal: bool = False
+    """Treat an episode the env's safety check ended (`end_reason` "safety") as a failure: its last step's
+    discount becomes 0, so nothing is bootstrapped past the cut. False (as recorded): the cut is a
+    truncation, bootstrapped like a time limit."""
 
     def __post_init__(self) -> None:
         for name in ("task_filter", "all_filter"):
@@ -103,6 +107,8 @@ class SamplerConfig:
         _check_number("refresh_every_s", self.refresh_every_s, 0.0, 86_400.0)
         _check_int("cache_episodes", self.cache_episodes, 1, 100_000)
         _check_int("seed", self.seed, 0, 2**63 - 1)
+        if not isinstance(self.safety_terminal, bool):
+            raise SamplerError(f"safety_terminal must be true or false, got {self.safety_terminal!r}")
 
     @property
     def task_rows(self) -> int:
@@ -347,7 +353,12 @@ class FixedRatioSampler:
         reward = self._reward(episode_id, steps.reward)
         if reward.shape != steps.reward.shape:
             raise ValueError(f"{len(reward)} reward values for {steps.num_steps} steps")
-        return _Episode(steps.step_type, reward, steps.discount, steps.action, observations)
+        discount = steps.discount
+        if self.config.safety_terminal and row.end_reason == "safety":
+            discount = discount.copy()
+            discount[-1] = 0.0  # the cut as a failure: no value after it
+            self.stats["safety_terminals"] += 1
+        return _Episode(steps.step_type, reward, discount, steps.action, observations)
 
     def _reward(self, episode_id: str, env_reward: np.ndarray) -> np.ndarray:
         source = REWARD_SOURCE_RE.match(self.config.reward_source)

@@ -20,7 +20,8 @@ STREAMS = (
 TASK = "task = 'lift_green' AND complete"
 
 
-def add_episode(metadata, data_dir, n: int, *, seed: int, task: str = "lift_green", terminal: bool = True) -> str:
+def add_episode(metadata, data_dir, n: int, *, seed: int, task: str = "lift_green", terminal: bool = True,
+                end_reason: EndReason | None = None) -> str:
     """Write an n-step episode file and its row; step values are distinct per episode and step."""
     eid = samples.episode_id(1000 + seed)
     rng = np.random.default_rng(seed)
@@ -43,7 +44,7 @@ def add_episode(metadata, data_dir, n: int, *, seed: int, task: str = "lift_gree
                   np.zeros(stop - first, np.uint8), {k: v[first:stop] for k, v in obs.items()})
         for i, (first, stop) in enumerate(((0, half), (half, n)))
     ]
-    end = EpisodeEnd(eid, n, 2, EndReason.TERMINAL if terminal else EndReason.TIME_LIMIT, False,
+    end = EpisodeEnd(eid, n, 2, end_reason or (EndReason.TERMINAL if terminal else EndReason.TIME_LIMIT), False,
                      float(reward.sum()), start.start_time_ns + 1)
     path = episode_path(data_dir / "episodes", eid)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -257,3 +258,36 @@ def test_episodes_with_missing_files_are_excluded(store):
     sampler = FixedRatioSampler(metadata, data_dir, config(task_share=1.0))
     seen = {e for _ in range(10) for e in sampler.sample().episode_ids}
     assert lift[0] not in seen and sampler.stats["episodes_excluded"] == 1
+
+
+@pytest.mark.parametrize("safety_terminal", [False, True])
+def test_a_safety_cut_is_a_failure_only_when_asked(tmp_path, safety_terminal):
+    """Episodes the env's safety check cut are recorded as truncations (discount 1 on LAST); with
+    safety_terminal their LAST discount is 0 in every batch, and a time limit's stays 1."""
+    data_dir = tmp_path / "nes"
+    with open_metadata(None, data_dir) as metadata:
+        cut = add_episode(metadata, data_dir, 5, seed=1, terminal=False, end_reason=EndReason.SAFETY)
+        timed = add_episode(metadata, data_dir, 5, seed=2, terminal=False)
+        sampler = FixedRatioSampler(metadata, data_dir, config(sequence_length=4, safety_terminal=safety_terminal))
+        last = {cut: set(), timed: set()}
+        for _ in range(20):
+            batch = sampler.sample()
+            for i, eid in enumerate(batch.episode_ids):
+                for t in np.flatnonzero(batch.step_type[i] == StepType.LAST):
+                    last[eid].add(float(batch.discount[i, t]))
+        assert last[cut] == ({0.0} if safety_terminal else {1.0})
+        assert last[timed] == {1.0}
+        assert sampler.stats["safety_terminals"] == (1 if safety_terminal else 0)  # the file's array is left as is
+        assert read_episode_file(episode_path(data_dir / "episodes", cut)).steps.discount[-1] == 1.0
+
+
+def test_safety_terminal_travels_in_the_learners_request_only_when_set():
+    from learner.d4pg.service import LearnerConfig
+    from wire.bus import BusConfig
+
+    bus = BusConfig(connect=("tcp/127.0.0.1:7447",))
+    assert "safety_terminal" not in LearnerConfig(bus).sampler()  # a storage from before the setting still answers
+    request = LearnerConfig(bus, safety_terminal=True).sampler()
+    assert SamplerConfig.from_dict(request).safety_terminal is True
+    with pytest.raises(SamplerError, match="safety_terminal"):
+        SamplerConfig.from_dict({**request, "safety_terminal": "yes"})

@@ -21,6 +21,9 @@ def add_parser(subparsers) -> None:
                         "actions its recorded width and bounds, read from its first stored episode")
     p.add_argument("--reward-source", default="env", help="env | sketch:<annotator|any> | annotation:<task>:<version|latest>")
     p.add_argument("--task-share", type=float, default=0.25)
+    p.add_argument("--safety-terminal", action="store_true",
+                   help="treat an episode the env's safety check cut as a failure (no value bootstrapped past it); "
+                        "default: as recorded, a truncation like a time limit")
     p.add_argument("--checkpoint-dir", default="data/learner")
     p.add_argument("--publish-every", type=int, default=50, help="updates between checkpoint + broadcast")
     p.add_argument("--updates", type=count_or_forever, default=None, metavar="N|forever",
@@ -163,6 +166,7 @@ def main(args: argparse.Namespace) -> int:
         agent = agent_config(args)
         config = LearnerConfig(bus=bus_config(args), policy_name=args.policy_name, task=args.task,
                                reward_source=args.reward_source, task_share=args.task_share, agent=agent,
+                               safety_terminal=args.safety_terminal,
                                checkpoint_dir=args.checkpoint_dir, publish_every=args.publish_every,
                                max_steps=args.updates, seed=args.seed, linger=args.linger,
                                rate_limit=None if args.samples_per_insert is None else RateLimit(

@@ -67,6 +67,9 @@ class LearnerConfig:
     """After max_steps, keep answering actors with the last weights until stopped (no more updates)."""
     rate_limit: RateLimit | None = None
     """Online runs: at most `samples_per_insert` trained rows per step durable in NES (learner/rate_limiter.py)."""
+    safety_terminal: bool = False
+    """Ask storage to treat the env's safety cut as a failure (SamplerConfig.safety_terminal); False: as
+    recorded, a truncation."""
     all_filter: str = "complete"
     """"All of NES" the rest of each batch comes from (SQL over `episodes`); another env's learner narrows it
     to that env's episodes (`learner.d4pg.main.agent_for_spec`), whose streams its networks read."""
@@ -94,6 +97,8 @@ class LearnerConfig:
         }
         if self.all_filter != "complete":
             request["all_filter"] = self.all_filter
+        if self.safety_terminal:  # only when asked: a storage from before the setting refuses unknown ones
+            request["safety_terminal"] = True
         return request
 
 

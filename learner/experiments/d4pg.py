@@ -31,6 +31,7 @@ the agent policy); its figures come from learner.experiments.plots.
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import logging
 import os
@@ -114,6 +115,8 @@ class RunSettings:
     policy_head_init_scale: float = 0.0
     """0: PyTorch's init; > 0: the policy head's weights U(-s, s), bias 0 (AgentConfig.policy_head_init_scale, Acme's)."""
     task_share: float = 0.25
+    safety_terminal: bool = False
+    """The env's safety cut as a failure (discount 0 at its last step; SamplerConfig.safety_terminal)."""
     all_filter: str = ""
     """SQL condition of the "all" subset instead of the ablation's ("": the ablation's); for data studies."""
     task_filter: str = ""
@@ -170,7 +173,7 @@ def sampler_config_for(s: RunSettings):
     return SamplerConfig(task_filter=task_filter, all_filter=all_filter, task_share=s.task_share,
                          batch_size=s.batch_size, sequence_length=s.sequence_length, reward_source=s.rewards,
                          streams=("proprio", "privileged"), refresh_every_s=86_400.0, cache_episodes=100_000,
-                         seed=s.seed)
+                         seed=s.seed, safety_terminal=s.safety_terminal)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -199,7 +202,7 @@ def evaluate_sets(learner: D4PGLearner, task: str, sets: Sequence[str], repeats:
     out = {}
     for condition in sets:
         env = CageEnv(task=task, cameras=(), condition=condition)
-        successes, progress = [], []
+        successes, progress, ends = [], [], collections.Counter()
         try:
             for index in range(conditions * repeats):
                 peak = 0.0
@@ -210,10 +213,12 @@ def evaluate_sets(learner: D4PGLearner, task: str, sets: Sequence[str], repeats:
                     if isinstance(msg, EpisodeEnd):
                         successes.append(bool(msg.env_success))
                         progress.append(round(peak, 3))
+                        ends[str(msg.end_reason)] += 1
         finally:
             env.close()
         out[condition] = {"success": sum(successes) / len(successes), "episodes": len(successes),
-                          "per_episode": [int(x) for x in successes], "peak_progress": progress}
+                          "per_episode": [int(x) for x in successes], "peak_progress": progress,
+                          "end_reasons": dict(sorted(ends.items()))}
     return out
 
 
