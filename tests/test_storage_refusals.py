@@ -180,7 +180,7 @@ def test_partial_bytes_across_episodes_are_capped_by_recording_the_oldest_incomp
         for i in range(2):
             probe.batch(samples.batch(eid=eid, first_step=4 * i))
     # `received` counts a message as it is taken, before its evictions are recorded: wait for the rows too
-    wait_for(lambda: probe.status()["received"] >= 12 and len(_rows(probe)) >= 2, 10, "every message handled")
+    wait_for(lambda: probe.status().get("received", 0) >= 12 and len(_rows(probe)) >= 2, 10, "every message handled")
     status = probe.status()
     assert status["partial_bytes"] <= 4 * BATCH_BYTES
     assert status["evicted_partials"] >= 2
