@@ -31,6 +31,8 @@ SHA256_RE = re.compile(r"^[0-9a-f]{64}$")
 OBSERVATION_DTYPES = ("uint8", "int32", "int64", "float32", "float64")
 STREAM_KINDS = ("camera", "proprio", "privileged", "other", "depth", "segmentation")
 """depth: float32 (H, W) metres; segmentation: uint8 (H, W) class ids (a camera's labels, actors.cage.labels)."""
+IMAGE_KINDS = ("camera", "depth", "segmentation")
+"""The stream kinds that are images; the others are vectors a state learner can read."""
 MAX_STREAMS = 32
 MAX_TEXT_CHARS = 4096
 MAX_CONFIG_CHARS = 65536

@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import threading
 
-from wire.messages import EpisodeStart
+from wire.messages import IMAGE_KINDS, EpisodeStart
 from wire.nes import NesError
 
 log = logging.getLogger(__name__)
@@ -46,7 +46,7 @@ def wait_for_first_episode_start(nes, task: str, stop: threading.Event, poll_int
 
 def describe(start: EpisodeStart) -> str:
     """e.g. "streams state[4], 1 actions" (images left out)."""
-    vectors = [f"{s.name}{list(s.shape)}" for s in start.streams if s.kind not in ("camera", "depth", "segmentation")]
+    vectors = [f"{s.name}{list(s.shape)}" for s in start.streams if s.kind not in IMAGE_KINDS]
     cameras = [s.name for s in start.cameras]
     return (f"streams {', '.join(vectors) or 'none'}" + (f" and cameras {', '.join(cameras)}" if cameras else "")
             + f", {start.action_dim} actions")

@@ -35,8 +35,6 @@ OBJECT_POSITIONS = (slice(0, 3), slice(13, 16), slice(26, 29))
 """Red, green and blue object positions within privileged (PRIVILEGED_LAYOUT "<object>_pos")."""
 
 
-IMAGE_KINDS = ("camera", "depth", "segmentation")
-"""Stream kinds that are images (`wire.messages.StreamSpec.kind`): never part of a state vector."""
 STREAM_NAME_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 """What a stream's name may be (`wire.messages.IDENTIFIER_RE`; not imported: configs travel without the wire)."""
 MAX_STREAMS = 64
@@ -88,6 +86,8 @@ def check_action_bounds(low: object, high: object, action_dim: int) -> tuple[tup
 def vector_streams_of(specs: Iterable) -> tuple[tuple[str, int], ...]:
     """(name, width) of every 1-D stream that is not an image, in the order recorded (`wire.messages.StreamSpec`s,
     as an episode's start declares them): the state input of an env the learner knows nothing else about."""
+    from wire.messages import IMAGE_KINDS  # here: the config itself travels without the wire
+
     return tuple((s.name, int(s.shape[0])) for s in specs if s.kind not in IMAGE_KINDS and len(s.shape) == 1)
 
 

@@ -25,6 +25,7 @@ import torch
 from torch import nn
 
 from learner.weights import check_spec_size, load_policy_safetensors, sender_config, state_spec
+from wire.messages import IMAGE_KINDS
 from wire.policy_weights import Spec, WeightsError, read_header
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
@@ -152,7 +153,7 @@ def features_of_streams(streams) -> StateFeatures:
     about. ValueError if there is none."""
     cage, other = {}, []
     for s in streams:
-        if s.kind in ("camera", "depth", "segmentation") or len(s.shape) != 1:
+        if s.kind in IMAGE_KINDS or len(s.shape) != 1:
             continue
         if s.name in ("proprio", "privileged"):
             cage[s.name] = tuple(range(s.shape[0]))
