@@ -10,6 +10,8 @@
 #      stack_green_on_red  2 expert actors x 50 + 1 random_watcher x 50   = 150
 #      lift_cloth          1 expert x 20                                  =  20
 #      reach               1 expert x 50 + 1 random_watcher x 50          = 100 of <= 100 steps
+#    SCALE (default 1) multiplies every actor's episodes: SCALE=12 gives about 1.05M steps (6,240 episodes;
+#    an actor's episode seeds stay below the next actor's while SCALE < 20).
 #    TASKS (default all four) picks which groups run, e.g. to resume an interrupted build. The scripted actors
 #    err as MISTAKES says (default counterfactual: gripper mistakes, drops and re-grasps, tilted rotations;
 #    MISTAKES=paper gives the stores built before it; actors/policies/mistakes.py), recorded per episode.
@@ -23,6 +25,8 @@ PORT=${PORT:-7461}
 NS=${NS:-results}
 SKETCHES=${SKETCHES:-120}
 MISTAKES=${MISTAKES:-counterfactual}
+SCALE=${SCALE:-1}
+[ "$SCALE" -ge 1 ] && [ "$SCALE" -lt 20 ] || { echo "SCALE must be 1..19 (actor seeds are 1000 apart)"; exit 2; }
 FW=${FW:-.venv/bin/flywheel}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 BUS=(--namespace "$NS" --connect "tcp/127.0.0.1:$PORT")
@@ -49,10 +53,10 @@ actors() {  # task, episodes per actor, then one policy per actor
 }
 for task in $TASKS; do
   case $task in
-    lift_green) actors lift_green 50 expert expert expert random_watcher random_watcher ;;
-    stack_green_on_red) actors stack_green_on_red 50 expert expert random_watcher ;;
-    lift_cloth) actors lift_cloth 20 expert ;;
-    reach) actors reach 50 expert random_watcher ;;
+    lift_green) actors lift_green $((50 * SCALE)) expert expert expert random_watcher random_watcher ;;
+    stack_green_on_red) actors stack_green_on_red $((50 * SCALE)) expert expert random_watcher ;;
+    lift_cloth) actors lift_cloth $((20 * SCALE)) expert ;;
+    reach) actors reach $((50 * SCALE)) expert random_watcher ;;
     *) echo "unknown task $task"; exit 2 ;;
   esac
 done
