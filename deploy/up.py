@@ -151,6 +151,10 @@ class SecuritySettings:
     """Zenoh user/password on top of TLS: storage's `--users-file` (`<role>:<password>` lines)."""
     password_dir: str | None = None
     """With users_file: a folder of `<role>.password` files; each process logs in as its role with its file."""
+    identities: bool = False
+    """With certs: each actor holds its own process certificate, `<certs>/actor@<actor id>.pem/.key` (`flywheel
+    certs --ids actor:actor-0 actor:actor-1 ...`), and storage takes episode data only signed by one, under
+    that actor's id (`--require-identity`); so no actor can put episodes under another's name."""
 
     def __post_init__(self) -> None:
         if self.certs is not None and (not isinstance(self.certs, str) or not self.certs):
@@ -165,22 +169,38 @@ class SecuritySettings:
             raise ValueError("[security]: users_file (storage's) and password_dir (everyone's) go together")
         if self.users_file is not None and self.certs is None:
             raise ValueError("[security]: user/password rides on TLS: give certs too")
+        if not isinstance(self.identities, bool):
+            raise ValueError("[security]: identities must be true or false")
+        if self.identities and self.certs is None:
+            raise ValueError("[security]: identities are process certificates: give certs too")
 
     @property
     def enabled(self) -> bool:
         return self.certs is not None
 
-    def bus_args(self, role: str) -> tuple[str, ...]:
-        """The bus security flags of a process with `role` (none without certs)."""
+    def bus_args(self, role: str, identity: str = "") -> tuple[str, ...]:
+        """The bus security flags of a process with `role` (none without certs); with `identities`, an actor
+        named `identity` holds its own certificate (ValueError if it was not made)."""
         if self.certs is None:
             return ()
         folder = Path(self.certs)
-        args = ("--tls-ca", str(folder / "ca.pem"), "--tls-cert", str(folder / f"{role}.pem"),
-                "--tls-key", str(folder / f"{role}.key"))
+        stem = role
+        if self.identities and identity:
+            from deploy.certs import identity_file
+
+            stem = identity_file(role, identity)
+            missing = [p for p in (folder / f"{stem}.pem", folder / f"{stem}.key") if not p.is_file()]
+            if missing:
+                raise ValueError(f"[security] identities: {missing[0]} is missing: make it with `flywheel certs --out "
+                                 f"<the certs folder> --ids {role}:{identity} ...` (the CA there is reused)")
+        args = ("--tls-ca", str(folder / "ca.pem"), "--tls-cert", str(folder / f"{stem}.pem"),
+                "--tls-key", str(folder / f"{stem}.key"))
         if self.password_dir is not None:
             args += ("--user", role, "--password-file", str(Path(self.password_dir) / f"{role}.password"))
         if role == "storage" and self.users_file is not None:
             args += ("--users-file", self.users_file)
+        if role == "storage" and self.identities:
+            args += ("--require-identity",)
         return args + (("--access-control",) if role == "storage" and self.access_control else ())
 
     def bus_config(self, role: str, **values) -> BusConfig:
@@ -451,8 +471,15 @@ def plan(config: ClusterConfig, data_dir: Path) -> list[ProcessSpec]:
         if not specs:
             raise ValueError(f"host {config.host!r} runs nothing: no service and no actor group is placed on it")
     if config.security.enabled:  # each process holds its role's certificate
-        specs = [replace(s, argv=(*s.argv, *config.security.bus_args(PROCESS_ROLES[s.role]))) for s in specs]
+        specs = [replace(s, argv=(*s.argv, *config.security.bus_args(PROCESS_ROLES[s.role], _actor_id(s))))
+                 for s in specs]
     return specs
+
+
+def _actor_id(spec: ProcessSpec) -> str:
+    """The `--actor-id` an actor process is started with ("" for the other processes)."""
+    argv = spec.argv
+    return argv[argv.index("--actor-id") + 1] if spec.role == "actor" and "--actor-id" in argv else ""
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -25,6 +25,10 @@ class StorageConfig:
     actors: tuple[str, ...] = ("*",)
     """This storage's share of the episodes: the actors (ids, or patterns with `$*`) whose episode keys it
     ingests and acknowledges; ("*",) is every actor. Storages sharing a database must have disjoint shares."""
+    require_identity: bool = False
+    """With certificates: take episode data only signed by a process certificate (`flywheel certs --ids
+    actor:<id>`), never by a role-wide one that any actor may hold. Episode data signed by a process
+    certificate is taken only under its own actor id whether or not this is set."""
     incomplete_after_s: float = 120.0
     """A partial episode not heard of for this long is recorded as incomplete."""
     queue_size: int = 1024
@@ -59,6 +63,11 @@ class StorageConfig:
                                  "'robot1-$*' (letters, digits, _ . - and $*, at most 64 characters)")
         if "*" in self.actors and len(self.actors) > 1:
             raise ValueError("actors: `*` (every actor) already holds the other patterns given with it")
+        if not isinstance(self.require_identity, bool):
+            raise ValueError("require_identity must be true or false")
+        if self.require_identity and not self.bus.tls_cert:
+            raise ValueError("require_identity needs certificates (--tls-ca, --tls-cert, --tls-key): without them "
+                             "nothing is signed and no identity can be checked")
         object.__setattr__(self, "data_dir", Path(self.data_dir))
         if self.incomplete_after_s <= 0 or self.poll_timeout_s <= 0:
             raise ValueError("incomplete_after_s and poll_timeout_s must be positive")

@@ -25,6 +25,9 @@ def add_parser(subparsers) -> None:
                    help="this storage's share of the episodes: comma-separated actor ids or patterns with $* "
                         "('robot1-$*': ids that begin robot1-); default every actor (*). Storages sharing one "
                         "database must have disjoint shares (docs/CLUSTER.md)")
+    p.add_argument("--require-identity", action="store_true",
+                   help="with certificates: take episode data only signed by a process certificate (flywheel certs "
+                        "--ids actor:ID), and only under that actor id (docs/SECURITY.md)")
     p.add_argument("--incomplete-after-s", type=float, default=120.0,
                    help="record an episode whose actor went quiet this long as incomplete")
     limits = p.add_argument_group("limits on what hostile or broken senders can hold (docs/STORAGE.md)")
@@ -52,6 +55,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         config = StorageConfig(bus=bus, data_dir=args.data_dir, db_url=args.db, storage_id=args.storage_id,
                                actors=tuple(p.strip() for p in args.actors.split(",")),
+                               require_identity=args.require_identity,
                                incomplete_after_s=args.incomplete_after_s, max_episode_bytes=args.max_episode_bytes,
                                max_partial_bytes=args.max_partial_bytes,
                                max_batches_per_episode=args.max_batches_per_episode, inbox_bytes=args.inbox_bytes,

@@ -486,12 +486,24 @@ class StorageService:
             finally:
                 self._commits.task_done()
 
+    def _check_identity(self, sender: Sender, actor_id: str) -> None:
+        """WireError("sender") unless `sender` may put episode data under `actor_id`: a process certificate
+        only under its own id; a role-wide one (any process of the role holds it) unless require_identity."""
+        if sender.identity and sender.identity != actor_id:
+            raise WireError("sender", f"episode data under actor {actor_id} signed by {sender.role} {sender.identity}'s "
+                                      "certificate: a process certificate puts only under its own id")
+        if not sender.identity and self.config.require_identity:
+            raise WireError("sender", f"episode data under actor {actor_id} signed by a role-wide {sender.role} "
+                                      "certificate: this storage takes only process certificates (--require-identity; "
+                                      f"flywheel certs --ids {sender.role}:{actor_id})")
+
     def handle(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
         """One episode message, with its Zenoh attachment (the sender's signature, wire.signing)."""
         self._count("received", 1)
         try:
             where = self.keys.parse_episode_key(key)
             sender = self._writer(key, payload, attachment, EPISODE_WRITERS, "episode messages")
+            self._check_identity(sender, where.actor_id)
             msg = codec.decode(payload, max_bytes=self.config.bus.max_message_bytes)
             if not isinstance(msg, PART_TYPES[where.part]):
                 raise WireError("header.kind", f"a {type(msg).__name__} on a '{where.part}' key")

@@ -229,6 +229,34 @@ def test_tls_up_plan_gives_each_process_its_role_certificate(tmp_path):
         up.config_from_toml('[security]\ncert = "x"\n')
 
 
+def test_tls_up_with_identities_gives_each_actor_its_own_certificate(tmp_path, capsys):
+    folder = tmp_path / "certs"
+    assert cli.main(["certs", "--out", str(folder), "--ids", "actor:actor-0", "actor:actor-1"]) == 0
+    assert "actor@actor-0.pem/.key, actor@actor-1.pem/.key" in capsys.readouterr().out
+    assert (folder / "localhost" / "actor@actor-1.key").stat().st_mode & 0o077 == 0
+    assert cli.main(["certs", "--out", str(folder), "--ids", "reader:r1"]) == 2
+    assert "ROLE one of actor, teleop" in capsys.readouterr().err
+    (tmp_path / "cluster.toml").write_text(f'[security]\ncerts = "{folder / "localhost"}"\nidentities = true\n')
+    config = up.config_from_args(cli.build_parser().parse_args(
+        ["up", "--config", str(tmp_path / "cluster.toml"), "--actors", "expert,random_watcher"]))
+    specs = up.plan(config, tmp_path)
+    actors = {s.argv[s.argv.index("--actor-id") + 1]: s.argv for s in specs if s.role == "actor"}
+    assert set(actors) == {"actor-0", "actor-1"}
+    for actor_id, argv in actors.items():
+        assert argv[argv.index("--tls-cert") + 1] == str(folder / "localhost" / f"actor@{actor_id}.pem")
+        assert argv[argv.index("--tls-key") + 1] == str(folder / "localhost" / f"actor@{actor_id}.key")
+    storage = next(s for s in specs if s.role == "storage")
+    assert "--require-identity" in storage.argv and "--access-control" in storage.argv
+    assert all("--require-identity" not in s.argv for s in specs if s.role != "storage")
+    # a third actor without its certificate: refused at plan time, naming the file and the command
+    config3 = up.config_from_args(cli.build_parser().parse_args(
+        ["up", "--config", str(tmp_path / "cluster.toml"), "--actors", "expert*3"]))
+    with pytest.raises(ValueError, match=r"actor@actor-2.pem is missing.*--ids actor:actor-2"):
+        up.plan(config3, tmp_path)
+    with pytest.raises(ValueError, match="give certs too"):
+        up.config_from_toml("[security]\nidentities = true\n")
+
+
 # --- real sessions over mutual TLS -----------------------------------------------------------------------
 
 

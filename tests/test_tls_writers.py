@@ -28,7 +28,7 @@ from tests.test_episode_conflicts import content_sha256, real_episode
 from tests.test_tls import tls_bus
 from wire import codec
 from wire.access import ROLES
-from wire.bus import open_session, put_data
+from wire.bus import BusConfig, open_session, put_data
 from wire.keys import Keys
 from wire.messages import AckStatus, EpisodeStart, StepBatch
 from wire.nes import NesClient, NesError
@@ -42,7 +42,7 @@ ACTOR = "actor-0"
 def certs(tmp_path_factory) -> Path:
     """One CA; every role's certificate for localhost, and a second actor certificate (another host's)."""
     out = tmp_path_factory.mktemp("certs")
-    write_certs(out, ROLES, ("localhost",))
+    write_certs(out, ROLES, ("localhost",), identities=("actor:actor-0", "actor:actor-9"))
     write_certs(out, ("actor",), ("127.0.0.1",))
     return out
 
@@ -56,8 +56,10 @@ def episode_key(msg) -> str:
 
 
 @contextmanager
-def tls_storage(certs: Path, port: int, data_dir: Path):
-    config = StorageConfig(bus=tls_bus(certs / "localhost", "storage", port, listen=True, namespace=NS), data_dir=data_dir)
+def tls_storage(certs: Path, port: int, data_dir: Path, **values):
+    bus = tls_bus(certs / "localhost", "storage", port, listen=True, namespace=NS,
+                  access_control=values.pop("access_control", False))
+    config = StorageConfig(bus=bus, data_dir=data_dir, **values)
     stop = threading.Event()
     with open_session(config.bus) as session:
         metadata = open_store(config)
@@ -146,3 +148,79 @@ def test_tls_another_certificate_cannot_finish_an_actors_episode(certs, port, tm
         assert ack.status == AckStatus.STORED
         assert rows(service, "SELECT num_steps, content_sha256, writer_role FROM episodes") == [
             (12, content_sha256(real), "actor")]
+
+
+# --- process certificates: one actor cannot put episodes under another's id --------------------------------
+
+
+def test_tls_a_process_certificate_names_its_actor_and_the_sender_carries_it(certs):
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
+    from wire.signing import SenderCheck, Signer
+
+    pem = (certs / "localhost" / "actor@actor-9.pem").read_bytes()
+    subject = x509.load_pem_x509_certificate(pem).subject
+    assert [a.value for a in subject.get_attributes_for_oid(NameOID.COMMON_NAME)] == ["actor"]  # the ACL's subject
+    assert [a.value for a in subject.get_attributes_for_oid(NameOID.USER_ID)] == ["actor-9"]
+    key, payload = KEYS.episode_start("actor-9", "4" * 32), b"payload"
+    folder = certs / "localhost"
+    check = SenderCheck(str(folder / "ca.pem"))
+    mine = Signer(str(folder / "actor@actor-9.pem"), str(folder / "actor@actor-9.key")).attachment(key, payload)
+    role_wide = Signer(str(folder / "actor.pem"), str(folder / "actor.key")).attachment(key, payload)
+    assert (check.sender(key, payload, mine).role, check.sender(key, payload, mine).identity) == ("actor", "actor-9")
+    assert check.sender(key, payload, role_wide).identity == ""
+    assert check.problem(key, payload, mine, "actor") is None
+
+
+@pytest.mark.parametrize("text", ["actor", "storage:s1", "learner:x", "actor:", "actor:a/b", "actor:" + "x" * 65])
+def test_tls_process_certificate_ids_that_do_not_fit_are_refused(tmp_path, text):
+    with pytest.raises(ValueError, match="ROLE:ID|the id must match"):
+        write_certs(tmp_path / "c", ("actor",), ("localhost",), identities=(text,))
+    assert not (tmp_path / "c").exists() or not any((tmp_path / "c").rglob("*@*"))
+
+
+def test_tls_a_process_certificate_puts_only_under_its_own_actor_id(certs, port, tmp_path):
+    """Through the hub's access control (CN=actor passes the role rules): actor-9's own certificate puts a
+    whole real episode under actor-0's id: every message refused as `sender`, no ack, nothing stored. The
+    same episode from actor-0's own certificate is stored, and the role-wide certificate still puts under
+    any id on a storage that does not require identities."""
+    eid, other = samples.episode_id(602), samples.episode_id(603)
+    with tls_storage(certs, port, tmp_path / "nes", access_control=True) as service, \
+            client(certs, "actor@actor-9", port) as impostor, client(certs, "actor@actor-0", port) as actor, \
+            client(certs, "actor", port) as role_wide:
+        for session in (impostor, actor, role_wide):
+            wait_visible(session)
+        sub = acks(actor)
+        episode = real_episode(eid)
+        for msg in episode:
+            put_data(impostor, episode_key(msg), codec.encode(msg))  # signed by actor-9, under actor-0's keys
+        wait_for(lambda: service.status()["rejected_by_reason"].get("sender", 0) == len(episode), 10,
+                 "every message of actor-9's episode under actor-0 refused")
+        assert service.status()["partial_episodes"] == 0 and rows(service, "SELECT count(*) FROM episodes") == [(0,)]
+        for msg in episode:
+            put_data(actor, episode_key(msg), codec.encode(msg))
+        assert next_ack(sub).status == AckStatus.STORED
+        for msg in real_episode(other):
+            put_data(role_wide, episode_key(msg), codec.encode(msg))
+        assert next_ack(sub).status == AckStatus.STORED
+        assert sorted(rows(service, "SELECT episode_id, actor_id FROM episodes")) == sorted(
+            [(eid, ACTOR), (other, ACTOR)])
+
+
+def test_tls_require_identity_refuses_role_wide_certificates(certs, port, tmp_path):
+    eid = samples.episode_id(604)
+    with tls_storage(certs, port, tmp_path / "nes", require_identity=True) as service, \
+            client(certs, "actor", port) as role_wide, client(certs, "actor@actor-0", port) as actor:
+        for session in (role_wide, actor):
+            wait_visible(session)
+        sub = acks(actor)
+        episode = real_episode(eid)
+        put_data(role_wide, episode_key(episode[0]), codec.encode(episode[0]))
+        wait_for(lambda: service.status()["rejected_by_reason"].get("sender", 0) == 1, 10, "the role-wide start refused")
+        for msg in episode:
+            put_data(actor, episode_key(msg), codec.encode(msg))
+        assert next_ack(sub).status == AckStatus.STORED
+        assert rows(service, "SELECT num_steps, writer_role FROM episodes") == [(12, "actor")]
+    with pytest.raises(ValueError, match="needs certificates"):
+        StorageConfig(bus=BusConfig(listen=(f"tcp/127.0.0.1:{port}",)), require_identity=True)

@@ -18,7 +18,9 @@ The signature is ECDSA P-256 with SHA-256, made with the key of the certificate 
 issued the sender. A receiver accepts it when that certificate was signed by the receiver's own CA, is
 valid now, and names the role expected (CN = `storage` for acks, `learner` for weights; storage takes
 `actor` or `teleop` for episode data and the recording roles of wire.access for `nes/record`), and the
-signature covers this key and this payload. Signing the key binds an ack to its actor and episode
+signature covers this key and this payload. A certificate made for one process (`flywheel certs --ids
+actor:actor-1`) also names that process in its subject's UID (`Sender.identity`): storage takes episode
+data signed with it only under that actor id. Signing the key binds an ack to its actor and episode
 (`acks/<actor>/<episode>`), weights to their policy name, a batch to its episode and index.
 """
 
@@ -54,6 +56,9 @@ class Sender:
 
     role: str
     certificate_sha256: str = ""
+    identity: str = ""
+    """The one process the certificate is for (its subject's UID, `flywheel certs --ids actor:actor-1`), or ""
+    for a role-wide certificate, which any process of the role may hold."""
 
 
 UNVERIFIED = Sender("unverified")
@@ -145,6 +150,9 @@ class SenderCheck:
         names = [a.value for a in cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)]
         if len(names) != 1 or not isinstance(names[0], str):
             return f"signed by {', '.join(map(str, names)) or 'no role'}, not one role"
+        identities = [a.value for a in cert.subject.get_attributes_for_oid(NameOID.USER_ID)]
+        if len(identities) > 1 or not all(isinstance(i, str) and i for i in identities):
+            return f"a certificate naming {len(identities)} identities, not one or none"
         public_key = cert.public_key()
         if not isinstance(public_key, ec.EllipticCurvePublicKey):
             return "not an ECDSA certificate"
@@ -152,4 +160,4 @@ class SenderCheck:
             public_key.verify(signature, signed_bytes(key, payload), ec.ECDSA(hashes.SHA256()))
         except InvalidSignature:
             return "signature does not match this key and payload"
-        return Sender(names[0], hashlib.sha256(der).hexdigest())
+        return Sender(names[0], hashlib.sha256(der).hexdigest(), identities[0] if identities else "")
