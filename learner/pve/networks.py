@@ -46,6 +46,7 @@ class ImageEncoder(nn.Module):
 
     def __init__(self, config: EncoderConfig) -> None:
         super().__init__()
+        self.image_size = config.image_size
         layers: list[nn.Module] = []
         in_ch = 3
         for ch in config.channels:
@@ -60,6 +61,16 @@ class ImageEncoder(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.norm(self.project(self.trunk(x).flatten(1)))
+
+    def encode(self, images: torch.Tensor | np.ndarray) -> torch.Tensor:
+        """uint8 (B, H, W, 3) images of one camera (any size; resized as in training) -> (B, feature_dim)."""
+        if isinstance(images, np.ndarray) and not images.flags.writeable:
+            images = images.copy()  # torch wants writable memory (stored episodes' arrays are read-only)
+        images = torch.as_tensor(images)
+        if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != torch.uint8:
+            raise ValueError(f"expected uint8 (B, H, W, 3) images, got {images.dtype} {tuple(images.shape)}")
+        rgb = (resize_rgb(images, self.image_size) * 255.0).round()  # the uint8 grid training saw
+        return self(rgb / 255.0)
 
 
 class ImageDecoder(nn.Module):
@@ -136,13 +147,7 @@ class PveModel(nn.Module):
 
     def encode(self, images: torch.Tensor | np.ndarray) -> torch.Tensor:
         """uint8 (B, H, W, 3) images of one camera (any size; resized as in training) -> (B, feature_dim)."""
-        if isinstance(images, np.ndarray) and not images.flags.writeable:
-            images = images.copy()  # torch wants writable memory (stored episodes' arrays are read-only)
-        images = torch.as_tensor(images)
-        if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != torch.uint8:
-            raise ValueError(f"expected uint8 (B, H, W, 3) images, got {images.dtype} {tuple(images.shape)}")
-        rgb = (resize_rgb(images, self.config.image_size) * 255.0).round()  # the uint8 grid training saw
-        return self.encoder(rgb / 255.0)
+        return self.encoder.encode(images)
 
     def image_state(self, observations: Mapping[str, torch.Tensor | np.ndarray]) -> torch.Tensor:
         """{camera: uint8 (B, H, W, 3)} -> (B, len(cameras) x feature_dim): the thesis's s~_image."""

@@ -258,11 +258,16 @@ def save_encoder(model: PveModel, out: str | os.PathLike, metadata: dict) -> Pat
     return directory
 
 
+def encoder_file(path: str | os.PathLike) -> Path:
+    """The weights file of v<n>/ (its encoder.safetensors), or `path` itself if it is a file."""
+    path = Path(path)
+    return path / WEIGHTS_FILE if path.is_dir() else path
+
+
 def load_encoder(path: str | os.PathLike, max_bytes: int = MAX_WEIGHTS_BYTES) -> PveModel:
     """Load v<n>/ as `save_encoder` wrote it (or its encoder.safetensors itself): WeightsError for a file
     that is not such an encoder, whose weights do not fit its config, or whose encoder.json disagrees."""
-    path = Path(path)
-    weights = path / WEIGHTS_FILE if path.is_dir() else path
+    weights = encoder_file(path)
     size = weights.stat().st_size
     if size > max_bytes:
         raise WeightsError(f"{weights}: {size} bytes, over the limit of {max_bytes}")
