@@ -32,9 +32,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from learner.online.cage import cage_task
+from learner.online.cage import cage_encoder, cage_task
 from learner.online.loop import OnlineLoop
 from learner.online.main import add_run_parsers, method_config_from_args
+from learner.online.vision import replay_memory
 from learner.experiments.plots import online_curves_figure
 from reward_service.plots import save_png
 from wire.progress import progress_bar, say
@@ -57,11 +58,15 @@ def compute_info() -> dict:
 def run_one(args: argparse.Namespace) -> Path:
     torch.set_num_threads(1)
     config = method_config_from_args(args, **({"num_initial_demos": 0} if args.no_demos else {}))
-    name = args.method + ("-nodemo" if args.no_demos else "")
+    encoder = cage_encoder(config)  # EncoderRefused before anything runs
+    name = args.method + ("-nodemo" if args.no_demos else "") + ("-pve" if encoder is not None else "")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"{args.task}__{name}__s{args.seed}.json"
-    loop = OnlineLoop(config, cage_task(args.task))
+    loop = OnlineLoop(config, cage_task(args.task, encoder))
+    pixels = None if encoder is None else {
+        "path": config.encoder, "sha256": encoder.spec.encoder_sha256, "cameras": list(encoder.cameras),
+        "features": encoder.dim, "replay_memory": replay_memory(loop.agent_buffer, loop.env.reset(seed=config.seed)[0], encoder)}
     started = time.time()
     cpu0 = time.process_time()
 
@@ -77,7 +82,7 @@ def run_one(args: argparse.Namespace) -> Path:
 
     def write(partial: bool) -> None:
         doc = {"task": args.task, "method": name, "seed": args.seed, "partial": partial,
-               "config": config.to_json_dict(), "summary": loop.summary.to_json_dict(),
+               "config": config.to_json_dict(), **({"encoder": pixels} if pixels else {}), "summary": loop.summary.to_json_dict(),
                "cpu_s": time.process_time() - cpu0, "wall_s": time.time() - started, "compute": compute_info()}
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(doc))
@@ -92,7 +97,8 @@ def run_one(args: argparse.Namespace) -> Path:
     last = summary.history[-1] if summary.history else None
     print(json.dumps({"file": str(path), "updates": summary.updates, "env_steps": summary.env_steps,
                       "episodes": len(summary.history), "final_success_rate": last.success_rate if last else None,
-                      "wall_s": round(summary.wall_s, 1), "updates_per_s": round(summary.updates_per_s, 1)}))
+                      "wall_s": round(summary.wall_s, 1), "updates_per_s": round(summary.updates_per_s, 1),
+                      **({"encoder": pixels} if pixels else {})}))
     return path
 
 

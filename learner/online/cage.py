@@ -3,10 +3,12 @@
 What both the in-process loop (`learner.online.loop`, `flywheel online run`) and the distributed learner
 (`learner.online.service`, `flywheel online serve`) need to know about the cage lives here: which
 entries of the "proprio" and "privileged" streams make the feature vector (`state_features`, the
-thesis's 19 + x; `lift_features`), lift_green made sparse (`SparseSuccess`), and SAC-BC's reset to a
-demonstration's states (`demo_reset_options`).
+thesis's 19 + x; `lift_features`) or, from pixels, which frozen encoder reads the cameras before the
+robot's proprio (`cage_encoder`, `robot_features`: SAC-PVE's input), lift_green made sparse
+(`SparseSuccess`), and SAC-BC's reset to a demonstration's states (`demo_reset_options`).
 
     task = cage_task("reach")         # an OnlineTask: make_env, features, make_expert, demo_reset_options
+    task = cage_task("reach", cage_encoder(config))   # SAC-PVE: an encoder's features of its cameras + proprio
 """
 
 from __future__ import annotations
@@ -17,8 +19,10 @@ import numpy as np
 
 from actors.cage import PRIVILEGED_LAYOUT, PROPRIO_LAYOUT, CageEnv, unpack_proprio
 from actors.policies.experts import EXPERTS
+from learner.online.config import OnlineConfig
 from learner.online.loop import OnlineTask
-from learner.online.networks import StateFeatures
+from learner.online.networks import FrozenEncoder, StateFeatures
+from learner.online.vision import load_frozen_encoder
 
 SPARSE_LIFT_REWARD = 100.0
 """lift_green made sparse (issue 6, item 4): +100 on the first step the object is lifted, a true terminal."""
@@ -32,6 +36,10 @@ _TARGET = np.r_[PRIVILEGED_LAYOUT["target"]]
 state_features = StateFeatures(proprio_indices=tuple(_ROBOT), privileged_indices=tuple(_TARGET))
 """Robot state (18) + target / button position (3), float32 (21,): the thesis's 19 + x. A
 `learner.online.networks.StateFeatures`, so the online learner's weights carry it and actors apply the same."""
+
+robot_features = StateFeatures(proprio_indices=tuple(_ROBOT))
+"""The robot state alone (18): what follows the encoder's image features in SAC-PVE's input (the thesis's
+20-wide proprioception; no target, no object: those the cameras must show)."""
 
 lift_features = StateFeatures(proprio_indices=tuple(_ROBOT), privileged_indices=tuple(
     np.r_[tuple(PRIVILEGED_LAYOUT[f"green_{k}"] for k in ("pos", "quat", "linvel"))]))
@@ -66,9 +74,20 @@ def demo_reset_options(env: CageEnv, observations: list) -> list[dict]:
             for o in observations]
 
 
-def cage_task(task: str) -> OnlineTask:
+def cage_encoder(config: OnlineConfig) -> FrozenEncoder | None:
+    """The frozen encoder `config.encoder` names, reading `config.encoder_cameras` then `robot_features`
+    (SAC-PVE's input), or None without one; EncoderRefused (one line) for one that cannot be used."""
+    if config.encoder is None:
+        return None
+    return load_frozen_encoder(config.encoder, config.encoder_cameras, robot_features)
+
+
+def cage_task(task: str, encoder: FrozenEncoder | None = None) -> OnlineTask:
+    """The task on privileged state features, or with `encoder` on its features of the cameras it reads (the
+    env then renders those cameras) and the robot's proprio."""
+    cameras = encoder.cameras if encoder is not None else ()
     if task == "lift_green":
-        return OnlineTask(make_env=lambda: SparseSuccess(CageEnv(task, cameras=())), features=lift_features,
+        return OnlineTask(make_env=lambda: SparseSuccess(CageEnv(task, cameras=cameras)), features=encoder or lift_features,
                           make_expert=lambda seed: EXPERTS[task](seed=seed), demo_reset_options=demo_reset_options)
-    return OnlineTask(make_env=lambda: CageEnv(task, cameras=()), features=state_features,
+    return OnlineTask(make_env=lambda: CageEnv(task, cameras=cameras), features=encoder or state_features,
                       make_expert=lambda seed: EXPERTS[task](seed=seed), demo_reset_options=demo_reset_options)

@@ -20,6 +20,8 @@ import json
 import math
 from dataclasses import dataclass
 
+from learner.pve.config import CAMERAS
+
 TASKS = ("reach", "push_button", "lift_green")
 """Cage tasks the online learners run (their sparse-reward forms: learner.online.cage)."""
 ALGORITHMS = ("sac", "ddpg")
@@ -135,6 +137,16 @@ class OnlineConfig:
     min_feature_std: float = 0.01
     """Floor of the normaliser's std, so near-constant features are not blown up."""
 
+    # --- observations from pixels: SAC-PVE (thesis ch. 6) ---
+    encoder: str | None = None
+    """Path of a pre-trained vision encoder (`flywheel encoder train`'s v<n>/ or its encoder.safetensors).
+    Set, the agent's input is the frozen encoder's features of `encoder_cameras` followed by the robot's
+    proprio (SAC-PVE), the env renders those cameras, and no privileged state reaches the agent; the replay
+    holds the features, not the frames. None: the task's privileged state features."""
+    encoder_cameras: tuple[str, ...] = ()
+    """Cameras whose encoder features the agent reads, in order: some of those the encoder was trained on
+    (checked when it is loaded). Empty: all of the encoder's, in its order."""
+
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden_dims", tuple(int(h) for h in self.hidden_dims))
         if self.algorithm not in ALGORITHMS:
@@ -171,6 +183,16 @@ class OnlineConfig:
             raise ValueError(f"r2_bonus must be None or >= 0, got {self.r2_bonus}")
         if not self.hidden_dims or min(self.hidden_dims) < 1:
             raise ValueError("hidden_dims must be positive and non-empty")
+        if self.encoder is not None and (not isinstance(self.encoder, str) or not self.encoder.strip()):
+            raise ValueError(f"encoder must be None or the path of an encoder, got {self.encoder!r}")
+        if isinstance(self.encoder_cameras, str) or not isinstance(self.encoder_cameras, (list, tuple)):
+            raise ValueError(f"encoder_cameras must be a list of camera names, got {self.encoder_cameras!r}")
+        object.__setattr__(self, "encoder_cameras", tuple(self.encoder_cameras))
+        cameras = self.encoder_cameras
+        if len(set(cameras)) != len(cameras) or not set(cameras) <= set(CAMERAS):
+            raise ValueError(f"encoder_cameras must be distinct ones of {CAMERAS}, got {list(cameras)}")
+        if cameras and self.encoder is None:
+            raise ValueError("encoder_cameras needs an encoder (they choose which of its cameras the agent reads)")
 
     @property
     def env_steps_per_update(self) -> float:

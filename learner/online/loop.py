@@ -49,21 +49,24 @@ class OnlineTask:
 
     make_env: Callable[[], object]
     features: Callable[[dict], np.ndarray]
-    """Observation -> float32 (D,) state features."""
+    """Observation -> float32 (D,) features: privileged state (a `StateFeatures`), or a frozen encoder's
+    features of the cameras and the robot's proprio (a `FrozenEncoder`, SAC-PVE)."""
     make_expert: Callable[[int], object]
     """seed -> a scripted policy with reset(seed) and act(obs)."""
     demo_reset_options: Callable[[object, list], list[dict]] | None = None
     """(env after a demo, the demo's observations) -> reset options starting from each of its states."""
 
 
-def _episode(env, act: Callable[[dict], np.ndarray], features: Callable[[dict], np.ndarray], seed: int,
+def _episode(env, act: Callable[[dict, np.ndarray], np.ndarray], features: Callable[[dict], np.ndarray], seed: int,
              reset_options: dict | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool, bool, list]:
-    """Run one episode; returns features (T+1, D), actions (T, A), rewards (T,), terminated, success, raw obs."""
+    """Run one episode, `act(observation, its features)` choosing each action; returns features (T+1, D),
+    actions (T, A), rewards (T,), terminated, success, raw obs. Each observation's features are computed
+    once (with an encoder, the costly part of a step)."""
     obs, info = env.reset(seed=seed, options=reset_options)
     raw, feats, actions, rewards = [obs], [features(obs)], [], []
     terminated = False
     while True:
-        action = act(obs)
+        action = act(obs, feats[-1])
         obs, reward, terminated, truncated, info = env.step(action)
         raw.append(obs)
         feats.append(features(obs))
@@ -97,7 +100,8 @@ class OnlineLoop(OnlineTrainer):
             self._demo_seed += 1
             expert = self.task.make_expert(seed)
             expert.reset(seed)
-            feats, actions, rewards, terminated, success, raw = _episode(self.env, expert.act, self.task.features, seed)
+            act = lambda obs, _features: expert.act(obs)  # noqa: E731
+            feats, actions, rewards, terminated, success, raw = _episode(self.env, act, self.task.features, seed)
             if self.add_demo_episode(feats, actions, rewards, terminated, success):
                 if self.config.reset_to_demo_fraction > 0 and self.task.demo_reset_options is not None:
                     self.demo_starts.extend(self.task.demo_reset_options(self.env.unwrapped, raw[:-1]))
@@ -111,7 +115,7 @@ class OnlineLoop(OnlineTrainer):
     def _random_interactions(self) -> None:
         while self.summary.env_steps < self.config.random_interactions:
             seed = self.config.seed * 1_000_000 + 900_000 + self.summary.env_steps
-            act = lambda _obs: self.rng.uniform(-1.0, 1.0, self.action_dim).astype(np.float32)  # noqa: E731
+            act = lambda _obs, _features: self.rng.uniform(-1.0, 1.0, self.action_dim).astype(np.float32)  # noqa: E731
             feats, actions, rewards, terminated, success, _ = _episode(self.env, act, self.task.features, seed)
             self.add_agent_episode(feats, actions, rewards, terminated, success)
 
@@ -135,7 +139,7 @@ class OnlineLoop(OnlineTrainer):
             seed = c.seed * 1_000_000 + self._agent_episodes
             from_demo = bool(self.demo_starts) and self.rng.random() < c.reset_to_demo_fraction
             options = self.demo_starts[int(self.rng.integers(len(self.demo_starts)))] if from_demo else None
-            act = lambda obs: self.learner.act(self.task.features(obs), explore=True, rng=self.rng)  # noqa: E731
+            act = lambda _obs, features: self.learner.act(features, explore=True, rng=self.rng)  # noqa: E731
             feats, actions, rewards, terminated, success, _ = _episode(self.env, act, self.task.features, seed, options)
             self.add_agent_episode(feats, actions, rewards, terminated, success)
             self._agent_episodes += 1

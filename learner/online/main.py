@@ -18,8 +18,14 @@ SERVE_TASKS = ("reach", "push_button")
 
 
 def method_config_from_args(args: argparse.Namespace, **extra):
-    """The `OnlineConfig` of `--method`, with `--seed`, `--hidden`, `--pretrain-updates` and `--set` applied."""
-    overrides = {"seed": args.seed, **extra, **dict(args.set or ())}
+    """The `OnlineConfig` of `--method`, with `--seed`, `--hidden`, `--pretrain-updates`, `--encoder`,
+    `--encoder-cameras` and `--set` applied."""
+    overrides = {"seed": args.seed, **extra}
+    if getattr(args, "encoder", None) is not None:
+        overrides["encoder"] = str(args.encoder)
+    if getattr(args, "encoder_cameras", None):
+        overrides["encoder_cameras"] = tuple(c.strip() for c in args.encoder_cameras.split(",") if c.strip())
+    overrides.update(dict(args.set or ()))
     if args.hidden:
         overrides["hidden_dims"] = tuple(int(h) for h in args.hidden.split(","))
     if args.pretrain_updates is not None:
@@ -162,6 +168,16 @@ def run_with_progress(service, stop, log_every: int) -> None:
     service.run(stop)  # nothing left to train: the last publish
 
 
+def _add_encoder_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--encoder", default=None, metavar="DIR_OR_FILE",
+                   help="SAC-PVE: a pre-trained vision encoder (`flywheel encoder train`'s v<n>/ or its "
+                        "encoder.safetensors); the agent reads its frozen features of the cameras and the robot's "
+                        "proprio instead of privileged state")
+    p.add_argument("--encoder-cameras", default="", metavar="CAMS",
+                   help="with --encoder: which of its cameras the agent reads, e.g. front_left,wrist (default: all of the "
+                        "encoder's)")
+
+
 def add_run_parsers(sub) -> None:
     """`run` and `report`, under `flywheel online` and the experiment's own command line. The experiment
     (`learner.experiments.online`: the cage, plots) is imported only when one of them runs."""
@@ -173,6 +189,7 @@ def add_run_parsers(sub) -> None:
     run.add_argument("--hidden", default="", help="hidden widths, e.g. 256,256 (default: the config's)")
     run.add_argument("--pretrain-updates", type=int, default=None)
     run.add_argument("--no-demos", action="store_true", help="no demonstrations (R2 relabels successes only)")
+    _add_encoder_arguments(run)
     run.add_argument("--log-every", type=positive_int, default=20, help="print a line every N episodes (default 20)")
     run.add_argument("--set", type=config_override, action="append", metavar="FIELD=VALUE",
                      help="override an OnlineConfig field, e.g. --set bc_weight=10 (repeatable)")
@@ -201,7 +218,12 @@ def _check_method_args(args: argparse.Namespace) -> None:
 
 def run_main(args: argparse.Namespace) -> int:
     _check_method_args(args)
-    return _experiment().run_one(args) and 0
+    from learner.online.vision import EncoderRefused
+
+    try:
+        return _experiment().run_one(args) and 0
+    except EncoderRefused as e:  # raised while loading, before anything runs
+        raise UserError(str(e)) from None
 
 
 def report_main(args: argparse.Namespace) -> int:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -24,6 +25,8 @@ import safetensors.torch
 import torch
 from torch import nn
 
+from learner.pve.config import EncoderConfig
+from learner.pve.networks import ImageEncoder
 from learner.weights import check_spec_size, load_policy_safetensors, sender_config, state_spec
 from wire.messages import IMAGE_KINDS
 from wire.policy_weights import Spec, WeightsError, read_header
@@ -163,6 +166,102 @@ def features_of_streams(streams) -> StateFeatures:
         raise ValueError(f"no 1-D state stream among {[f'{s.name}{list(s.shape)}' for s in streams]}: "
                          "the online learner reads vectors, not images")
     return StateFeatures(cage.get("proprio", ()), cage.get("privileged", ()), tuple(other))
+
+
+SHA256_HEX = re.compile(r"[0-9a-f]{64}")
+ENCODE_CHUNK = 64
+"""Frames encoded per forward pass when a whole episode is featurised (bounds the activations' memory)."""
+
+
+@dataclass(frozen=True)
+class PixelFeatures:
+    """SAC-PVE's input vector, float32: the frozen encoder's features of each of `cameras` in order (its
+    `feature_dim` each), then the robot's `proprio` entries: the thesis's s~ = (s~_image, s_proprioception),
+    ch. 6. The description only (JSON-able, for the weights' metadata and checkpoints); `FrozenEncoder`
+    computes it with the encoder's weights."""
+
+    encoder: EncoderConfig
+    """The encoder's network, as its file's header carries it."""
+    cameras: tuple[str, ...]
+    """The cameras whose features are read, some of the encoder's own, in this order."""
+    proprio: StateFeatures
+    """Which proprio entries follow the image features: proprio only, never privileged state (a pixel
+    policy does not see the objects' true state)."""
+    encoder_sha256: str
+    """sha256 of the encoder's weights file: which encoder made the features (records, checkpoints)."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.encoder, EncoderConfig) or not isinstance(self.proprio, StateFeatures):
+            raise ValueError("PixelFeatures needs an EncoderConfig and a StateFeatures")
+        object.__setattr__(self, "cameras", tuple(self.cameras))
+        if not self.cameras or len(set(self.cameras)) != len(self.cameras) or not set(self.cameras) <= set(self.encoder.cameras):
+            raise ValueError(f"cameras must be distinct ones of the encoder's {list(self.encoder.cameras)}, "
+                             f"got {list(self.cameras)}"[:200])
+        if self.proprio.privileged_indices or self.proprio.streams:
+            raise ValueError("a pixel policy's vector part reads proprio only, not privileged state or other streams")
+        if not isinstance(self.encoder_sha256, str) or not SHA256_HEX.fullmatch(self.encoder_sha256):
+            raise ValueError(f"encoder_sha256 must be 64 lowercase hex digits, got {self.encoder_sha256!r}"[:200])
+
+    @property
+    def image_dim(self) -> int:
+        return len(self.cameras) * self.encoder.feature_dim
+
+    @property
+    def dim(self) -> int:
+        return self.image_dim + self.proprio.dim
+
+    def to_json_dict(self) -> dict:
+        return {"encoder": self.encoder.to_json_dict(), "cameras": list(self.cameras),
+                "proprio": self.proprio.to_json_dict(), "encoder_sha256": self.encoder_sha256}
+
+    @classmethod
+    def from_json_dict(cls, d: dict) -> PixelFeatures:
+        if not isinstance(d, dict) or set(d) != {"encoder", "cameras", "proprio", "encoder_sha256"}:
+            raise ValueError(f"pixel features must have encoder, cameras, proprio and encoder_sha256, got {d!r}"[:200])
+        if not isinstance(d["proprio"], dict):
+            raise ValueError("pixel features' proprio must be an object")
+        return cls(EncoderConfig.from_json_dict(d["encoder"]), tuple(d["cameras"]), StateFeatures(**d["proprio"]),
+                   d["encoder_sha256"])
+
+
+class FrozenEncoder:
+    """`PixelFeatures` computed: obs {camera: uint8 (H, W, 3) or (T, H, W, 3), "proprio": ...} -> float32
+    (dim,) or (T, dim), as `StateFeatures` is called. The encoder is frozen here: eval mode, no parameter
+    requires a gradient, run under inference mode, so nothing the agent learns reaches it."""
+
+    def __init__(self, spec: PixelFeatures, encoder: ImageEncoder) -> None:
+        self.spec = spec
+        self.encoder = encoder.eval().requires_grad_(False)
+
+    @property
+    def dim(self) -> int:
+        return self.spec.dim
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return self.spec.cameras
+
+    def to_json_dict(self) -> dict:
+        return self.spec.to_json_dict()
+
+    def image_state(self, obs: dict) -> np.ndarray:
+        """The cameras' features concatenated: float32 (..., len(cameras) x feature_dim)."""
+        missing = [c for c in self.spec.cameras if c not in obs]
+        if missing:
+            raise KeyError(f"the observation lacks the encoder's cameras {missing}")
+        one_step = np.asarray(obs[self.spec.cameras[0]]).ndim == 3
+        parts = []
+        with torch.inference_mode():
+            for camera in self.spec.cameras:
+                frames = np.asarray(obs[camera])
+                frames = frames[None] if one_step else frames
+                parts.append(torch.cat([self.encoder.encode(frames[i:i + ENCODE_CHUNK])
+                                        for i in range(0, len(frames), ENCODE_CHUNK)]))
+        state = torch.cat(parts, dim=-1).numpy()  # (T, K x F)
+        return state[0] if one_step else state
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        return np.concatenate([self.image_state(obs), self.spec.proprio(obs)], axis=-1).astype(np.float32)
 
 
 @dataclass(frozen=True)

@@ -148,6 +148,11 @@ class ReplayBuffer:
     def __len__(self) -> int:
         return self.size
 
+    @property
+    def nbytes(self) -> int:
+        """Bytes of every array the buffer holds (allocated whole at construction: full or not)."""
+        return sum(v.nbytes for v in vars(self).values() if isinstance(v, np.ndarray)) + self.tree._tree.nbytes
+
     def add_episode(self, obs: np.ndarray, actions: np.ndarray, env_rewards: np.ndarray, terminated: bool,
                     bonuses: np.ndarray | None = None, *, is_demo: bool = False) -> np.ndarray:
         """Store an ended episode: obs (T+1, D) including the last observation, actions (T, A),
