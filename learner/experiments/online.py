@@ -15,7 +15,9 @@ and prints the table in the layout of the thesis's Table 5.1.
 This is a script, not library code: it imports actors/ to run the cage; its figures come from
 learner.experiments.plots.
 State features: the robot's pose, velocities and gripper (18 of proprio's 24) and the task's target
-position (3), as the thesis's 19 + x.
+position (3), as the thesis's 19 + x; with `--encoder` (SAC-PVE) a frozen encoder's features of its
+cameras and the same 18 robot values, and the run's JSON records the encoder (path, sha256, cameras,
+width) and the replay's measured bytes per transition against frames.
 """
 
 from __future__ import annotations
