@@ -3,8 +3,10 @@
 The same machinery as `agent:<name>` (actors.policies.agent: subscribe to `flywheel/<ns>/policy/<name>`,
 fetch the latest at start, decode and check every payload, swap only between episodes and only to a
 newer version, log and count rejects), with the network of `learner.online.networks`: the weights'
-metadata says SAC or DDPG, the hidden sizes and which proprio / privileged entries make the features;
-names, shapes, dtypes and size are checked before anything is loaded.
+metadata says SAC or DDPG, the hidden sizes and which proprio / privileged entries make the features, or
+(SAC-PVE) which cameras a frozen image encoder reads before the proprio entries, its weights in the same
+payload: the actor runs that encoder on its rendered frames before the policy. Names, shapes, dtypes and
+size are checked before anything is loaded.
 
 Exploration as the learner's own loop: SAC samples tanh(N(mu, sigma)), DDPG adds N(0, 0.2) noise.
 The noise is drawn from a generator seeded by the episode's seed at each reset, so an episode is
@@ -18,7 +20,7 @@ import numpy as np
 
 from actors.policies.agent import MAX_WEIGHTS_BYTES, AgentPolicy, EnvSpec
 from actors.runner import observation_streams
-from learner.online.networks import OnlineActorNet, actor_from_safetensors
+from learner.online.networks import OnlineActorNet, actor_from_safetensors, input_problems
 from wire.messages import PolicyWeights
 from wire.policy_weights import WeightsError
 
@@ -38,14 +40,12 @@ class OnlinePolicy(AgentPolicy):
         return actor_from_safetensors(weights.safetensors, MAX_WEIGHTS_BYTES)
 
     def _check_fits(self, net: OnlineActorNet, spec: EnvSpec) -> None:
-        """The feature indices lie inside the env's proprio / privileged and the action width is the env's."""
+        """The feature indices lie inside the env's streams (an encoder's cameras are rendered, as images) and
+        the action width is the env's."""
         c, problems = net.config, []
         if c.action_dim != spec.action_dim:
             problems.append(f"action_dim {c.action_dim} != the env's {spec.action_dim}")
-        for key, indices in c.features.parts:
-            shape = spec.observations.get(key)
-            if shape is None or len(shape) != 1 or max(indices) >= shape[0]:
-                problems.append(f"{key} indices up to {max(indices)} do not fit the env's {shape}")
+        problems += input_problems(c.features, spec.observations)
         if problems:
             raise WeightsError("policy does not fit this actor's env: " + "; ".join(problems))
 
@@ -58,7 +58,7 @@ class OnlinePolicy(AgentPolicy):
         if self._net is None:
             width = self.env_spec.action_dim if self.env_spec is not None else ACTION_DIM
             return self._to_env(self._rng.uniform(-1.0, 1.0, width).astype(np.float32))
-        features = self._net.config.features(observation_streams(observation))
+        features = self._net.features(observation_streams(observation))  # with an encoder: it runs here
         unit = self._checked(self._net.act(features, explore=self.explore, rng=self._rng))
         return self._to_env(unit)
 

@@ -61,13 +61,16 @@ def _add_serve_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint-dir", type=Path, default=None,
                    help="save a checkpoint before every broadcast and resume from the newest at start "
                         "(default: none, a restart trains from scratch)")
+    _add_encoder_arguments(p)
     add_bus_arguments(p, listen_by_default=False)
 
 
 def serve_main(args: argparse.Namespace) -> int:
-    """`flywheel online serve`: the service on the cage's state features (`learner.online.cage`)."""
+    """`flywheel online serve`: the service on the cage's state features, or with `--encoder` on a frozen
+    encoder's features of the cameras and the robot's proprio (`learner.online.cage`)."""
     from actors.cage import TASKS as CAGE_TASKS
-    from learner.online.cage import state_features
+    from learner.online.cage import cage_encoder, state_features
+    from learner.online.vision import EncoderRefused
     from learner.online.checkpoint import CheckpointMismatch
     from learner.online.service import OnlineLearnerService, OnlineServiceConfig
     from wire.bus import open_session
@@ -90,6 +93,14 @@ def serve_main(args: argparse.Namespace) -> int:
             raise UserError(f"bad settings: {e}") from None
 
     config = config_for(state_features, 7)  # every setting refused here, before the bus is opened
+    if config.online.encoder is not None:
+        if not cage:
+            raise UserError(f"--encoder: the distributed learner reads an encoder's features on the cage's "
+                            f"{', '.join(SERVE_TASKS)}, not on task {args.task}")
+        try:
+            config = config_for(cage_encoder(config.online), 7)
+        except EncoderRefused as e:
+            raise UserError(str(e)) from None
     stop = stop_event_on_signals()
     with open_session(config.bus, stop=stop) as session:
         if not cage:
@@ -102,8 +113,11 @@ def serve_main(args: argparse.Namespace) -> int:
             print(f"online learner: {e}", file=sys.stderr, flush=True)
             return 2
         resumed = f", resumed at update {service.resumed_from.updates}" if service.resumed_from is not None else ""
+        pixels = config.features.spec if config.online.encoder is not None else None
+        reads = "" if pixels is None else (f", reading encoder {config.online.encoder} (sha256 {pixels.encoder_sha256[:12]}) "
+                                           f"on {', '.join(pixels.cameras)} + proprio[{pixels.proprio.dim}]")
         print(f"online learner: {args.method} for {args.task}, policy {args.policy_name} from v{service.base_version}"
-              f"{resumed}", flush=True)
+              f"{resumed}{reads}", flush=True)
         try:
             run_with_progress(service, stop, args.log_every)
         finally:

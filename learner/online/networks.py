@@ -6,11 +6,16 @@ sides must agree on lives here: the networks, the feature vector (`StateFeatures
 the "proprio" and "privileged" streams, in order) and the observation normaliser (mean and std, sent
 as tensors next to the actor's). The payload is safetensors; its metadata holds the
 `OnlineActorConfig`, and it is checked name by name, shape by shape, dtype by dtype, size-capped, by
-`learner.weights.load_policy_safetensors` before anything is loaded. Never pickle.
+`learner.weights.load_policy_safetensors` before anything is loaded (non-finite values refused too). Never pickle.
 
-    data = actor_to_safetensors(config, tensors)            # learner: actor.* + obs_mean + obs_std
+SAC-PVE (thesis ch. 6): the features may instead be `PixelFeatures`, a frozen pre-trained encoder's
+(`learner.pve.networks.ImageEncoder`) features of some cameras followed by proprio entries; `FrozenEncoder`
+computes them, and the encoder's weights travel in the same payload as "encoder.*", checked like the
+actor's, so an actor runs exactly the encoder the learner's features came from.
+
+    data = actor_to_safetensors(config, tensors)            # learner: actor.* + obs_mean + obs_std (+ encoder.*)
     net = actor_from_safetensors(data, max_bytes=64 << 20)  # actor: validated, or WeightsError
-    action = net.act(features, explore=True, rng=rng)       # float32 (A,) in [-1, 1]
+    action = net.act(net.features(obs), explore=True, rng=rng)   # float32 (A,) in [-1, 1]
 """
 
 from __future__ import annotations
@@ -272,7 +277,9 @@ class OnlineActorConfig:
     """"sac" (tanh-Gaussian, explores by sampling) or "ddpg" (deterministic, explores with N(0, noise))."""
     action_dim: int
     hidden_dims: tuple[int, ...]
-    features: StateFeatures
+    features: StateFeatures | PixelFeatures
+    """The input: privileged state entries, or (SAC-PVE) the encoder's features of cameras + proprio, the
+    encoder's weights then travelling in the payload as "encoder.*"."""
     exploration_noise: float = 0.2
     """DDPG: std of the Gaussian noise on actions while exploring."""
 
@@ -287,6 +294,8 @@ class OnlineActorConfig:
             raise ValueError(f"bad sizes: action_dim {self.action_dim}, hidden_dims {self.hidden_dims}")
         if not (math.isfinite(self.exploration_noise) and self.exploration_noise >= 0):
             raise ValueError(f"exploration_noise must be >= 0, got {self.exploration_noise}")
+        if not isinstance(self.features, (StateFeatures, PixelFeatures)):
+            raise ValueError(f"features must be StateFeatures or PixelFeatures, got {type(self.features).__name__}")
 
     def to_json_dict(self) -> dict:
         d = asdict(self)
@@ -296,12 +305,34 @@ class OnlineActorConfig:
 
     @classmethod
     def from_json_dict(cls, d: dict) -> OnlineActorConfig:
+        f = d["features"]
+        features = PixelFeatures.from_json_dict(f) if isinstance(f, dict) and "encoder" in f else StateFeatures(**f)
         return cls(algorithm=d["algorithm"], action_dim=int(d["action_dim"]), hidden_dims=tuple(d["hidden_dims"]),
-                   features=StateFeatures(**d["features"]), exploration_noise=float(d["exploration_noise"]))
+                   features=features, exploration_noise=float(d["exploration_noise"]))
+
+
+def input_problems(features: StateFeatures | PixelFeatures, shapes: dict[str, tuple[int, ...]]) -> list[str]:
+    """Why an env (or a stored episode) whose streams have the per-step `shapes` cannot give `features`; []
+    if it can. Pixel features need each camera as an (H, W, 3) image stream (actors record them with
+    --cameras) and their proprio entries."""
+    problems = []
+    if isinstance(features, PixelFeatures):
+        for camera in features.cameras:
+            shape = shapes.get(camera)
+            if shape is None or len(shape) != 3 or shape[-1] != 3:
+                problems.append(f"camera {camera!r} is {list(shape) if shape else 'not recorded'}: the encoder reads "
+                                "it as an (H, W, 3) image (run the actor with --cameras)")
+        features = features.proprio
+    for name, indices in features.parts:
+        shape = shapes.get(name)
+        if shape is None or len(shape) != 1 or max(indices) >= shape[0]:
+            problems.append(f"stream {name!r} {list(shape) if shape else 'missing'} does not hold indices up to {max(indices)}")
+    return problems
 
 
 class OnlineActorNet(nn.Module):
-    """The normaliser ((x - obs_mean) / obs_std) and the actor, as the actors run it."""
+    """The normaliser ((x - obs_mean) / obs_std) and the actor, as the actors run it; with pixel features also
+    the frozen image encoder that makes them (`features`)."""
 
     def __init__(self, config: OnlineActorConfig) -> None:
         super().__init__()
@@ -310,6 +341,13 @@ class OnlineActorNet(nn.Module):
         self.actor = cls(config.features.dim, config.action_dim, config.hidden_dims)
         self.register_buffer("obs_mean", torch.zeros(config.features.dim))
         self.register_buffer("obs_std", torch.ones(config.features.dim))
+        pixels = isinstance(config.features, PixelFeatures)
+        self.encoder = ImageEncoder(config.features.encoder) if pixels else None
+        self._features = FrozenEncoder(config.features, self.encoder) if pixels else config.features
+
+    def features(self, observation: dict) -> np.ndarray:
+        """{stream: per-step array} -> float32 (D,): what `act` takes (the encoder runs here for pixels)."""
+        return self._features(observation)
 
     @torch.no_grad()
     def act(self, features: np.ndarray, explore: bool, rng: np.random.Generator) -> np.ndarray:
@@ -335,7 +373,8 @@ def actor_spec(config: OnlineActorConfig) -> Spec:
 
 
 def actor_to_safetensors(config: OnlineActorConfig, tensors: dict[str, torch.Tensor]) -> bytes:
-    """`tensors` ("actor.<...>", "obs_mean", "obs_std") as safetensors bytes with `config` in the metadata."""
+    """`tensors` ("actor.<...>", "obs_mean", "obs_std", with pixel features "encoder.<...>") as safetensors
+    bytes with `config` in the metadata."""
     tensors = {k: v.detach().contiguous().clone() for k, v in tensors.items()}
     metadata = {"format": FORMAT, "config": json.dumps(config.to_json_dict())}
     return safetensors.torch.save(tensors, metadata=metadata)

@@ -25,7 +25,8 @@ from torch import nn
 from learner.online import losses as L
 from learner.online.config import OnlineConfig
 from learner.online.replay import Sample
-from learner.online.networks import DeterministicActor, GaussianActor, OnlineActorConfig, StateFeatures, actor_to_safetensors, mlp
+from learner.online.networks import (DeterministicActor, FrozenEncoder, GaussianActor, OnlineActorConfig, StateFeatures,
+                                     actor_to_safetensors, mlp)
 
 
 class QNetwork(nn.Module):
@@ -162,15 +163,19 @@ class OnlineLearner:
             action = action + rng.normal(0.0, self.config.exploration_noise, action.shape)
         return np.clip(action, -1.0, 1.0).astype(np.float32)
 
-    def actor_config(self, features: StateFeatures) -> OnlineActorConfig:
+    def actor_config(self, features: StateFeatures | FrozenEncoder) -> OnlineActorConfig:
         """What an actor needs to rebuild this actor (learner.online.networks), for `features`."""
-        return OnlineActorConfig(self.config.algorithm, self.action_dim, self.config.hidden_dims, features,
+        spec = features.spec if isinstance(features, FrozenEncoder) else features
+        return OnlineActorConfig(self.config.algorithm, self.action_dim, self.config.hidden_dims, spec,
                                  self.config.exploration_noise)
 
-    def actor_safetensors(self, features: StateFeatures) -> bytes:
-        """The actor and the normaliser as the safetensors payload actors load (`online:<name>`)."""
+    def actor_safetensors(self, features: StateFeatures | FrozenEncoder) -> bytes:
+        """The actor and the normaliser as the safetensors payload actors load (`online:<name>`); with a
+        frozen encoder its weights too, so actors compute the same features."""
         tensors = {f"actor.{k}": v for k, v in self.actor.state_dict().items()}
         tensors.update(obs_mean=self.obs_mean, obs_std=self.obs_std)
+        if isinstance(features, FrozenEncoder):
+            tensors.update({f"encoder.{k}": v for k, v in features.encoder.state_dict().items()})
         return actor_to_safetensors(self.actor_config(features), tensors)
 
     # --- learning -------------------------------------------------------------------------------

@@ -64,7 +64,7 @@ from wire.keys import Keys
 from wire.messages import EpisodeStart, PolicyWeights, StepType, check_identifier
 from wire.nes import NesClient, NesError
 from wire.specs import wait_for_first_episode_start
-from learner.online.networks import StateFeatures
+from learner.online.networks import FrozenEncoder, StateFeatures, input_problems
 
 log = logging.getLogger(__name__)
 
@@ -83,8 +83,9 @@ class OnlineServiceConfig:
     bus: BusConfig
     online: OnlineConfig
     """The method: losses, buffers, R2, replay ratio, pre-training (learner.online.config)."""
-    features: StateFeatures
-    """Observation -> state features; sent with the weights, so actors compute the same."""
+    features: StateFeatures | FrozenEncoder
+    """Observation -> features: state entries, or (SAC-PVE) a frozen encoder's features of cameras + proprio;
+    sent with the weights (the encoder's too), so actors compute the same."""
     policy_name: str = "reach"
     """Weights go to flywheel/<ns>/policy/<policy_name>; actors run it as `online:<policy_name>`."""
     task: str = "reach"
@@ -117,7 +118,8 @@ class OnlineServiceConfig:
 
 def checkpoint_identity(config: OnlineServiceConfig) -> dict:
     """What a checkpoint must have been written under to be resumed: the method config and what sets the
-    networks' shapes and the data (task, policy name, features, action size). Publishing and polling
+    networks' shapes and the data (task, policy name, features, action size; with an encoder its path, in
+    the method config, and its file's sha256, cameras and config, in the features). Publishing and polling
     settings may change across a restart."""
     return {"online": config.online.to_json_dict(), "policy_name": config.policy_name, "task": config.task,
             "action_dim": config.action_dim, "features": config.features.to_json_dict()}
@@ -135,19 +137,15 @@ def unit_actions(actions: np.ndarray, start: EpisodeStart) -> np.ndarray:
     return np.clip(unit, -1.0, 1.0).astype(np.float32)
 
 
-def spec_problems(start: EpisodeStart, features: StateFeatures, action_dim: int) -> list[str]:
+def spec_problems(start: EpisodeStart, features: StateFeatures | FrozenEncoder, action_dim: int) -> list[str]:
     """Why an episode's recorded spec (its streams and action width) does not fit the learner's features and
     networks; [] if it does."""
     problems = [] if start.action_dim == action_dim else [f"action_dim {start.action_dim} != the learner's {action_dim}"]
-    shapes = {s.name: s.shape for s in start.streams}
-    for name, indices in features.parts:
-        shape = shapes.get(name)
-        if shape is None or len(shape) != 1 or max(indices) >= shape[0]:
-            problems.append(f"stream {name!r} {list(shape) if shape else 'missing'} does not hold indices up to {max(indices)}")
-    return problems
+    spec = features.spec if isinstance(features, FrozenEncoder) else features
+    return problems + input_problems(spec, {s.name: tuple(s.shape) for s in start.streams})
 
 
-def episode_transitions(data: EpisodeData, features: StateFeatures) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+def episode_transitions(data: EpisodeData, features: StateFeatures | FrozenEncoder) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
     """A stored episode (dm_env rows) as the trainer's episode: features (T+1, D) of every observation,
     actions (T, A) in [-1, 1] (`unit_actions`; the LAST row's zero action dropped), rewards (T,) received
     after each action (rows 1..T), and whether it ended in a true terminal (discount 0 on LAST) rather than
