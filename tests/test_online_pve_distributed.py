@@ -16,6 +16,7 @@ from actors.policies.agent import EnvSpec
 from actors.policies.experts import EXPERTS
 from actors.policies.online import OnlinePolicy
 from actors.runner import observation_streams, run_episode
+from deploy import cli
 from learner.online.cage import cage_encoder, robot_features
 from learner.online.checkpoint import CheckpointMismatch
 from learner.online.config import method_config
@@ -202,6 +203,20 @@ def test_pve_service_learns_from_stored_frames_and_an_actor_runs_the_encoded_pol
             assert resumed.resumed_from.updates == service.version - service.base_version >= 5  # the last broadcast's
         finally:
             resumed.close()
+
+
+@pytest.mark.parametrize("task, encoder, extra, message", [
+    ("reach", "missing", (), "No such file"),
+    ("reach", "v1", ("--encoder-cameras", "back_left"), "was trained on front_left, wrist, not on back_left"),
+    ("pendulum", "v1", (), "--encoder: the distributed learner reads an encoder's features on the cage's reach, push_button"),
+])
+def test_pve_serve_refuses_an_unusable_encoder_in_one_line_before_the_bus(encoders, tmp_path, capsys, port, task,
+                                                                           encoder, extra, message):
+    path = encoders[0] if encoder == "v1" else tmp_path / "nowhere"
+    rc = cli.main(["online", "serve", "--task", task, "--encoder", str(path), *extra, "--namespace", "pve",
+                   "--connect", f"tcp/127.0.0.1:{port}"])  # nothing listens there: refused before any connection
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.startswith("flywheel online: ") and message in err and "\n" not in err, err
 
 
 # --- processes ------------------------------------------------------------------------------------------
