@@ -18,8 +18,14 @@ SERVE_TASKS = ("reach", "push_button")
 
 
 def method_config_from_args(args: argparse.Namespace, **extra):
-    """The `OnlineConfig` of `--method`, with `--seed`, `--hidden`, `--pretrain-updates` and `--set` applied."""
-    overrides = {"seed": args.seed, **extra, **dict(args.set or ())}
+    """The `OnlineConfig` of `--method`, with `--seed`, `--hidden`, `--pretrain-updates`, `--encoder`,
+    `--encoder-cameras` and `--set` applied."""
+    overrides = {"seed": args.seed, **extra}
+    if getattr(args, "encoder", None) is not None:
+        overrides["encoder"] = str(args.encoder)
+    if getattr(args, "encoder_cameras", None):
+        overrides["encoder_cameras"] = tuple(c.strip() for c in args.encoder_cameras.split(",") if c.strip())
+    overrides.update(dict(args.set or ()))
     if args.hidden:
         overrides["hidden_dims"] = tuple(int(h) for h in args.hidden.split(","))
     if args.pretrain_updates is not None:
@@ -55,13 +61,16 @@ def _add_serve_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint-dir", type=Path, default=None,
                    help="save a checkpoint before every broadcast and resume from the newest at start "
                         "(default: none, a restart trains from scratch)")
+    _add_encoder_arguments(p)
     add_bus_arguments(p, listen_by_default=False)
 
 
 def serve_main(args: argparse.Namespace) -> int:
-    """`flywheel online serve`: the service on the cage's state features (`learner.online.cage`)."""
+    """`flywheel online serve`: the service on the cage's state features, or with `--encoder` on a frozen
+    encoder's features of the cameras and the robot's proprio (`learner.online.cage`)."""
     from actors.cage import TASKS as CAGE_TASKS
-    from learner.online.cage import state_features
+    from learner.online.cage import cage_encoder, state_features
+    from learner.online.vision import EncoderRefused
     from learner.online.checkpoint import CheckpointMismatch
     from learner.online.service import OnlineLearnerService, OnlineServiceConfig
     from wire.bus import open_session
@@ -84,6 +93,14 @@ def serve_main(args: argparse.Namespace) -> int:
             raise UserError(f"bad settings: {e}") from None
 
     config = config_for(state_features, 7)  # every setting refused here, before the bus is opened
+    if config.online.encoder is not None:
+        if not cage:
+            raise UserError(f"--encoder: the distributed learner reads an encoder's features on the cage's "
+                            f"{', '.join(SERVE_TASKS)}, not on task {args.task}")
+        try:
+            config = config_for(cage_encoder(config.online), 7)
+        except EncoderRefused as e:
+            raise UserError(str(e)) from None
     stop = stop_event_on_signals()
     with open_session(config.bus, stop=stop) as session:
         if not cage:
@@ -96,8 +113,11 @@ def serve_main(args: argparse.Namespace) -> int:
             print(f"online learner: {e}", file=sys.stderr, flush=True)
             return 2
         resumed = f", resumed at update {service.resumed_from.updates}" if service.resumed_from is not None else ""
+        pixels = config.features.spec if config.online.encoder is not None else None
+        reads = "" if pixels is None else (f", reading encoder {config.online.encoder} (sha256 {pixels.encoder_sha256[:12]}) "
+                                           f"on {', '.join(pixels.cameras)} + proprio[{pixels.proprio.dim}]")
         print(f"online learner: {args.method} for {args.task}, policy {args.policy_name} from v{service.base_version}"
-              f"{resumed}", flush=True)
+              f"{resumed}{reads}", flush=True)
         try:
             run_with_progress(service, stop, args.log_every)
         finally:
@@ -162,6 +182,16 @@ def run_with_progress(service, stop, log_every: int) -> None:
     service.run(stop)  # nothing left to train: the last publish
 
 
+def _add_encoder_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--encoder", default=None, metavar="DIR_OR_FILE",
+                   help="SAC-PVE: a pre-trained vision encoder (`flywheel encoder train`'s v<n>/ or its "
+                        "encoder.safetensors); the agent reads its frozen features of the cameras and the robot's "
+                        "proprio instead of privileged state")
+    p.add_argument("--encoder-cameras", default="", metavar="CAMS",
+                   help="with --encoder: which of its cameras the agent reads, e.g. front_left,wrist (default: all of the "
+                        "encoder's)")
+
+
 def add_run_parsers(sub) -> None:
     """`run` and `report`, under `flywheel online` and the experiment's own command line. The experiment
     (`learner.experiments.online`: the cage, plots) is imported only when one of them runs."""
@@ -173,6 +203,7 @@ def add_run_parsers(sub) -> None:
     run.add_argument("--hidden", default="", help="hidden widths, e.g. 256,256 (default: the config's)")
     run.add_argument("--pretrain-updates", type=int, default=None)
     run.add_argument("--no-demos", action="store_true", help="no demonstrations (R2 relabels successes only)")
+    _add_encoder_arguments(run)
     run.add_argument("--log-every", type=positive_int, default=20, help="print a line every N episodes (default 20)")
     run.add_argument("--set", type=config_override, action="append", metavar="FIELD=VALUE",
                      help="override an OnlineConfig field, e.g. --set bc_weight=10 (repeatable)")
@@ -201,7 +232,12 @@ def _check_method_args(args: argparse.Namespace) -> None:
 
 def run_main(args: argparse.Namespace) -> int:
     _check_method_args(args)
-    return _experiment().run_one(args) and 0
+    from learner.online.vision import EncoderRefused
+
+    try:
+        return _experiment().run_one(args) and 0
+    except EncoderRefused as e:  # raised while loading, before anything runs
+        raise UserError(str(e)) from None
 
 
 def report_main(args: argparse.Namespace) -> int:

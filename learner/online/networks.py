@@ -6,17 +6,23 @@ sides must agree on lives here: the networks, the feature vector (`StateFeatures
 the "proprio" and "privileged" streams, in order) and the observation normaliser (mean and std, sent
 as tensors next to the actor's). The payload is safetensors; its metadata holds the
 `OnlineActorConfig`, and it is checked name by name, shape by shape, dtype by dtype, size-capped, by
-`learner.weights.load_policy_safetensors` before anything is loaded. Never pickle.
+`learner.weights.load_policy_safetensors` before anything is loaded (non-finite values refused too). Never pickle.
 
-    data = actor_to_safetensors(config, tensors)            # learner: actor.* + obs_mean + obs_std
+SAC-PVE (thesis ch. 6): the features may instead be `PixelFeatures`, a frozen pre-trained encoder's
+(`learner.pve.networks.ImageEncoder`) features of some cameras followed by proprio entries; `FrozenEncoder`
+computes them, and the encoder's weights travel in the same payload as "encoder.*", checked like the
+actor's, so an actor runs exactly the encoder the learner's features came from.
+
+    data = actor_to_safetensors(config, tensors)            # learner: actor.* + obs_mean + obs_std (+ encoder.*)
     net = actor_from_safetensors(data, max_bytes=64 << 20)  # actor: validated, or WeightsError
-    action = net.act(features, explore=True, rng=rng)       # float32 (A,) in [-1, 1]
+    action = net.act(net.features(obs), explore=True, rng=rng)   # float32 (A,) in [-1, 1]
 """
 
 from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -24,6 +30,8 @@ import safetensors.torch
 import torch
 from torch import nn
 
+from learner.pve.config import EncoderConfig
+from learner.pve.networks import ImageEncoder
 from learner.weights import check_spec_size, load_policy_safetensors, sender_config, state_spec
 from wire.messages import IMAGE_KINDS
 from wire.policy_weights import Spec, WeightsError, read_header
@@ -165,6 +173,102 @@ def features_of_streams(streams) -> StateFeatures:
     return StateFeatures(cage.get("proprio", ()), cage.get("privileged", ()), tuple(other))
 
 
+SHA256_HEX = re.compile(r"[0-9a-f]{64}")
+ENCODE_CHUNK = 64
+"""Frames encoded per forward pass when a whole episode is featurised (bounds the activations' memory)."""
+
+
+@dataclass(frozen=True)
+class PixelFeatures:
+    """SAC-PVE's input vector, float32: the frozen encoder's features of each of `cameras` in order (its
+    `feature_dim` each), then the robot's `proprio` entries: the thesis's s~ = (s~_image, s_proprioception),
+    ch. 6. The description only (JSON-able, for the weights' metadata and checkpoints); `FrozenEncoder`
+    computes it with the encoder's weights."""
+
+    encoder: EncoderConfig
+    """The encoder's network, as its file's header carries it."""
+    cameras: tuple[str, ...]
+    """The cameras whose features are read, some of the encoder's own, in this order."""
+    proprio: StateFeatures
+    """Which proprio entries follow the image features: proprio only, never privileged state (a pixel
+    policy does not see the objects' true state)."""
+    encoder_sha256: str
+    """sha256 of the encoder's weights file: which encoder made the features (records, checkpoints)."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.encoder, EncoderConfig) or not isinstance(self.proprio, StateFeatures):
+            raise ValueError("PixelFeatures needs an EncoderConfig and a StateFeatures")
+        object.__setattr__(self, "cameras", tuple(self.cameras))
+        if not self.cameras or len(set(self.cameras)) != len(self.cameras) or not set(self.cameras) <= set(self.encoder.cameras):
+            raise ValueError(f"cameras must be distinct ones of the encoder's {list(self.encoder.cameras)}, "
+                             f"got {list(self.cameras)}"[:200])
+        if self.proprio.privileged_indices or self.proprio.streams:
+            raise ValueError("a pixel policy's vector part reads proprio only, not privileged state or other streams")
+        if not isinstance(self.encoder_sha256, str) or not SHA256_HEX.fullmatch(self.encoder_sha256):
+            raise ValueError(f"encoder_sha256 must be 64 lowercase hex digits, got {self.encoder_sha256!r}"[:200])
+
+    @property
+    def image_dim(self) -> int:
+        return len(self.cameras) * self.encoder.feature_dim
+
+    @property
+    def dim(self) -> int:
+        return self.image_dim + self.proprio.dim
+
+    def to_json_dict(self) -> dict:
+        return {"encoder": self.encoder.to_json_dict(), "cameras": list(self.cameras),
+                "proprio": self.proprio.to_json_dict(), "encoder_sha256": self.encoder_sha256}
+
+    @classmethod
+    def from_json_dict(cls, d: dict) -> PixelFeatures:
+        if not isinstance(d, dict) or set(d) != {"encoder", "cameras", "proprio", "encoder_sha256"}:
+            raise ValueError(f"pixel features must have encoder, cameras, proprio and encoder_sha256, got {d!r}"[:200])
+        if not isinstance(d["proprio"], dict):
+            raise ValueError("pixel features' proprio must be an object")
+        return cls(EncoderConfig.from_json_dict(d["encoder"]), tuple(d["cameras"]), StateFeatures(**d["proprio"]),
+                   d["encoder_sha256"])
+
+
+class FrozenEncoder:
+    """`PixelFeatures` computed: obs {camera: uint8 (H, W, 3) or (T, H, W, 3), "proprio": ...} -> float32
+    (dim,) or (T, dim), as `StateFeatures` is called. The encoder is frozen here: eval mode, no parameter
+    requires a gradient, run under inference mode, so nothing the agent learns reaches it."""
+
+    def __init__(self, spec: PixelFeatures, encoder: ImageEncoder) -> None:
+        self.spec = spec
+        self.encoder = encoder.eval().requires_grad_(False)
+
+    @property
+    def dim(self) -> int:
+        return self.spec.dim
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return self.spec.cameras
+
+    def to_json_dict(self) -> dict:
+        return self.spec.to_json_dict()
+
+    def image_state(self, obs: dict) -> np.ndarray:
+        """The cameras' features concatenated: float32 (..., len(cameras) x feature_dim)."""
+        missing = [c for c in self.spec.cameras if c not in obs]
+        if missing:
+            raise KeyError(f"the observation lacks the encoder's cameras {missing}")
+        one_step = np.asarray(obs[self.spec.cameras[0]]).ndim == 3
+        parts = []
+        with torch.inference_mode():
+            for camera in self.spec.cameras:
+                frames = np.asarray(obs[camera])
+                frames = frames[None] if one_step else frames
+                parts.append(torch.cat([self.encoder.encode(frames[i:i + ENCODE_CHUNK])
+                                        for i in range(0, len(frames), ENCODE_CHUNK)]))
+        state = torch.cat(parts, dim=-1).numpy()  # (T, K x F)
+        return state[0] if one_step else state
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        return np.concatenate([self.image_state(obs), self.spec.proprio(obs)], axis=-1).astype(np.float32)
+
+
 @dataclass(frozen=True)
 class OnlineActorConfig:
     """What an actor needs to rebuild the learner's actor: carried in the weights' metadata."""
@@ -173,7 +277,9 @@ class OnlineActorConfig:
     """"sac" (tanh-Gaussian, explores by sampling) or "ddpg" (deterministic, explores with N(0, noise))."""
     action_dim: int
     hidden_dims: tuple[int, ...]
-    features: StateFeatures
+    features: StateFeatures | PixelFeatures
+    """The input: privileged state entries, or (SAC-PVE) the encoder's features of cameras + proprio, the
+    encoder's weights then travelling in the payload as "encoder.*"."""
     exploration_noise: float = 0.2
     """DDPG: std of the Gaussian noise on actions while exploring."""
 
@@ -188,6 +294,8 @@ class OnlineActorConfig:
             raise ValueError(f"bad sizes: action_dim {self.action_dim}, hidden_dims {self.hidden_dims}")
         if not (math.isfinite(self.exploration_noise) and self.exploration_noise >= 0):
             raise ValueError(f"exploration_noise must be >= 0, got {self.exploration_noise}")
+        if not isinstance(self.features, (StateFeatures, PixelFeatures)):
+            raise ValueError(f"features must be StateFeatures or PixelFeatures, got {type(self.features).__name__}")
 
     def to_json_dict(self) -> dict:
         d = asdict(self)
@@ -197,12 +305,34 @@ class OnlineActorConfig:
 
     @classmethod
     def from_json_dict(cls, d: dict) -> OnlineActorConfig:
+        f = d["features"]
+        features = PixelFeatures.from_json_dict(f) if isinstance(f, dict) and "encoder" in f else StateFeatures(**f)
         return cls(algorithm=d["algorithm"], action_dim=int(d["action_dim"]), hidden_dims=tuple(d["hidden_dims"]),
-                   features=StateFeatures(**d["features"]), exploration_noise=float(d["exploration_noise"]))
+                   features=features, exploration_noise=float(d["exploration_noise"]))
+
+
+def input_problems(features: StateFeatures | PixelFeatures, shapes: dict[str, tuple[int, ...]]) -> list[str]:
+    """Why an env (or a stored episode) whose streams have the per-step `shapes` cannot give `features`; []
+    if it can. Pixel features need each camera as an (H, W, 3) image stream (actors record them with
+    --cameras) and their proprio entries."""
+    problems = []
+    if isinstance(features, PixelFeatures):
+        for camera in features.cameras:
+            shape = shapes.get(camera)
+            if shape is None or len(shape) != 3 or shape[-1] != 3:
+                problems.append(f"camera {camera!r} is {list(shape) if shape else 'not recorded'}: the encoder reads "
+                                "it as an (H, W, 3) image (run the actor with --cameras)")
+        features = features.proprio
+    for name, indices in features.parts:
+        shape = shapes.get(name)
+        if shape is None or len(shape) != 1 or max(indices) >= shape[0]:
+            problems.append(f"stream {name!r} {list(shape) if shape else 'missing'} does not hold indices up to {max(indices)}")
+    return problems
 
 
 class OnlineActorNet(nn.Module):
-    """The normaliser ((x - obs_mean) / obs_std) and the actor, as the actors run it."""
+    """The normaliser ((x - obs_mean) / obs_std) and the actor, as the actors run it; with pixel features also
+    the frozen image encoder that makes them (`features`)."""
 
     def __init__(self, config: OnlineActorConfig) -> None:
         super().__init__()
@@ -211,6 +341,13 @@ class OnlineActorNet(nn.Module):
         self.actor = cls(config.features.dim, config.action_dim, config.hidden_dims)
         self.register_buffer("obs_mean", torch.zeros(config.features.dim))
         self.register_buffer("obs_std", torch.ones(config.features.dim))
+        pixels = isinstance(config.features, PixelFeatures)
+        self.encoder = ImageEncoder(config.features.encoder) if pixels else None
+        self._features = FrozenEncoder(config.features, self.encoder) if pixels else config.features
+
+    def features(self, observation: dict) -> np.ndarray:
+        """{stream: per-step array} -> float32 (D,): what `act` takes (the encoder runs here for pixels)."""
+        return self._features(observation)
 
     @torch.no_grad()
     def act(self, features: np.ndarray, explore: bool, rng: np.random.Generator) -> np.ndarray:
@@ -236,7 +373,8 @@ def actor_spec(config: OnlineActorConfig) -> Spec:
 
 
 def actor_to_safetensors(config: OnlineActorConfig, tensors: dict[str, torch.Tensor]) -> bytes:
-    """`tensors` ("actor.<...>", "obs_mean", "obs_std") as safetensors bytes with `config` in the metadata."""
+    """`tensors` ("actor.<...>", "obs_mean", "obs_std", with pixel features "encoder.<...>") as safetensors
+    bytes with `config` in the metadata."""
     tensors = {k: v.detach().contiguous().clone() for k, v in tensors.items()}
     metadata = {"format": FORMAT, "config": json.dumps(config.to_json_dict())}
     return safetensors.torch.save(tensors, metadata=metadata)
