@@ -278,15 +278,22 @@ def test_plugin_d4pg_policy_file_runs_on_its_env(pendulum_file):
 # --- the cage's configs, files and checkpoints, unchanged -------------------------------------------
 
 
+def same_floats(got, recorded) -> None:
+    """What a stored file computes now against what it computed when recorded: equal up to float32 rounding.
+    Bit for bit only holds on one CPU: torch picks its matmul kernels by the instruction set (a CI run's
+    figures were bit-identical; on another machine the 5th action differed by 1.2e-7)."""
+    np.testing.assert_allclose(np.asarray(got, np.float64), np.asarray(recorded, np.float64), rtol=1e-5, atol=1e-6)
+
+
 def test_plugin_d4pg_cage_configs_read_and_act_as_before():
     assert not {"streams", "action_low", "action_high"} & set(AgentConfig().to_json_dict())
     obs = {k: torch.tensor(v[:1], dtype=torch.float32) for k, v in CAGE["observations"].items()}
     policy = policy_from_safetensors((ROOT / CAGE["policy_file"]).read_bytes(), MAX)
     assert policy.config.streams == () and policy.config.action_bounds() == ((-1.0,) * 7, (1.0,) * 7)
     with torch.no_grad():
-        assert policy.step(obs, [])[0][0].tolist() == CAGE["policy_action_of_first_step"]
+        same_floats(policy.step(obs, [])[0][0], CAGE["policy_action_of_first_step"])
     agent = AgentPolicy.from_file(str(ROOT / CAGE["policy_file"]), env_spec=EnvSpec.of(CageEnv("lift_green", cameras=())))
-    assert agent.act({k: v[0].numpy() for k, v in obs.items()}).tolist() == CAGE["policy_action_of_first_step"]
+    same_floats(agent.act({k: v[0].numpy() for k, v in obs.items()}), CAGE["policy_action_of_first_step"])
 
 
 def test_plugin_d4pg_cage_checkpoint_resumes_as_before(tmp_path):
@@ -295,7 +302,7 @@ def test_plugin_d4pg_cage_checkpoint_resumes_as_before(tmp_path):
     assert learner.config.streams == () and learner.config.input_keys == ("proprio", "privileged")
     obs = {k: torch.tensor(v[:1], dtype=torch.float32) for k, v in CAGE["observations"].items()}
     with torch.no_grad():
-        assert learner.policy.step(obs, [])[0][0].tolist() == CAGE["checkpoint_action_of_first_step"]
+        same_floats(learner.policy.step(obs, [])[0][0], CAGE["checkpoint_action_of_first_step"])
 
 
 # --- the reward service ----------------------------------------------------------------------------
@@ -344,5 +351,5 @@ def test_plugin_reward_cage_model_loads_and_predicts_as_before():
     assert model.config.streams == () and model.config.input_keys == ("proprio", "privileged")
     assert model.config.to_json_dict() == json.loads((directory / "config.json").read_text())
     obs = {k: np.asarray(v, np.float32) for k, v in CAGE["observations"].items()}
-    assert predict_rewards(model, obs).tolist() == CAGE["reward_predictions"]
+    same_floats(predict_rewards(model, obs), CAGE["reward_predictions"])
     assert set(build_reward_model(model.config).state_dict()) == set(model.state_dict())
