@@ -117,7 +117,7 @@ LEARNED_POLICIES = ("agent", "online", "intervene")
 def learned(policy: str) -> bool:
     """Whether an actor policy (`agent`, `online:reach`, ...) runs a learner's weights."""
     return policy.partition(":")[0] in LEARNED_POLICIES
-ONLINE_TASKS = ("reach", "push_button")  # learner.online.main.SERVE_TASKS (importing it here would import torch)
+ONLINE_TASKS = ("reach", "push_button", "slide")  # learner.online.main.SERVE_TASKS (importing it here would import torch)
 
 
 @dataclass(frozen=True)

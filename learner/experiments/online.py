@@ -15,7 +15,8 @@ and prints the table in the layout of the thesis's Table 5.1.
 This is a script, not library code: it imports actors/ to run the cage; its figures come from
 learner.experiments.plots.
 State features: the robot's pose, velocities and gripper (18 of proprio's 24) and the task's target
-position (3), as the thesis's 19 + x; with `--encoder` (SAC-PVE) a frozen encoder's features of its
+position (3), as the thesis's 19 + x (slide: the block's position too, 24; lift_green: the green object's
+position, orientation and velocity instead of a target, 28); with `--encoder` (SAC-PVE) a frozen encoder's features of its
 cameras and the same 18 robot values, and the run's JSON records the encoder (path, sha256, cameras,
 width) and the replay's measured bytes per transition against frames.
 """
@@ -50,6 +51,8 @@ THESIS_TABLE = {  # Table 5.1 (RLBench), final training success / iterations to 
               "stir2": "1.0 / 50k"},
     "push_button": {"demo": ".60 / 170k", "bc": ".70 / 170k", "sail": ".95 / 140k", "fd": ".95 / 140k",
                     "r2": ".95 / 140k", "stir2": ".95 / 110k"},
+    "slide": {"demo": ".78 / 300k", "bc": ".78 / 300k", "sail": ".80 / 300k", "fd": ".80 / 300k", "r2": ".78 / 300k",
+              "stir2": ".82 / 300k"},
 }
 def compute_info() -> dict:
     return {"machine": platform.machine(), "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),

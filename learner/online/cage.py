@@ -2,12 +2,13 @@
 
 What both the in-process loop (`learner.online.loop`, `flywheel online run`) and the distributed learner
 (`learner.online.service`, `flywheel online serve`) need to know about the cage lives here: which
-entries of the "proprio" and "privileged" streams make the feature vector (`state_features`, the
-thesis's 19 + x; `lift_features`) or, from pixels, which frozen encoder reads the cameras before the
+entries of the "proprio" and "privileged" streams make each task's feature vector (`task_state_features`:
+`state_features`, `slide_features`, `lift_features`, the thesis's 19 + x) or, from pixels, which frozen encoder reads the cameras before the
 robot's proprio (`cage_encoder`, `robot_features`: SAC-PVE's input), lift_green made sparse
 (`SparseSuccess`), and SAC-BC's reset to a demonstration's states (`demo_reset_options`).
 
     task = cage_task("reach")         # an OnlineTask: make_env, features, make_expert, demo_reset_options
+    task = cage_task("slide")         # robot state + the block's and the target square's positions
     task = cage_task("reach", cage_encoder(config))   # SAC-PVE: an encoder's features of its cameras + proprio
 """
 
@@ -41,6 +42,11 @@ robot_features = StateFeatures(proprio_indices=tuple(_ROBOT))
 """The robot state alone (18): what follows the encoder's image features in SAC-PVE's input (the thesis's
 20-wide proprioception; no target, no object: those the cameras must show)."""
 
+slide_features = StateFeatures(proprio_indices=tuple(_ROBOT), privileged_indices=tuple(
+    np.r_[PRIVILEGED_LAYOUT["red_pos"], PRIVILEGED_LAYOUT["target"]]))
+"""Robot state (18) + the red block's position (3) + the target square's centre (3), float32 (24,): the thesis's
+19 + x for its slide block, whose x is "the 3D coordinates of each target object" (the block and the square)."""
+
 lift_features = StateFeatures(proprio_indices=tuple(_ROBOT), privileged_indices=tuple(
     np.r_[tuple(PRIVILEGED_LAYOUT[f"green_{k}"] for k in ("pos", "quat", "linvel"))]))
 """Robot state (18) + the green object's position, orientation and velocity (10), float32 (28,)."""
@@ -66,6 +72,11 @@ class SparseSuccess:
         return getattr(self.env, name)
 
 
+def task_state_features(task: str) -> StateFeatures:
+    """The privileged state features of one of the online learner's cage tasks (`learner.online.config.TASKS`)."""
+    return {"lift_green": lift_features, "slide": slide_features}.get(task, state_features)
+
+
 def demo_reset_options(env: CageEnv, observations: list) -> list[dict]:
     """Reset options that start an episode at each state of a demo: the same goal, the gripper where
     the demonstrator's pinch point was (SAC-BC's reset to demonstrations)."""
@@ -86,8 +97,12 @@ def cage_task(task: str, encoder: FrozenEncoder | None = None) -> OnlineTask:
     """The task on privileged state features, or with `encoder` on its features of the cameras it reads (the
     env then renders those cameras) and the robot's proprio."""
     cameras = encoder.cameras if encoder is not None else ()
+    features = encoder or task_state_features(task)
+    # slide: no reset to a demonstration's states, whose block has moved where a config cannot put it (a
+    # config sets the block's start; the gripper would start where the demonstrator pushed it, in the block)
+    resets = None if task == "slide" else demo_reset_options
     if task == "lift_green":
-        return OnlineTask(make_env=lambda: SparseSuccess(CageEnv(task, cameras=cameras)), features=encoder or lift_features,
-                          make_expert=lambda seed: EXPERTS[task](seed=seed), demo_reset_options=demo_reset_options)
-    return OnlineTask(make_env=lambda: CageEnv(task, cameras=cameras), features=encoder or state_features,
-                      make_expert=lambda seed: EXPERTS[task](seed=seed), demo_reset_options=demo_reset_options)
+        return OnlineTask(make_env=lambda: SparseSuccess(CageEnv(task, cameras=cameras)), features=features,
+                          make_expert=lambda seed: EXPERTS[task](seed=seed), demo_reset_options=resets)
+    return OnlineTask(make_env=lambda: CageEnv(task, cameras=cameras), features=features,
+                      make_expert=lambda seed: EXPERTS[task](seed=seed), demo_reset_options=resets)

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 from learner.pve.config import CAMERAS
 
-TASKS = ("reach", "push_button", "lift_green")
+TASKS = ("reach", "push_button", "slide", "lift_green")
 """Cage tasks the online learners run (their sparse-reward forms: learner.online.cage)."""
 ALGORITHMS = ("sac", "ddpg")
 DEMO_BUFFERS = ("shared", "separate")

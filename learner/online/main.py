@@ -13,7 +13,7 @@ from pathlib import Path
 from learner.online.config import METHODS, TASKS, config_override, method_config
 from wire.cli import UserError, add_bus_arguments, bus_config, count_or_forever, positive_int, stop_event_on_signals
 
-SERVE_TASKS = ("reach", "push_button")
+SERVE_TASKS = ("reach", "push_button", "slide")
 """Tasks of the distributed learner: their stored env rewards are already sparse (lift_green's are dense)."""
 
 
@@ -69,7 +69,7 @@ def serve_main(args: argparse.Namespace) -> int:
     """`flywheel online serve`: the service on the cage's state features, or with `--encoder` on a frozen
     encoder's features of the cameras and the robot's proprio (`learner.online.cage`)."""
     from actors.cage import TASKS as CAGE_TASKS
-    from learner.online.cage import cage_encoder, state_features
+    from learner.online.cage import cage_encoder, task_state_features
     from learner.online.vision import EncoderRefused
     from learner.online.checkpoint import CheckpointMismatch
     from learner.online.service import OnlineLearnerService, OnlineServiceConfig
@@ -92,7 +92,7 @@ def serve_main(args: argparse.Namespace) -> int:
         except (ValueError, TypeError) as e:
             raise UserError(f"bad settings: {e}") from None
 
-    config = config_for(state_features, 7)  # every setting refused here, before the bus is opened
+    config = config_for(task_state_features(args.task), 7)  # every setting refused here, before the bus is opened
     if config.online.encoder is not None:
         if not cage:
             raise UserError(f"--encoder: the distributed learner reads an encoder's features on the cage's "
