@@ -95,3 +95,14 @@ def test_slide_online_run_command_with_a_frozen_encoder_pve(tmp_path, capsys):
     doc = json.loads((tmp_path / "runs" / "slide__sac-demo-pve__s0.json").read_text())
     assert doc["encoder"]["cameras"] == ["front_left"] and doc["encoder"]["features"] == 8 + 18
     assert doc["summary"]["updates"] == 6 and doc["summary"]["demo_episodes"] == 1
+
+
+@pytest.mark.parametrize("task, message", [
+    ("slide", "No such file"),  # slide is one of serve's tasks: the missing encoder is what is refused
+    ("lift_green", "the distributed online learner runs the cage's reach, push_button, slide"),
+])
+def test_slide_is_one_of_the_distributed_learners_tasks(tmp_path, capsys, port, task, message):
+    rc = cli.main(["online", "serve", "--task", task, "--encoder", str(tmp_path / "nowhere"), "--namespace", "slide",
+                   "--connect", f"tcp/127.0.0.1:{port}"])  # nothing listens there: refused before any connection
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and message in err and "\n" not in err, err
