@@ -100,7 +100,7 @@ def test_stored_episode_gives_the_in_process_transitions(tmp_path):
     feats, actions, rewards, terminated = episode_transitions(read_episode_file(path), state_features)
     expert = EXPERTS["reach"](seed=seed)
     expert.reset(seed)
-    ref = _episode(env, lambda obs, _features: expert.act(obs), state_features, seed)
+    ref = _episode(env, lambda obs, _features, _frames: expert.act(obs), state_features, seed)
     np.testing.assert_array_equal(feats, ref[0])
     np.testing.assert_array_equal(actions, ref[1])
     np.testing.assert_array_equal(rewards, ref[2])

@@ -134,7 +134,7 @@ def test_pve_stored_frames_give_the_in_process_features(encoders, tmp_path):
     feats, actions, rewards, _ = episode_transitions(read_episode_file(path), frozen)
     expert = EXPERTS["reach"](seed=seed)
     expert.reset(seed)
-    ref = _episode(env, lambda obs, _features: expert.act(obs), frozen, seed)
+    ref = _episode(env, lambda obs, _features, _frames: expert.act(obs), frozen, seed)
     assert feats.shape == ref[0].shape == (len(actions) + 1, 2 * 8 + robot_features.dim)
     np.testing.assert_allclose(feats, ref[0], atol=1e-5)
     np.testing.assert_allclose(actions, ref[1], atol=1e-6)

@@ -18,7 +18,9 @@ State features: the robot's pose, velocities and gripper (18 of proprio's 24) an
 position (3), as the thesis's 19 + x (slide: the block's position too, 24; lift_green: the green object's
 position, orientation and velocity instead of a target, 28); with `--encoder` (SAC-PVE) a frozen encoder's features of its
 cameras and the same 18 robot values, and the run's JSON records the encoder (path, sha256, cameras,
-width) and the replay's measured bytes per transition against frames.
+width) and the replay's measured bytes per transition against frames; with `--pixels` (the end-to-end
+baseline) the same 18 robot values and the cameras' frames, the run's JSON recording the cameras, image size,
+encoder size and the replay's measured bytes per transition.
 """
 
 from __future__ import annotations
@@ -35,9 +37,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from learner.online.cage import cage_encoder, cage_task
+from learner.online.cage import cage_encoder, cage_pixels, cage_task
 from learner.online.loop import OnlineLoop
 from learner.online.main import add_run_parsers, method_config_from_args
+from learner.online.pixels import pixel_replay_memory
 from learner.online.vision import replay_memory
 from learner.experiments.plots import online_curves_figure
 from reward_service.plots import save_png
@@ -64,14 +67,19 @@ def run_one(args: argparse.Namespace) -> Path:
     torch.set_num_threads(1)
     config = method_config_from_args(args, **({"num_initial_demos": 0} if args.no_demos else {}))
     encoder = cage_encoder(config)  # EncoderRefused before anything runs
-    name = args.method + ("-nodemo" if args.no_demos else "") + ("-pve" if encoder is not None else "")
+    name = (args.method + ("-nodemo" if args.no_demos else "") + ("-pve" if encoder is not None else "")
+            + ("-pixels" if config.pixels else ""))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"{args.task}__{name}__s{args.seed}.json"
-    loop = OnlineLoop(config, cage_task(args.task, encoder))
-    pixels = None if encoder is None else {
+    loop = OnlineLoop(config, cage_task(args.task, encoder, cage_pixels(config)))
+    frozen = None if encoder is None else {
         "path": config.encoder, "sha256": encoder.spec.encoder_sha256, "cameras": list(encoder.cameras),
         "features": encoder.dim, "replay_memory": replay_memory(loop.agent_buffer, loop.env.reset(seed=config.seed)[0], encoder)}
+    end_to_end = None if not config.pixels else {
+        "cameras": list(config.pixel_camera_names), "image_size": config.pixel_image_size,
+        "encoder_parameters": sum(p.numel() for p in loop.learner.encoder.parameters()),
+        "features": loop.learner.encoder.dim + loop.obs_dim, "replay_memory": pixel_replay_memory(loop.agent_buffer)}
     started = time.time()
     cpu0 = time.process_time()
 
@@ -87,7 +95,8 @@ def run_one(args: argparse.Namespace) -> Path:
 
     def write(partial: bool) -> None:
         doc = {"task": args.task, "method": name, "seed": args.seed, "partial": partial,
-               "config": config.to_json_dict(), **({"encoder": pixels} if pixels else {}), "summary": loop.summary.to_json_dict(),
+               "config": config.to_json_dict(), **({"encoder": frozen} if frozen else {}),
+               **({"pixels": end_to_end} if end_to_end else {}), "summary": loop.summary.to_json_dict(),
                "cpu_s": time.process_time() - cpu0, "wall_s": time.time() - started, "compute": compute_info()}
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(doc))
@@ -103,7 +112,7 @@ def run_one(args: argparse.Namespace) -> Path:
     print(json.dumps({"file": str(path), "updates": summary.updates, "env_steps": summary.env_steps,
                       "episodes": len(summary.history), "final_success_rate": last.success_rate if last else None,
                       "wall_s": round(summary.wall_s, 1), "updates_per_s": round(summary.updates_per_s, 1),
-                      **({"encoder": pixels} if pixels else {})}))
+                      **({"encoder": frozen} if frozen else {}), **({"pixels": end_to_end} if end_to_end else {})}))
     return path
 
 

@@ -3,13 +3,15 @@
 What both the in-process loop (`learner.online.loop`, `flywheel online run`) and the distributed learner
 (`learner.online.service`, `flywheel online serve`) need to know about the cage lives here: which
 entries of the "proprio" and "privileged" streams make each task's feature vector (`task_state_features`:
-`state_features`, `slide_features`, `lift_features`, the thesis's 19 + x) or, from pixels, which frozen encoder reads the cameras before the
-robot's proprio (`cage_encoder`, `robot_features`: SAC-PVE's input), lift_green made sparse
-(`SparseSuccess`), and SAC-BC's reset to a demonstration's states (`demo_reset_options`).
+`state_features`, `slide_features`, `lift_features`, the thesis's 19 + x) or, from pixels, which frozen
+encoder reads the cameras before the robot's proprio (`cage_encoder`, `robot_features`: SAC-PVE's input)
+or which frames an end-to-end pixel agent learns its own encoder on (`cage_pixels`), lift_green made
+sparse (`SparseSuccess`), and SAC-BC's reset to a demonstration's states (`demo_reset_options`).
 
     task = cage_task("reach")         # an OnlineTask: make_env, features, make_expert, demo_reset_options
     task = cage_task("slide")         # robot state + the block's and the target square's positions
     task = cage_task("reach", cage_encoder(config))   # SAC-PVE: an encoder's features of its cameras + proprio
+    task = cage_task("reach", pixels=cage_pixels(config))   # end-to-end pixels: proprio + the cameras' frames
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from actors.policies.experts import EXPERTS
 from learner.online.config import OnlineConfig
 from learner.online.loop import OnlineTask
 from learner.online.networks import FrozenEncoder, StateFeatures
+from learner.online.pixels import PixelFrames
 from learner.online.vision import load_frozen_encoder
 
 SPARSE_LIFT_REWARD = 100.0
@@ -93,16 +96,24 @@ def cage_encoder(config: OnlineConfig) -> FrozenEncoder | None:
     return load_frozen_encoder(config.encoder, config.encoder_cameras, robot_features)
 
 
-def cage_task(task: str, encoder: FrozenEncoder | None = None) -> OnlineTask:
-    """The task on privileged state features, or with `encoder` on its features of the cameras it reads (the
-    env then renders those cameras) and the robot's proprio."""
-    cameras = encoder.cameras if encoder is not None else ()
-    features = encoder or task_state_features(task)
+def cage_pixels(config: OnlineConfig) -> PixelFrames | None:
+    """The end-to-end pixel agent's frames of `config.pixel_cameras` (`config.pixels`), or None without it."""
+    return PixelFrames.of(config) if config.pixels else None
+
+
+def cage_task(task: str, encoder: FrozenEncoder | None = None, pixels: PixelFrames | None = None) -> OnlineTask:
+    """The task on privileged state features; with `encoder` on its features of the cameras it reads (the env
+    then renders those cameras) and the robot's proprio; with `pixels` (the end-to-end pixel agent) on the
+    robot's proprio, the frames of the cameras stored beside it."""
+    if encoder is not None and pixels is not None:
+        raise ValueError("a frozen encoder's features or end-to-end pixels, not both")
+    cameras = encoder.cameras if encoder is not None else pixels.cameras if pixels is not None else ()
+    features = encoder or (robot_features if pixels is not None else task_state_features(task))
     # slide: no reset to a demonstration's states, whose block has moved where a config cannot put it (a
     # config sets the block's start; the gripper would start where the demonstrator pushed it, in the block)
     resets = None if task == "slide" else demo_reset_options
     if task == "lift_green":
         return OnlineTask(make_env=lambda: SparseSuccess(CageEnv(task, cameras=cameras)), features=features,
-                          make_expert=lambda seed: EXPERTS[task](seed=seed), demo_reset_options=resets)
+                          make_expert=lambda seed: EXPERTS[task](seed=seed), demo_reset_options=resets, frames=pixels)
     return OnlineTask(make_env=lambda: CageEnv(task, cameras=cameras), features=features,
-                      make_expert=lambda seed: EXPERTS[task](seed=seed), demo_reset_options=resets)
+                      make_expert=lambda seed: EXPERTS[task](seed=seed), demo_reset_options=resets, frames=pixels)

@@ -6,8 +6,9 @@
 
 Layout (the save discipline of `learner.checkpoint`, whose `write_checkpoint_dir` it uses):
 
-    ckpt-0000000500/tensors.safetensors   actor, critic(s), targets, SAIL's value nets, Adam states, SAC's
-                                          log alpha, the frozen normaliser (obs_mean, obs_std), torch's RNG
+    ckpt-0000000500/tensors.safetensors   actor, critic(s), targets, SAIL's value nets, the pixel agent's
+                                          encoder and its target, Adam states, SAC's log alpha, the frozen
+                                          normaliser (obs_mean, obs_std), torch's RNG
     ckpt-0000000500/meta.json             format, run id, identity (config), trainer counters, R2's state,
                                           the service's state (versions, replay-ratio accounting, NES watermark)
 
@@ -63,6 +64,8 @@ def _modules(trainer: OnlineTrainer) -> dict[str, nn.Module]:
              "target_actor": learner.target_actor}
     if learner.value is not None:
         found.update(value=learner.value, target_value=learner.target_value)
+    if getattr(learner, "encoder", None) is not None:  # the end-to-end pixel agent's, trained with the critics
+        found.update(encoder=learner.encoder, target_encoder=learner.target_encoder)
     return found
 
 

@@ -26,6 +26,14 @@ TASKS = ("reach", "push_button", "slide", "lift_green")
 """Cage tasks the online learners run (their sparse-reward forms: learner.online.cage)."""
 ALGORITHMS = ("sac", "ddpg")
 DEMO_BUFFERS = ("shared", "separate")
+DEFAULT_PIXEL_CAMERAS = ("front_left", "wrist")
+"""The end-to-end pixel agent's cameras unless told: the vision encoder's (`EncoderConfig().cameras`)."""
+PIXEL_FIELDS = ("pixels", "pixel_cameras", "pixel_image_size", "pixel_channels", "pixel_feature_dim")
+MAX_PIXEL_REPLAY_BYTES = 32 * 2**30
+"""The most the pixel replay's frames may take (allocated at the start, filled as transitions arrive)."""
+PIXEL_REPLAY_CAPACITY = 100_000
+"""`flywheel online run --pixels`'s replay capacity unless set: the thesis's budgets (20k-30k env steps + the
+demonstrations) never wrap it, and its frames take 4.9 GB at the defaults against 49 GB at the state agent's 1M."""
 
 
 @dataclass(frozen=True)
@@ -147,6 +155,21 @@ class OnlineConfig:
     """Cameras whose encoder features the agent reads, in order: some of those the encoder was trained on
     (checked when it is loaded). Empty: all of the encoder's, in its order."""
 
+    # --- end to end from pixels: the thesis's "SAC-Demo (end to end)" baseline (Table 6.1) ---
+    pixels: bool = False
+    """Train a convolutional encoder of `pixel_cameras` from the critic's loss, the actor reading its features
+    detached (`learner.online.pixels`); the input is those features then the robot's proprio, the env renders
+    the cameras and the replay holds their uint8 frames at `pixel_image_size`. SAC without SAIL; in one process."""
+    pixel_cameras: tuple[str, ...] = ()
+    """Cameras the pixel agent sees, in order. Empty: front_left and wrist, the vision encoder's defaults
+    (`learner.pve.config.EncoderConfig`), so that the two compare."""
+    pixel_image_size: int = 64
+    """Every frame is resized to this square, as the vision encoder resizes them (its default: 64)."""
+    pixel_channels: tuple[int, ...] = (16, 32, 32)
+    """Widths of the encoder's stride-2 3x3 convolutions (ours: sized for a CPU)."""
+    pixel_feature_dim: int = 32
+    """Features per camera (the vision encoder's default: 32)."""
+
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden_dims", tuple(int(h) for h in self.hidden_dims))
         if self.algorithm not in ALGORITHMS:
@@ -193,6 +216,53 @@ class OnlineConfig:
             raise ValueError(f"encoder_cameras must be distinct ones of {CAMERAS}, got {list(cameras)}")
         if cameras and self.encoder is None:
             raise ValueError("encoder_cameras needs an encoder (they choose which of its cameras the agent reads)")
+        self._check_pixels()
+
+    def _check_pixels(self) -> None:
+        for name in ("pixel_cameras", "pixel_channels"):
+            if isinstance(getattr(self, name), str) or not isinstance(getattr(self, name), (list, tuple)):
+                raise ValueError(f"{name} must be a list, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+        cameras = self.pixel_cameras
+        if len(set(cameras)) != len(cameras) or not set(cameras) <= set(CAMERAS):
+            raise ValueError(f"pixel_cameras must be distinct ones of {CAMERAS}, got {list(cameras)}")
+        for name in ("pixel_image_size", "pixel_feature_dim"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or not 1 <= value <= 1024:
+                raise ValueError(f"{name} must be an integer in [1, 1024], got {value!r}")
+        channels = self.pixel_channels
+        if not channels or len(channels) > 6 or not all(isinstance(c, int) and not isinstance(c, bool) and 1 <= c <= 512
+                                                        for c in channels):
+            raise ValueError(f"pixel_channels must be 1 to 6 widths in [1, 512], got {list(channels)}")
+        if self.pixel_image_size % 2 ** len(channels):
+            raise ValueError(f"pixel_image_size {self.pixel_image_size} must be a multiple of 2^{len(channels)} (one "
+                             f"halving per stride-2 convolution of pixel_channels {list(channels)})")
+        if not self.pixels:
+            if cameras:
+                raise ValueError("pixel_cameras needs pixels (they choose the cameras the end-to-end encoder sees)")
+            return
+        if self.encoder is not None:
+            raise ValueError("pixels trains its own encoder end to end, encoder reads a frozen one: not both")
+        if self.algorithm != "sac":
+            raise ValueError("pixels: the end-to-end pixel agent is SAC's (DDPG on pixels is not built)")
+        if self.sail_weight > 0:
+            raise ValueError("pixels: SAIL's value network is not built on pixels (sac-sail, sac-stir2; the others are)")
+        buffers = 2 if self.demo_buffer == "separate" else 1
+        frames_bytes = buffers * self.replay_capacity * 2 * self.pixel_frame_bytes  # s and s' held apart
+        if frames_bytes > MAX_PIXEL_REPLAY_BYTES:
+            raise ValueError(f"pixels: {buffers} replay(s) of {self.replay_capacity} transitions would hold "
+                             f"{frames_bytes / 1e9:.1f} GB of frames ({2 * self.pixel_frame_bytes} bytes each); at most "
+                             f"{MAX_PIXEL_REPLAY_BYTES / 2**30:.0f} GiB: set replay_capacity lower")
+
+    @property
+    def pixel_camera_names(self) -> tuple[str, ...]:
+        """The cameras the end-to-end pixel agent sees (`pixel_cameras`, or the vision encoder's default two)."""
+        return self.pixel_cameras or DEFAULT_PIXEL_CAMERAS
+
+    @property
+    def pixel_frame_bytes(self) -> int:
+        """Bytes of one observation's frames in the pixel replay: uint8 (K, 3, S, S)."""
+        return len(self.pixel_camera_names) * 3 * self.pixel_image_size ** 2
 
     @property
     def env_steps_per_update(self) -> float:
@@ -200,7 +270,10 @@ class OnlineConfig:
         return self.batch_size / self.replay_ratio
 
     def to_json_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        """Every field; the pixel agent's only when `pixels` is on, so a state or SAC-PVE config reads exactly as
+        before they existed (its checkpoints' identity too)."""
+        d = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        return d if self.pixels else {k: v for k, v in d.items() if k not in PIXEL_FIELDS}
 
 
 # The components of each method (thesis Sec. 5.3.1 and 5.5.1). STIR2 = R2 + n-step + BC + SAIL.

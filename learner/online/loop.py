@@ -28,6 +28,7 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -35,7 +36,7 @@ import torch
 from learner.online.config import OnlineConfig
 from learner.online.trainer import EpisodeRecord, OnlineTrainer, RunSummary
 
-__all__ = ["DEMO_SEED_OFFSET", "EpisodeRecord", "OnlineLoop", "OnlineTask", "RunSummary"]
+__all__ = ["DEMO_SEED_OFFSET", "EpisodeRecord", "OnlineLoop", "OnlineTask", "Rollout", "RunSummary"]
 
 log = logging.getLogger(__name__)
 
@@ -55,28 +56,46 @@ class OnlineTask:
     """seed -> a scripted policy with reset(seed) and act(obs)."""
     demo_reset_options: Callable[[object, list], list[dict]] | None = None
     """(env after a demo, the demo's observations) -> reset options starting from each of its states."""
+    frames: Callable[[dict], np.ndarray] | None = None
+    """The end-to-end pixel agent's: observation -> its cameras' uint8 frames (K, 3, S, S), stored beside the
+    features (then the robot's proprio only); None for state and frozen-encoder features."""
 
 
-def _episode(env, act: Callable[[dict, np.ndarray], np.ndarray], features: Callable[[dict], np.ndarray], seed: int,
-             reset_options: dict | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool, bool, list]:
-    """Run one episode, `act(observation, its features)` choosing each action; returns features (T+1, D),
-    actions (T, A), rewards (T,), terminated, success, raw obs. Each observation's features are computed
-    once (with an encoder, the costly part of a step)."""
+class Rollout(NamedTuple):
+    """One episode as the trainer takes it: features (T+1, D), actions (T, A), rewards (T,), whether it ended in
+    a true terminal, whether it succeeded, the raw observations, and the pixel agent's frames (T+1, K, 3, S, S)."""
+
+    feats: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    terminated: bool
+    success: bool
+    raw: list
+    frames: np.ndarray | None
+
+
+def _episode(env, act: Callable[[dict, np.ndarray, np.ndarray | None], np.ndarray], features: Callable[[dict], np.ndarray],
+             seed: int, reset_options: dict | None = None, frames: Callable[[dict], np.ndarray] | None = None) -> Rollout:
+    """Run one episode, `act(observation, its features, its frames or None)` choosing each action. Each
+    observation's features (with an encoder, the costly part of a step) and frames are computed once."""
     obs, info = env.reset(seed=seed, options=reset_options)
     raw, feats, actions, rewards = [obs], [features(obs)], [], []
+    pictures = [frames(obs)] if frames is not None else None
     terminated = False
     while True:
-        action = act(obs, feats[-1])
+        action = act(obs, feats[-1], pictures[-1] if pictures is not None else None)
         obs, reward, terminated, truncated, info = env.step(action)
         raw.append(obs)
         feats.append(features(obs))
+        if pictures is not None:
+            pictures.append(frames(obs))
         actions.append(action)
         rewards.append(reward)
         if terminated or truncated:
             break
     success = bool(info.get("episode_success", info.get("success", False)))
-    return (np.asarray(feats, np.float32), np.asarray(actions, np.float32), np.asarray(rewards, np.float32),
-            bool(terminated), success, raw)
+    return Rollout(np.asarray(feats, np.float32), np.asarray(actions, np.float32), np.asarray(rewards, np.float32),
+                   bool(terminated), success, raw, None if pictures is None else np.stack(pictures))
 
 
 class OnlineLoop(OnlineTrainer):
@@ -100,11 +119,11 @@ class OnlineLoop(OnlineTrainer):
             self._demo_seed += 1
             expert = self.task.make_expert(seed)
             expert.reset(seed)
-            act = lambda obs, _features: expert.act(obs)  # noqa: E731
-            feats, actions, rewards, terminated, success, raw = _episode(self.env, act, self.task.features, seed)
-            if self.add_demo_episode(feats, actions, rewards, terminated, success):
+            act = lambda obs, _features, _frames: expert.act(obs)  # noqa: E731
+            ep = _episode(self.env, act, self.task.features, seed, frames=self.task.frames)
+            if self.add_demo_episode(*ep[:5], frames=ep.frames):
                 if self.config.reset_to_demo_fraction > 0 and self.task.demo_reset_options is not None:
-                    self.demo_starts.extend(self.task.demo_reset_options(self.env.unwrapped, raw[:-1]))
+                    self.demo_starts.extend(self.task.demo_reset_options(self.env.unwrapped, ep.raw[:-1]))
                 return
         raise RuntimeError("the expert failed 50 episodes in a row")
 
@@ -115,9 +134,9 @@ class OnlineLoop(OnlineTrainer):
     def _random_interactions(self) -> None:
         while self.summary.env_steps < self.config.random_interactions:
             seed = self.config.seed * 1_000_000 + 900_000 + self.summary.env_steps
-            act = lambda _obs, _features: self.rng.uniform(-1.0, 1.0, self.action_dim).astype(np.float32)  # noqa: E731
-            feats, actions, rewards, terminated, success, _ = _episode(self.env, act, self.task.features, seed)
-            self.add_agent_episode(feats, actions, rewards, terminated, success)
+            act = lambda _obs, _features, _frames: self.rng.uniform(-1.0, 1.0, self.action_dim).astype(np.float32)  # noqa: E731
+            ep = _episode(self.env, act, self.task.features, seed, frames=self.task.frames)
+            self.add_agent_episode(*ep[:5], frames=ep.frames)
 
     # --- the loop -------------------------------------------------------------------------------
 
@@ -139,12 +158,13 @@ class OnlineLoop(OnlineTrainer):
             seed = c.seed * 1_000_000 + self._agent_episodes
             from_demo = bool(self.demo_starts) and self.rng.random() < c.reset_to_demo_fraction
             options = self.demo_starts[int(self.rng.integers(len(self.demo_starts)))] if from_demo else None
-            act = lambda _obs, features: self.learner.act(features, explore=True, rng=self.rng)  # noqa: E731
-            feats, actions, rewards, terminated, success, _ = _episode(self.env, act, self.task.features, seed, options)
-            self.add_agent_episode(feats, actions, rewards, terminated, success)
+            act = lambda _obs, features, frames: self.learner.act(features, explore=True, rng=self.rng, frames=frames)  # noqa: E731
+            ep = _episode(self.env, act, self.task.features, seed, options, frames=self.task.frames)
+            self.add_agent_episode(*ep[:5], frames=ep.frames)
             self._agent_episodes += 1
+            actions = ep.actions
             if not from_demo:  # episodes started from a demo's state are not the task's success rate
-                record = self.record_episode(len(actions), success, time.perf_counter() - start)
+                record = self.record_episode(len(actions), ep.success, time.perf_counter() - start)
                 if on_episode is not None:
                     on_episode(record)
                 if record.episode % log_every_episodes == 0:

@@ -10,21 +10,30 @@ import argparse
 import sys
 from pathlib import Path
 
-from learner.online.config import METHODS, TASKS, config_override, method_config
+from learner.online.config import METHODS, PIXEL_REPLAY_CAPACITY, TASKS, config_override, method_config
 from wire.cli import UserError, add_bus_arguments, bus_config, count_or_forever, positive_int, stop_event_on_signals
 
 SERVE_TASKS = ("reach", "push_button", "slide")
 """Tasks of the distributed learner: their stored env rewards are already sparse (lift_green's are dense)."""
 
 
+def _camera_list(text: str) -> tuple[str, ...]:
+    return tuple(c.strip() for c in text.split(",") if c.strip())
+
+
 def method_config_from_args(args: argparse.Namespace, **extra):
     """The `OnlineConfig` of `--method`, with `--seed`, `--hidden`, `--pretrain-updates`, `--encoder`,
-    `--encoder-cameras` and `--set` applied."""
+    `--encoder-cameras`, `--pixels`, `--pixel-cameras` and `--set` applied. `--pixels` makes the replay
+    `PIXEL_REPLAY_CAPACITY` transitions unless `--set replay_capacity=N` says otherwise."""
     overrides = {"seed": args.seed, **extra}
     if getattr(args, "encoder", None) is not None:
         overrides["encoder"] = str(args.encoder)
     if getattr(args, "encoder_cameras", None):
-        overrides["encoder_cameras"] = tuple(c.strip() for c in args.encoder_cameras.split(",") if c.strip())
+        overrides["encoder_cameras"] = _camera_list(args.encoder_cameras)
+    if getattr(args, "pixels", False):
+        overrides.update(pixels=True, replay_capacity=PIXEL_REPLAY_CAPACITY)
+    if getattr(args, "pixel_cameras", None):
+        overrides["pixel_cameras"] = _camera_list(args.pixel_cameras)
     overrides.update(dict(args.set or ()))
     if args.hidden:
         overrides["hidden_dims"] = tuple(int(h) for h in args.hidden.split(","))
@@ -92,6 +101,9 @@ def serve_main(args: argparse.Namespace) -> int:
         except (ValueError, TypeError) as e:
             raise UserError(f"bad settings: {e}") from None
 
+    if dict(args.set or ()).get("pixels"):
+        raise UserError("pixels: the end-to-end pixel agent runs in one process only (`flywheel online run --pixels`); "
+                        "the distributed learner reads state or a frozen --encoder")
     config = config_for(task_state_features(args.task), 7)  # every setting refused here, before the bus is opened
     if config.online.encoder is not None:
         if not cage:
@@ -204,6 +216,13 @@ def add_run_parsers(sub) -> None:
     run.add_argument("--pretrain-updates", type=int, default=None)
     run.add_argument("--no-demos", action="store_true", help="no demonstrations (R2 relabels successes only)")
     _add_encoder_arguments(run)
+    run.add_argument("--pixels", action="store_true",
+                     help="the end-to-end pixel baseline (Table 6.1's SAC-Demo end to end): the agent trains its own "
+                          "conv encoder of the cameras from the critic's loss, the replay holding their uint8 frames "
+                          f"(replay_capacity {PIXEL_REPLAY_CAPACITY} unless --set); SAC without SAIL")
+    run.add_argument("--pixel-cameras", default="", metavar="CAMS",
+                     help="with --pixels: the cameras it sees, e.g. wrist (default: front_left,wrist, the vision "
+                          "encoder's)")
     run.add_argument("--log-every", type=positive_int, default=20, help="print a line every N episodes (default 20)")
     run.add_argument("--set", type=config_override, action="append", metavar="FIELD=VALUE",
                      help="override an OnlineConfig field, e.g. --set bc_weight=10 (repeatable)")

@@ -15,6 +15,8 @@ the episode's end:
 
     buffer = ReplayBuffer(obs_dim=27, action_dim=7, capacity=100_000)
     buffer.add_episode(obs (T+1, D), actions (T, A), env_rewards (T,), terminated, bonuses (T,), is_demo=False)
+    pixels = ReplayBuffer(obs_dim=18, action_dim=7, capacity=100_000, frame_shape=(2, 3, 64, 64))   # + uint8 frames
+    pixels.add_episode(proprio (T+1, 18), actions, env_rewards, terminated, bonuses, frames=(T+1, 2, 3, 64, 64))
     sample = buffer.sample(64, rng, beta=0.4, n_step=5, discount=0.99, bonus_active=True)
     buffer.update_priorities(sample.indices, td_errors, priority_eps=1e-3)
 """
@@ -90,13 +92,17 @@ class Sample:
     return_to_go: np.ndarray  # (B,) G_t = sum_{t'>=t} gamma^{t'-t} r_{t'} with the same reward parts
     is_demo: np.ndarray       # (B,) bool
     weights: np.ndarray       # (B,) IS weights in (0, 1], all 1 without prioritisation
+    frames: np.ndarray | None = None       # (B, K, 3, S, S) uint8 of s, a buffer with frames only
+    next_frames: np.ndarray | None = None  # (B, K, 3, S, S) uint8 of s_{t+1}
+    n_frames: np.ndarray | None = None     # (B, K, 3, S, S) uint8 of s_{t+m}
 
 
 def concat_samples(parts: list[Sample]) -> Sample:
     """One batch from the samples of several buffers; IS weights renormalised by the batch's max."""
     if len(parts) == 1 and float(parts[0].weights.max(initial=0.0)) == 1.0:
         return parts[0]  # one buffer's batch, its weights already divided by their max: nothing to do
-    fields = {k: np.concatenate([getattr(p, k) for p in parts]) for k in Sample.__dataclass_fields__}
+    fields = {k: None if getattr(parts[0], k) is None else np.concatenate([getattr(p, k) for p in parts])
+              for k in Sample.__dataclass_fields__}
     fields["weights"] = fields["weights"] / max(1e-12, float(fields["weights"].max()))
     return Sample(**fields)
 
@@ -118,10 +124,13 @@ def importance_weights(probabilities: np.ndarray, size: int, beta: float) -> np.
 
 
 class ReplayBuffer:
-    """A ring of transitions with a sum tree over their priorities (see the module docstring)."""
+    """A ring of transitions with a sum tree over their priorities (see the module docstring). With
+    `frame_shape` each transition also holds the uint8 frames of s and of s' (the end-to-end pixel agent's):
+    twice per step, as the vectors are, which keeps the ring's indexing; storing each frame once would halve them."""
 
     def __init__(self, obs_dim: int, action_dim: int, capacity: int, *, prioritized: bool = True,
-                 priority_exponent: float = 0.6, discount: float = 0.99) -> None:
+                 priority_exponent: float = 0.6, discount: float = 0.99,
+                 frame_shape: tuple[int, ...] | None = None) -> None:
         self.capacity = int(capacity)
         self.prioritized = prioritized
         self.alpha = priority_exponent
@@ -138,6 +147,10 @@ class ReplayBuffer:
         self.final = np.zeros(c, bool)
         self.is_demo = np.zeros(c, bool)
         self.episode = np.full(c, -1, np.int64)
+        self.frame_shape = None if frame_shape is None else tuple(int(n) for n in frame_shape)
+        # np.zeros: pages are given by the OS as the ring first writes them, so an unfilled buffer costs little
+        self.frames = None if frame_shape is None else np.zeros((c, *self.frame_shape), np.uint8)
+        self.next_frames = None if frame_shape is None else np.zeros((c, *self.frame_shape), np.uint8)
         self.tree = SumTree(c)
         self.size = 0
         self._next = 0
@@ -154,19 +167,28 @@ class ReplayBuffer:
         return sum(v.nbytes for v in vars(self).values() if isinstance(v, np.ndarray)) + self.tree._tree.nbytes
 
     def add_episode(self, obs: np.ndarray, actions: np.ndarray, env_rewards: np.ndarray, terminated: bool,
-                    bonuses: np.ndarray | None = None, *, is_demo: bool = False) -> np.ndarray:
+                    bonuses: np.ndarray | None = None, *, is_demo: bool = False,
+                    frames: np.ndarray | None = None) -> np.ndarray:
         """Store an ended episode: obs (T+1, D) including the last observation, actions (T, A),
-        env_rewards (T,), whether it ended in a true terminal, R2 bonuses (T,). Returns the positions."""
+        env_rewards (T,), whether it ended in a true terminal, R2 bonuses (T,); with `frame_shape` also
+        frames uint8 (T+1, *frame_shape). Returns the positions."""
         steps = len(actions)
+        if (frames is None) != (self.frames is None):
+            raise ValueError("frames go with a buffer built with frame_shape, and only there")
         if steps == 0:
             return np.zeros(0, np.int64)
         if obs.shape[0] != steps + 1 or len(env_rewards) != steps:
             raise ValueError(f"need T+1 observations and T rewards for T={steps} actions, got {obs.shape[0]}, {len(env_rewards)}")
+        if frames is not None and (frames.dtype != np.uint8 or frames.shape != (steps + 1, *self.frame_shape)):
+            raise ValueError(f"frames must be uint8 {(steps + 1, *self.frame_shape)}, got {frames.dtype} {frames.shape}")
         bonuses = np.zeros(steps, np.float32) if bonuses is None else np.asarray(bonuses, np.float32)
         idx = (self._next + np.arange(steps)) % self.capacity
         self.demo_transitions -= int(self.is_demo[idx][self.episode[idx] >= 0].sum())
         self.obs[idx] = obs[:-1]
         self.next_obs[idx] = obs[1:]
+        if frames is not None:
+            self.frames[idx] = frames[:-1]
+            self.next_frames[idx] = frames[1:]
         self.action[idx] = actions
         self.env_reward[idx] = env_rewards
         self.bonus[idx] = bonuses
@@ -234,6 +256,8 @@ class ReplayBuffer:
             return_to_go=np.asarray(return_to_go, np.float32),
             is_demo=self.is_demo[idx].copy(),
             weights=np.asarray(weights, np.float32),
+            **({} if self.frames is None else dict(frames=self.frames[idx], next_frames=self.next_frames[idx],
+                                                   n_frames=self.next_frames[last])),
         )
 
     def update_priorities(self, indices: np.ndarray, td_errors: np.ndarray, *, priority_eps: float,

@@ -151,9 +151,14 @@ class OnlineLearner:
 
     # --- acting ---------------------------------------------------------------------------------
 
+    def _act_input(self, features: np.ndarray, frames: np.ndarray | None) -> torch.Tensor:
+        """The networks' input (1, D) for one observation's features (a pixel learner adds its frames')."""
+        return self._norm(features).reshape(1, -1)
+
     @torch.no_grad()
-    def act(self, features: np.ndarray, explore: bool, rng: np.random.Generator | None = None) -> np.ndarray:
-        obs = self._norm(features).reshape(1, -1)
+    def act(self, features: np.ndarray, explore: bool, rng: np.random.Generator | None = None,
+            frames: np.ndarray | None = None) -> np.ndarray:
+        obs = self._act_input(features, frames)
         if self.sac:
             action = self.actor.sample(obs)[0] if explore else self.actor.mode(obs)
             return action[0].numpy().astype(np.float32)
@@ -180,13 +185,24 @@ class OnlineLearner:
 
     # --- learning -------------------------------------------------------------------------------
 
-    def _next_values(self, next_obs: torch.Tensor) -> torch.Tensor:
-        """V'(s) of the bootstrap states, without gradient."""
+    def _inputs(self, sample: Sample, use_n: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The networks' inputs for a batch: s (B, D), through which the critic loss's gradient reaches whatever
+        made it (a pixel learner's encoder), then the bootstrap states s' (and s_{t+m} after them when `use_n`)
+        as the actor reads them and as the target critics do, without gradient. On state all three are the
+        normalised features, the last two one tensor."""
+        obs = self._norm(sample.obs)
+        with torch.no_grad():
+            boot = self._norm(np.concatenate((sample.next_obs, sample.n_obs)) if use_n else sample.next_obs)
+        return obs, boot, boot
+
+    def _next_values(self, actor_obs: torch.Tensor, critic_obs: torch.Tensor) -> torch.Tensor:
+        """V'(s) of the bootstrap states, without gradient: the actor's next actions from `actor_obs`, the
+        target critics' values on `critic_obs` (the same states, each network's input)."""
         if self.sac:
-            action, log_prob = self.actor.sample(next_obs)
-            q1, q2 = (q(next_obs, action) for q in self.target_critics)
+            action, log_prob = self.actor.sample(actor_obs)
+            q1, q2 = (q(critic_obs, action) for q in self.target_critics)
             return L.soft_state_value(q1, q2, log_prob, self.alpha)
-        return self.target_critics[0](next_obs, self.target_actor(next_obs))
+        return self.target_critics[0](critic_obs, self.target_actor(actor_obs))
 
     def _sail_correction(self, obs: torch.Tensor, action: torch.Tensor, return_to_go: torch.Tensor) -> torch.Tensor:
         """lambda (max(G_t, Q'(s, a)) - V^(s)), the SAIL term added to r_t (eq. 5.4), without gradient."""
@@ -203,12 +219,12 @@ class OnlineLearner:
         with "td_errors" (B,) numpy: the 1-step TD errors for the priorities."""
         c = self.config
         t = lambda x: torch.as_tensor(x)  # noqa: E731
-        obs, action = self._norm(sample.obs), t(sample.action)
+        action = t(sample.action)
         weights, is_demo = t(sample.weights), t(sample.is_demo)
         use_n = c.n_step_weight > 0
+        obs, boot_actor_obs, boot_critic_obs = self._inputs(sample, use_n)
         with torch.no_grad():
-            boot_obs = self._norm(np.concatenate((sample.next_obs, sample.n_obs)) if use_n else sample.next_obs)
-            boot = self._next_values(boot_obs)
+            boot = self._next_values(boot_actor_obs, boot_critic_obs)
             reward, n_reward = t(sample.reward), t(sample.n_reward)
             if c.sail_weight > 0:
                 correction = self._sail_correction(obs, action, t(sample.return_to_go))
@@ -227,11 +243,13 @@ class OnlineLearner:
         clip_grad_norm(self._critic_params, c.max_grad_norm)
         self.critic_opt.step()
 
-        # actor (+ BC on the batch's demonstrations). The critics only pass the gradient on to the actions:
+        # actor (+ BC on the batch's demonstrations), on s detached: a pixel encoder learns from the critic's loss
+        # alone (on state a no-op). The critics only pass the gradient on to the actions:
         # gradients for their own parameters would be discarded by the next critic step's zero_grad, so
         # none are computed (a third of the critics' backward work in this step)
         metrics: dict = {}
         alpha = self.alpha
+        obs = obs.detach()
         for p in self._critic_params:
             p.requires_grad_(False)
         try:

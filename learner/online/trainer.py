@@ -23,8 +23,8 @@ import numpy as np
 
 from learner.online.config import OnlineConfig
 from learner.online.r2 import R2Schedule, episode_bonuses, max_bonus, rolling_success
+from learner.online.pixels import make_buffer, make_learner
 from learner.online.replay import ReplayBuffer, concat_samples
-from learner.online.sac import OnlineLearner
 
 
 @dataclass
@@ -72,11 +72,9 @@ class OnlineTrainer:
         self.config = config
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.rng = np.random.default_rng(config.seed)
-        self.learner = OnlineLearner(config, obs_dim, action_dim)
-        kwargs = dict(prioritized=config.prioritized, priority_exponent=config.priority_exponent, discount=config.discount)
-        self.agent_buffer = ReplayBuffer(obs_dim, action_dim, config.replay_capacity, **kwargs)
-        self.demo_buffer = (ReplayBuffer(obs_dim, action_dim, config.replay_capacity, **kwargs)
-                            if config.demo_buffer == "separate" else self.agent_buffer)
+        self.learner = make_learner(config, obs_dim, action_dim)  # with `pixels`, obs_dim is the proprio's width
+        self.agent_buffer = make_buffer(config, obs_dim, action_dim)
+        self.demo_buffer = make_buffer(config, obs_dim, action_dim) if config.demo_buffer == "separate" else self.agent_buffer
         bonus = config.r2_bonus if config.r2_bonus is not None else max_bonus(
             config.success_reward, config.discount, config.r2_relabel_steps)
         self.schedule = R2Schedule(bonus if config.r2 else 0.0, config.r2_safety_patience,
@@ -94,13 +92,15 @@ class OnlineTrainer:
     def _agent_transitions(self) -> int:
         return len(self.agent_buffer) - (self.agent_buffer.demo_transitions if self.demo_buffer is self.agent_buffer else 0)
 
-    def add_demo_episode(self, feats, actions, rewards, terminated: bool, success: bool) -> bool:
+    def add_demo_episode(self, feats, actions, rewards, terminated: bool, success: bool, frames=None) -> bool:
         """A demonstration into the demo buffer (R2: the bonus if it succeeded); a failed one is dropped
-        and counted when `demos_successful_only`. Returns whether it was kept."""
+        and counted when `demos_successful_only`. Returns whether it was kept. `frames` (T+1, K, 3, S, S):
+        the pixel agent's."""
         if not success and self.config.demos_successful_only:
             self.summary.demo_failures_dropped += 1
             return False
-        self.demo_buffer.add_episode(feats, actions, rewards, terminated, self._bonuses(len(actions), success), is_demo=True)
+        self.demo_buffer.add_episode(feats, actions, rewards, terminated, self._bonuses(len(actions), success), is_demo=True,
+                                     frames=frames)
         self.summary.demo_episodes += 1
         self.summary.demo_transitions += len(actions)
         return True
@@ -112,10 +112,11 @@ class OnlineTrainer:
         f = self.config.demo_fraction
         return self.demo_buffer.demo_transitions < f / (1.0 - f) * self._agent_transitions()
 
-    def add_agent_episode(self, feats, actions, rewards, terminated: bool, success: bool) -> None:
+    def add_agent_episode(self, feats, actions, rewards, terminated: bool, success: bool, frames=None) -> None:
         """An agent episode into the buffer, relabelled in hindsight by R2 if it succeeded."""
         relabel = success and self.config.r2_relabel_online
-        self.agent_buffer.add_episode(feats, actions, rewards, terminated, self._bonuses(len(actions), relabel))
+        self.agent_buffer.add_episode(feats, actions, rewards, terminated, self._bonuses(len(actions), relabel),
+                                      frames=frames)
         self.summary.env_steps += len(actions)
 
     def record_episode(self, steps: int, success: bool, wall_s: float) -> EpisodeRecord:
