@@ -16,6 +16,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from learner.pve.config import EncoderConfig
+
 VARIANTS = ("state", "pixel")
 """Observation variants: proprio + privileged object state (fast on CPU), or cameras + proprio."""
 
@@ -241,9 +243,17 @@ class AgentConfig:
     output back to [action_low, action_high] (`to_env_actions`). (): [-1, 1], the cage's (nothing scaled)."""
     action_high: tuple[float, ...] = ()
     """The env's highest value of each action dimension, as `action_low`."""
+    image_encoder: EncoderConfig | None = None
+    """Pixel variant: a pre-trained vision encoder (SAC-PVE's, `flywheel encoder train`) reads every camera,
+    frozen, instead of the per-camera ResNet + keypoints; its weights are the policy's and the critic's too,
+    loaded from its file (`learner.d4pg.vision.with_pretrained_encoder`), so they travel with the policy's.
+    None: the paper's encoder, trained with the networks."""
+    image_encoder_sha256: str = ""
+    """sha256 of that encoder's weights file: which encoder the networks read (records, checkpoints)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "cameras", tuple(self.cameras))
+        self._check_image_encoder()
         object.__setattr__(self, "streams", check_vector_streams(self.streams))
         if isinstance(self.action_dim, int) and not isinstance(self.action_dim, bool) and self.action_dim >= 1:
             low, high = check_action_bounds(self.action_low, self.action_high, self.action_dim)
@@ -310,6 +320,25 @@ class AgentConfig:
         if not 0.0 <= self.logit_noise < 10.0:
             raise ValueError(f"logit_noise must be in [0, 10), got {self.logit_noise}")
 
+    def _check_image_encoder(self) -> None:
+        encoder = self.image_encoder
+        if isinstance(encoder, Mapping):  # as the JSON of a config (weights' metadata, checkpoints) carries it
+            encoder = EncoderConfig.from_json_dict(encoder)
+            object.__setattr__(self, "image_encoder", encoder)
+        if encoder is None:
+            if self.image_encoder_sha256:
+                raise ValueError("image_encoder_sha256 names an image_encoder, and there is none")
+            return
+        if not isinstance(encoder, EncoderConfig):
+            raise ValueError(f"image_encoder must be an encoder's config, got {type(encoder).__name__}")
+        if self.variant != "pixel":
+            raise ValueError("image_encoder reads cameras: it is the pixel variant's")
+        foreign = [c for c in self.cameras if c not in encoder.cameras]
+        if foreign:
+            raise ValueError(f"the image encoder was trained on {', '.join(encoder.cameras)}, not on {', '.join(foreign)}")
+        if not isinstance(self.image_encoder_sha256, str) or not re.fullmatch(r"[0-9a-f]{64}", self.image_encoder_sha256):
+            raise ValueError(f"image_encoder_sha256 must be 64 lowercase hex digits, got {self.image_encoder_sha256!r}"[:200])
+
     @property
     def state_dim(self) -> int:
         """Length of the state variant's input vector."""
@@ -343,11 +372,12 @@ class AgentConfig:
         return (-1.0,) * self.action_dim, (1.0,) * self.action_dim
 
     def to_json_dict(self) -> dict:
-        """The fields as JSON; `streams`, `action_low` and `action_high` only when set, so that a cage config
-        reads exactly as before they existed (and older readers still take it)."""
+        """The fields as JSON; `streams`, `action_low`, `action_high` and the image encoder's only when set, so
+        that a cage config reads exactly as before they existed (and older readers still take it)."""
         d = {k: [list(p) for p in v] if k == "streams" else list(v) if isinstance(v, tuple) else v
              for k, v in asdict(self).items()}
-        for name in ("streams", "action_low", "action_high"):
+        d["image_encoder"] = self.image_encoder.to_json_dict() if self.image_encoder is not None else None
+        for name in ("streams", "action_low", "action_high", "image_encoder", "image_encoder_sha256"):
             if not d[name]:
                 del d[name]
         return d

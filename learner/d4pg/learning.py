@@ -66,22 +66,33 @@ def task_row_weights(task_rows: int | None, mask: torch.Tensor) -> torch.Tensor:
 class D4PGLearner:
     """Online and target actor-critic with Adam optimisers; `step(batch)` is one update of both."""
 
-    def __init__(self, config: AgentConfig, seed: int = 0, run_id: str | None = None) -> None:
+    def __init__(self, config: AgentConfig, seed: int = 0, run_id: str | None = None,
+                 image_encoder: torch.nn.Module | None = None) -> None:
+        """`image_encoder`: the pre-trained encoder's weights (a `learner.pve.networks.ImageEncoder`), needed
+        exactly when `config.image_encoder` is set; copied into the policy's and the critic's, frozen."""
+        if (config.image_encoder is None) != (image_encoder is None):
+            raise ValueError("a config with an image_encoder needs its weights (learner.d4pg.vision.with_pretrained_encoder), "
+                             "and only such a config takes them")
         self.config = config
         with torch.random.fork_rng():  # seeded initialisation without touching the caller's RNG
             torch.manual_seed(seed)
             self.policy = Policy(config)
             self.critic = Critic(config)
+        if image_encoder is not None:
+            for net in (self.policy, self.critic):
+                net.encoder.image_encoder.load_state_dict(image_encoder.state_dict(), strict=True)
         self.target_policy = copy.deepcopy(self.policy)
         self.target_critic = copy.deepcopy(self.critic)
         for net in (self.target_policy, self.target_critic):
             net.requires_grad_(False)
         # fused: Adam's update in one kernel per parameter list, not a dozen small ops per tensor (the same
         # update; 0.6 ms instead of 3.5 ms per critic step on one core)
-        self.policy_optimizer = torch.optim.Adam(self.policy.parameters(), lr=config.actor_lr, fused=True)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr, fused=True)
-        self.policy_params = list(self.policy.parameters())
-        """The online policy's parameters, in order: what the actor loss differentiates."""
+        # only what trains: a frozen image encoder's parameters are in neither optimiser (all of them otherwise)
+        self.policy_params = [p for p in self.policy.parameters() if p.requires_grad]
+        """The online policy's trainable parameters, in order: what the actor loss differentiates."""
+        self.policy_optimizer = torch.optim.Adam(self.policy_params, lr=config.actor_lr, fused=True)
+        self.critic_optimizer = torch.optim.Adam([p for p in self.critic.parameters() if p.requires_grad],
+                                                 lr=config.critic_lr, fused=True)
         self.atoms = torch.linspace(config.v_min, config.v_max, config.num_atoms)
         self.steps = 0
         """Learner steps taken (restored from checkpoints)."""

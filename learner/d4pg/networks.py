@@ -36,6 +36,7 @@ from torch import nn
 
 from learner.d4pg.config import OBJECT_POSITIONS, PINCH_POS, WRIST_WRENCH, AgentConfig
 from learner.encoders import CameraEncoder, vector_embedding
+from learner.pve.networks import ImageEncoder
 
 LSTMState = list[tuple[torch.Tensor, torch.Tensor]]
 """Per layer (h, c), each (B, core_dim); an empty list is the zero state."""
@@ -64,9 +65,14 @@ class ObservationEncoder(nn.Module):
     def __init__(self, config: AgentConfig) -> None:
         super().__init__()
         self.config = config
+        self.image_encoder: ImageEncoder | None = None
         if config.variant == "state":
             self.cameras = nn.ModuleDict()
             vector_dim = config.state_dim
+        elif config.image_encoder is not None:  # SAC-PVE's frozen encoder, one for every camera
+            self.cameras = nn.ModuleDict()
+            self.image_encoder = ImageEncoder(config.image_encoder).eval().requires_grad_(False)
+            vector_dim = config.proprio_dim
         else:
             self.cameras = nn.ModuleDict(
                 {cam: CameraEncoder(config.resnet_channels, config.keypoints, config.logit_noise) for cam in config.cameras}
@@ -76,7 +82,14 @@ class ObservationEncoder(nn.Module):
         if config.normalise_inputs and config.variant == "state":  # weights, so that actors standardise alike
             self.register_buffer("vector_mean", torch.zeros(vector_dim))
             self.register_buffer("vector_std", torch.ones(vector_dim))
-        self.feature_dim = config.embed_dim + 2 * config.keypoints * len(self.cameras)
+        per_camera = config.image_encoder.feature_dim if self.image_encoder is not None else 2 * config.keypoints
+        self.feature_dim = config.embed_dim + per_camera * (len(config.cameras) if config.variant == "pixel" else 0)
+
+    def train(self, mode: bool = True) -> ObservationEncoder:
+        super().train(mode)
+        if self.image_encoder is not None:  # frozen: always as it was trained to be used
+            self.image_encoder.eval()
+        return self
 
     def forward(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
         b, t = obs[self.config.input_keys[-1]].shape[:2]
@@ -91,6 +104,12 @@ class ObservationEncoder(nn.Module):
         else:
             vector = obs["proprio"].to(torch.float32)
         features = [self.embed(vector)]  # (B, T, embed_dim)
+        if self.image_encoder is not None:
+            with torch.no_grad():  # frozen: nothing the agent learns reaches it
+                for cam in self.config.cameras:
+                    image = obs[cam]
+                    encoded = self.image_encoder.encode(image.reshape(b * t, *image.shape[2:]))  # resized as trained
+                    features.append(encoded.reshape(b, t, -1))  # (B, T, feature_dim)
         for cam, encoder in self.cameras.items():
             image = obs[cam]
             features.append(encoder(image.reshape(b * t, *image.shape[2:])).reshape(b, t, -1))  # (B, T, 2K)

@@ -81,6 +81,9 @@ class LearnerConfig:
         object.__setattr__(self, "checkpoint_dir", Path(self.checkpoint_dir))
         if self.publish_every < 1 or self.prefetch < 1 or not 0 <= self.task_share <= 1:
             raise ValueError("publish_every and prefetch must be >= 1, task_share in [0, 1]")
+        if self.agent.image_encoder is not None:
+            raise ValueError("the learner service does not load a pre-trained image encoder (in process only: "
+                             "learner.d4pg.vision.with_pretrained_encoder)")
 
     def sampler(self, agent: AgentConfig | None = None) -> dict:
         """The batch request for `agent`'s networks (default `self.agent`; a resumed run's, its checkpoint's):

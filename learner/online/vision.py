@@ -13,47 +13,24 @@ file's sha256 names the encoder in the features' description, so runs and checkp
 
 from __future__ import annotations
 
-import hashlib
 import os
 
 import numpy as np
 
 from learner.online.networks import FrozenEncoder, PixelFeatures, StateFeatures
 from learner.online.replay import ReplayBuffer
-from learner.pve.training import encoder_file, load_encoder
-from wire.policy_weights import WeightsError
+from learner.pve.training import EncoderRefused, file_sha256, load_pretrained_encoder
 
-
-class EncoderRefused(ValueError):
-    """An encoder that cannot be used: no such file, not an encoder's, or without the cameras asked for."""
-
-
-def file_sha256(path: str | os.PathLike) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+__all__ = ["EncoderRefused", "file_sha256", "load_frozen_encoder", "replay_memory"]
 
 
 def load_frozen_encoder(path: str | os.PathLike, cameras: tuple[str, ...], proprio: StateFeatures) -> FrozenEncoder:
-    """The encoder at `path` (a v<n>/ directory or its encoder.safetensors), frozen, reading `cameras` (empty:
-    all of the encoder's, in its order) and then `proprio`'s entries. Raises EncoderRefused, one line: no such
-    file, not a loadable encoder (`load_encoder`'s WeightsError), a camera the encoder was not trained on."""
-    weights = encoder_file(path)
-    try:
-        sha256 = file_sha256(weights)
-        model = load_encoder(path)
-    except OSError as e:
-        raise EncoderRefused(f"encoder {path}: {e.strerror or e} ({weights})") from None
-    except WeightsError as e:
-        raise EncoderRefused(f"encoder {path}: {e}") from None
-    trained = model.config.cameras
-    chosen = tuple(cameras) or trained
-    foreign = [c for c in chosen if c not in trained]
-    if foreign:
-        raise EncoderRefused(f"encoder {path} was trained on {', '.join(trained)}, not on {', '.join(foreign)}")
-    return FrozenEncoder(PixelFeatures(model.config, chosen, proprio, sha256), model.encoder)
+    """The encoder at `path` (a v<n>/ directory or its encoder.safetensors), frozen, reading `cameras` (empty: all
+    of the encoder's, in its order) and then `proprio`'s entries. Raises EncoderRefused, one line: no such file,
+    not a loadable encoder (`load_encoder`'s WeightsError), a camera the encoder was not trained on
+    (`learner.pve.training.load_pretrained_encoder`)."""
+    loaded = load_pretrained_encoder(path, cameras)
+    return FrozenEncoder(PixelFeatures(loaded.config, loaded.cameras, proprio, loaded.sha256), loaded.encoder)
 
 
 def replay_memory(buffer: ReplayBuffer, observation: dict, encoder: FrozenEncoder) -> dict:

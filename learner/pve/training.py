@@ -15,6 +15,7 @@ the JSON beside them says what trained them.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
@@ -31,7 +32,7 @@ import torch
 
 from learner.pve.config import EncoderConfig, TrainConfig
 from learner.pve.losses import LOSS_NAMES, pve_losses
-from learner.pve.networks import PveModel, resize_labels, resize_rgb
+from learner.pve.networks import ImageEncoder, PveModel, resize_labels, resize_rgb
 from learner.weights import check_spec_size, state_spec
 from reward_service.training import split_by_episode
 from wire.messages import StepBatch
@@ -280,3 +281,46 @@ def load_encoder(path: str | os.PathLike, max_bytes: int = MAX_WEIGHTS_BYTES) ->
         except (ValueError, KeyError, TypeError) as e:
             raise WeightsError(f"{meta_file}: not an encoder's metadata ({e})") from None
     return encoder_from_bytes(weights.read_bytes(), expected, max_bytes)
+
+
+class EncoderRefused(ValueError):
+    """An encoder that cannot be used: no such file, not an encoder's, or without the cameras asked for."""
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+@dataclass(frozen=True)
+class PretrainedEncoder:
+    """A trained encoder as its consumers take it: the image encoder alone (no decoders, no regression head),
+    frozen (eval mode, no parameter requiring a gradient), the cameras chosen, and its file's sha256."""
+
+    encoder: ImageEncoder
+    config: EncoderConfig
+    cameras: tuple[str, ...]
+    sha256: str
+
+
+def load_pretrained_encoder(path: str | os.PathLike, cameras: tuple[str, ...] = ()) -> PretrainedEncoder:
+    """The encoder at `path` (a v<n>/ directory or its encoder.safetensors), frozen, reading `cameras` (empty:
+    all of the encoder's, in its order). Raises EncoderRefused, one line: no such file, not a loadable encoder
+    (`load_encoder`'s WeightsError), a camera the encoder was not trained on."""
+    weights = encoder_file(path)
+    try:
+        sha256 = file_sha256(weights)
+        model = load_encoder(path)
+    except OSError as e:
+        raise EncoderRefused(f"encoder {path}: {e.strerror or e} ({weights})") from None
+    except WeightsError as e:
+        raise EncoderRefused(f"encoder {path}: {e}") from None
+    trained = model.config.cameras
+    chosen = tuple(cameras) or trained
+    foreign = [c for c in chosen if c not in trained]
+    if foreign:
+        raise EncoderRefused(f"encoder {path} was trained on {', '.join(trained)}, not on {', '.join(foreign)}")
+    return PretrainedEncoder(model.encoder.eval().requires_grad_(False), model.config, chosen, sha256)
