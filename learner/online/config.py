@@ -246,7 +246,8 @@ class OnlineConfig:
         if self.algorithm != "sac":
             raise ValueError("pixels: the end-to-end pixel agent is SAC's (DDPG on pixels is not built)")
         if self.sail_weight > 0:
-            raise ValueError("pixels: SAIL's value network is not built on pixels (sac-sail, sac-stir2; the others are)")
+            raise ValueError("pixels: SAIL's value network is not built on pixels (sac-sail, sac-stir2): use sac-demo, sac-fd, "
+                             "sac-bc or sac-r2")
         buffers = 2 if self.demo_buffer == "separate" else 1
         frames_bytes = buffers * self.replay_capacity * 2 * self.pixel_frame_bytes  # s and s' held apart
         if frames_bytes > MAX_PIXEL_REPLAY_BYTES:
