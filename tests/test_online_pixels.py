@@ -19,6 +19,7 @@ from learner.online.main import method_config_from_args
 from learner.online.pixels import PixelFrames, PixelLearner, make_buffer, pixel_encoder, pixel_replay_memory
 from learner.online.trainer import OnlineTrainer
 from learner.pve.networks import resize_rgb
+from tests.online_values import goal_and_random_q, state_copy
 
 SMALL = dict(pixels=True, pixel_image_size=16, pixel_channels=(8, 16), pixel_feature_dim=16)
 """A pixel agent small enough for tests: 16 x 16 frames, two convolutions."""
@@ -27,16 +28,7 @@ TINY = dict(num_initial_demos=4, hidden_dims=(32, 32), random_interactions=100, 
 ROBOT_DIM = robot_features.dim  # 18
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
-def _state(module: torch.nn.Module) -> dict[str, torch.Tensor]:
-    return {k: v.clone() for k, v in module.state_dict().items()}
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
 
 def test_pixel_frames_encoder_and_learner_shapes():
@@ -108,21 +100,8 @@ def _q(loop: OnlineLoop, index: np.ndarray) -> float:
 def test_pixel_sac_demo_critic_learns_values_and_trains_its_own_encoder():
     config = method_config("sac-demo", **SMALL, **TINY)
     loop = OnlineLoop(config, cage_task("reach", pixels=cage_pixels(config)))
-    encoder_before, target_before = _state(loop.learner.encoder), _state(loop.learner.target_encoder)
-    start_training, at_start = loop.start_training, {}
-
-    def start_and_measure() -> None:  # Q on the initial buffer, before the first update
-        start_training()
-        n, buf = len(loop.agent_buffer), loop.agent_buffer
-        at_start["goal"] = np.flatnonzero(buf.final[:n] & buf.terminal[:n] & buf.is_demo[:n])
-        at_start["random"] = np.flatnonzero(~buf.is_demo[:n] & ~buf.final[:n])
-        at_start["q"] = _q(loop, at_start["goal"]), _q(loop, at_start["random"])
-
-    loop.start_training = start_and_measure
-    summary = loop.run(total_updates=300)
-    assert summary.updates == 300 and summary.demo_episodes >= 4 and summary.history
-    goal_before, random_before = at_start["q"]
-    goal_after, random_after = _q(loop, at_start["goal"]), _q(loop, at_start["random"])
+    encoder_before, target_before = state_copy(loop.learner.encoder), state_copy(loop.learner.target_encoder)
+    (goal_before, random_before), (goal_after, random_after) = goal_and_random_q(loop, _q, updates=300)
     assert abs(goal_before) < 2 and abs(random_before) < 2
     # Measured: Q of the demos' +100 terminal transitions ~0 -> 24, of random steps ~0 -> 8.1
     assert goal_after > 8 and goal_after > random_after + 4, (goal_after, random_after)

@@ -22,6 +22,7 @@ from learner.online.vision import EncoderRefused, load_frozen_encoder, replay_me
 from learner.pve.config import EncoderConfig
 from learner.pve.networks import PveModel
 from learner.pve.training import WEIGHTS_FILE, save_encoder
+from tests.online_values import goal_and_random_q, state_copy
 
 TINY_ENCODER = EncoderConfig(image_size=16, channels=(4, 8), feature_dim=8, regression_dim=5, regression_hidden=16)
 TINY = dict(num_initial_demos=4, hidden_dims=(32, 32), random_interactions=100, pretrain_updates=50, batch_size=32,
@@ -29,13 +30,7 @@ TINY = dict(num_initial_demos=4, hidden_dims=(32, 32), random_interactions=100, 
 ROBOT_DIM = robot_features.dim  # 18
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """As `flywheel online run` runs: on a busy 2-core machine two threads made each small pass many times slower."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
 
 @pytest.fixture(scope="module")
@@ -43,10 +38,6 @@ def encoder_dir(tmp_path_factory):
     """A randomly initialised tiny encoder (front_left, wrist), written by `save_encoder` as training does."""
     torch.manual_seed(0)
     return save_encoder(PveModel(TINY_ENCODER).eval(), tmp_path_factory.mktemp("encoders"), {"note": "random init"})
-
-
-def _state(module: torch.nn.Module) -> dict[str, torch.Tensor]:
-    return {k: v.clone() for k, v in module.state_dict().items()}
 
 
 def test_pve_features_are_the_frozen_encoders_of_the_cameras_then_the_robots_proprio(encoder_dir):
@@ -107,22 +98,9 @@ def _q(loop: OnlineLoop, index: np.ndarray) -> float:
 def test_pve_sac_demo_learns_values_on_frozen_features_and_leaves_the_encoder_untouched(encoder_dir):
     config = method_config("sac-demo", encoder=str(encoder_dir), **TINY)
     encoder = cage_encoder(config)
-    before = _state(encoder.encoder)
+    before = state_copy(encoder.encoder)
     loop = OnlineLoop(config, cage_task("reach", encoder))
-    start_training, at_start = loop.start_training, {}
-
-    def start_and_measure() -> None:  # Q on the initial buffer, before the first update
-        start_training()
-        n, buf = len(loop.agent_buffer), loop.agent_buffer
-        at_start["goal"] = np.flatnonzero(buf.final[:n] & buf.terminal[:n] & buf.is_demo[:n])
-        at_start["random"] = np.flatnonzero(~buf.is_demo[:n] & ~buf.final[:n])
-        at_start["q"] = _q(loop, at_start["goal"]), _q(loop, at_start["random"])
-
-    loop.start_training = start_and_measure
-    summary = loop.run(total_updates=300)
-    assert summary.updates == 300 and summary.demo_episodes >= 4 and summary.history
-    goal_before, random_before = at_start["q"]
-    goal_after, random_after = _q(loop, at_start["goal"]), _q(loop, at_start["random"])
+    (goal_before, random_before), (goal_after, random_after) = goal_and_random_q(loop, _q, updates=300)
     # Measured: Q of the demos' +100 terminal transitions ~0 -> 18, of random steps ~0 -> 6.4
     assert abs(goal_before) < 2 and abs(random_before) < 2
     assert goal_after > 8 and goal_after > random_after + 4, (goal_after, random_after)
@@ -181,7 +159,7 @@ def test_pve_online_run_refuses_an_unusable_encoder_in_one_line(encoder_dir, tmp
     assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())
 
 
-def test_pve_loader_refuses_before_building_and_pixel_features_refuse_privileged_state(encoder_dir):
+def test_pve_loader_refuses_before_building_and_pixel_features_refuse_privilegedstate_copy(encoder_dir):
     with pytest.raises(EncoderRefused, match="not on back_left"):
         load_frozen_encoder(encoder_dir, ("front_left", "back_left"), robot_features)
     spec = load_frozen_encoder(encoder_dir, (), robot_features).spec

@@ -40,12 +40,7 @@ CAMERAS = ("front_left", "wrist")
 MAX = 64 << 20
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
 
 def _encoder(directory, seed: int):

@@ -29,15 +29,6 @@ TINY = dict(num_initial_demos=2, random_interactions=100, pretrain_updates=5, ba
 UPDATES = 60
 
 
-@pytest.fixture
-def one_torch_thread():
-    # As `flywheel online run` runs (and ~10x faster than 2 threads on a shared 2-core machine). The thread
-    # count does not change the numbers on this machine (docs/ONLINE.md, "Reproducibility"); it is pinned so
-    # that both runs of a comparison certainly share it.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def _curve(history) -> list[dict]:

@@ -24,12 +24,7 @@ TINY = dict(num_initial_demos=2, hidden_dims=(16, 16), random_interactions=40, p
             replay_capacity=5_000)
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
 
 def test_slide_online_features_are_the_robot_state_the_blocks_and_the_targets_positions():

@@ -24,13 +24,7 @@ from reward_service.training import (
     train_reward_model,
 )
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    # tiny models: OpenMP threads only add overhead, and on a shared 2-core machine they spin badly
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
 
 TINY_STATE = RewardModelConfig(variant="state", embed_dim=32, hidden=(64, 64))
