@@ -6,9 +6,10 @@ from __future__ import annotations
 import json
 
 import pytest
-import torch
 
 from deploy import cli
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # the bench sets torch's threads; put back after each test
 
 TINY = ["--image-size", "16", "--channels", "4,8", "--feature-dim", "8", "--batch", "4", "--seconds", "0.2",
         "--hidden", "16,16"]
@@ -20,11 +21,7 @@ def _last_json(capsys) -> tuple[dict, list[str]]:
 
 
 def test_pve_bench_encoder_measures_the_actor_loop_with_and_without_the_encoder(capsys):
-    threads = torch.get_num_threads()
-    try:
-        assert cli.main(["bench", "encoder", *TINY, "--actor-seconds", "1"]) == 0
-    finally:
-        torch.set_num_threads(threads)
+    assert cli.main(["bench", "encoder", *TINY, "--actor-seconds", "1"]) == 0
     result, lines = _last_json(capsys)
     actor = result["actor"]
     assert actor["task"] == "reach" and actor["cameras"] == ["front_left", "wrist"] and actor["hidden"] == [16, 16]
@@ -38,10 +35,6 @@ def test_pve_bench_encoder_measures_the_actor_loop_with_and_without_the_encoder(
 
 
 def test_pve_bench_encoder_without_the_actor_loops(capsys):
-    threads = torch.get_num_threads()
-    try:
-        assert cli.main(["bench", "encoder", *TINY, "--actor-seconds", "0"]) == 0
-    finally:
-        torch.set_num_threads(threads)
+    assert cli.main(["bench", "encoder", *TINY, "--actor-seconds", "0"]) == 0
     result, lines = _last_json(capsys)
     assert "actor" not in result and result["batch1_frames_per_s"] > 0 and len(lines) == 2
