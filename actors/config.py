@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from actors.policies.intervener import InterventionRules
 from actors.policies.mistakes import Mistakes
 from wire.bus import BusConfig
 from wire.messages import EpisodeType, check_identifier
@@ -34,6 +35,8 @@ class ActorConfig:
     mistakes: Mistakes | None = None
     """Scripted policies, and the expert of intervene:<name>: how they err (actors.policies.mistakes); None:
     the "paper" profile."""
+    intervention_rules: InterventionRules | None = None
+    """intervene:<name>: when the simulated intervener takes over and for how long; None: its defaults."""
     episodes: int | None = None
     """Episodes to produce; None runs until stopped."""
     seed: int = 0
@@ -78,6 +81,8 @@ class ActorConfig:
                 and not self.policy.startswith("intervene:"):
             raise ValueError(f"mistakes are for the scripted policies (expert, random_watcher) and the expert of "
                              f"intervene:<name>, not {self.policy!r}")
+        if self.intervention_rules is not None and not self.policy.startswith("intervene:"):
+            raise ValueError(f"intervention rules are for intervene:<name> policies, not {self.policy!r}")
         if not 1 <= self.batch_steps <= 1000:
             raise ValueError("batch_steps must be in [1, 1000]")
         unknown = set(self.cameras) - set(ALL_CAMERAS)

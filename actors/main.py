@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import re
 import sys
@@ -14,6 +15,7 @@ from actors.config import ActorConfig
 from actors.episodes import CONDITIONS, add_labels_argument, add_mistakes_argument, parse_cameras
 from actors.cage import CageEnv
 from actors.policies import BUS_PREFIXES, FILE_PREFIX, POLICY_NAMES, make_policy
+from actors.policies.intervener import InterventionRules, parse_rules
 from actors.runner import control_period_of
 from actors.service import ActorService
 from wire.cli import UserError, add_bus_arguments, add_deprecated_spelling, bus_config, count_or_forever, stop_event_on_signals
@@ -59,6 +61,13 @@ def env_kwargs_arg(text: str) -> dict:
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
+def intervention_rules(text: str) -> InterventionRules:
+    try:
+        return parse_rules(text)
+    except (ValueError, TypeError) as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 def task_of(args: argparse.Namespace) -> str:
     """--task, checked against the cage's tasks without --env; with --env any name, by default the env's id."""
     if args.env is None:
@@ -90,6 +99,10 @@ def add_parser(subparsers) -> None:
                    help="agent:<name> and intervene:<name>: add N(0, SIGMA^2) to the agent's actions, clipped "
                         "(D4PG's exploration; default 0)")
     add_mistakes_argument(p)
+    p.add_argument("--intervention-rules", type=intervention_rules, default=None, metavar="JSON",
+                   help="intervene:<name>: when the simulated intervener takes over and for how long, a JSON object "
+                        "of its rules (the rest as defaults), e.g. '{\"hold_steps\": [20, 60]}' for longer takeovers; "
+                        f"rules: {', '.join(f.name for f in dataclasses.fields(InterventionRules))}")
     p.add_argument("--episodes", type=count_or_forever, default=None, metavar="N|forever",
                    help="number of episodes, or 'forever' (default)")
     p.add_argument("--seed", type=int, default=0)
@@ -156,7 +169,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         config = ActorConfig(
             bus=bus_config(args), actor_id=args.actor_id, task=task_of(args), policy=args.policy, episodes=episodes,
-            exploration_noise=args.exploration_noise, mistakes=args.mistakes,
+            exploration_noise=args.exploration_noise, mistakes=args.mistakes, intervention_rules=args.intervention_rules,
             seed=args.seed, cameras=args.cameras, labels=args.labels, condition=args.condition, spool_dir=args.spool_dir,
             record_dir=args.record, resend_after_s=args.resend_after_s, drain_timeout_s=args.drain_timeout_s,
             env=args.env, env_kwargs=args.env_kwargs, control_period_s=args.control_period_s,

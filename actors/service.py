@@ -82,7 +82,8 @@ class ActorService:
     def make_policy(self):
         if self.config.policy.startswith(BUS_PREFIXES):  # agent:, online:, intervene:<name>: weights from the bus
             policy = bus_policy(self.config.policy, self.session, self.keys, self.config.exploration_noise,
-                                env=self._env, task=self.config.task, mistakes=self.config.mistakes)
+                                env=self._env, task=self.config.task, mistakes=self.config.mistakes,
+                                rules=self.config.intervention_rules)
             if self.config.episode_type == EpisodeType.EVALUATION and hasattr(policy, "explore"):
                 policy.explore = False  # evaluated as it would act, not as it explores
             return policy

@@ -29,12 +29,14 @@ class RunningStorage:
     client_bus: BusConfig
 
     def deliver(self, actor_id: str, episodes: int, *, policy: str = "expert", task: str = "reach",
-                cameras: tuple[str, ...] = (), spool_dir: Path | None = None, mistakes=None) -> ActorService:
-        """Run a real actor on the client session until storage acknowledged all its episodes."""
+                cameras: tuple[str, ...] = (), spool_dir: Path | None = None, mistakes=None,
+                **actor_changes) -> ActorService:
+        """Run a real actor on the client session until storage acknowledged all its episodes.
+        `actor_changes`: other ActorConfig fields (e.g. intervention_rules)."""
         actor = ActorService(ActorConfig(bus=self.client_bus, actor_id=actor_id, task=task, policy=policy,
                                          episodes=episodes, cameras=cameras, mistakes=mistakes,
                                          spool_dir=spool_dir or self.config.data_dir.parent / "spool",
-                                         drain_timeout_s=30), self.session)
+                                         drain_timeout_s=30, **actor_changes), self.session)
         try:
             assert actor.run(threading.Event()) == 0, "storage did not acknowledge every episode"
         finally:

@@ -10,7 +10,7 @@ import pytest
 
 from actors.cage import CageEnv
 from actors.policies import make_policy
-from actors.policies.intervener import InterventionRules, SimulatedIntervener
+from actors.policies.intervener import InterventionRules, SimulatedIntervener, parse_rules
 from actors.runner import run_episode, type_by_who_acted
 from storage_service.client import NesReader
 from tests.inprocess import running_storage
@@ -101,6 +101,22 @@ def test_bad_rules_are_refused(changes, message):
         InterventionRules(**changes)
 
 
+def test_rules_from_the_command_line_keep_the_rest_as_defaults():
+    rules = parse_rules('{"hold_steps": [20, 60], "stall_steps": 40}')
+    assert rules == InterventionRules(hold_steps=(20, 60), stall_steps=40)
+    assert parse_rules("{}") == InterventionRules()
+
+
+@pytest.mark.parametrize("text,message", [
+    ("[1, 2]", "JSON object of fields"), ("{hold", "JSON object"), ('{"hold": [1, 2]}', r"unknown intervention rule\(s\) \['hold'\]"),
+    ('{"hold_steps": 20}', r"hold_steps is \[low, high\]"), ('{"hold_steps": [30, 20]}', "hold_steps must satisfy"),
+    ('{"stall_steps": 2.5}', "stall_steps must be an integer"), ('{"fall": true}', "fall must be in"),
+    ("[" * 5000 + "]" * 5000, "JSON object")])
+def test_bad_rules_from_the_command_line_are_refused_with_the_field(text, message):
+    with pytest.raises(ValueError, match=message):
+        parse_rules(text)
+
+
 def test_in_the_cage_the_expert_rescues_a_policy_that_holds_still():
     env = CageEnv("lift_green", cameras=())
     intervener = SimulatedIntervener(Recorder(), lambda seed: make_policy("expert", "lift_green", seed),
@@ -122,16 +138,24 @@ def test_in_the_cage_the_expert_rescues_a_policy_that_holds_still():
 
 
 def test_an_intervene_actor_stores_intervention_episodes_with_who_acted(tmp_path, port):
-    """A real actor (intervene:lift_green, no learner: the agent holds still at v0) over real storage."""
+    """A real actor (intervene:lift_green, no learner: the agent holds still at v0) over real storage, its
+    takeovers 40 steps long as its rules (given as on the command line) say."""
+    rules = parse_rules('{"hold_steps": [40, 40], "random_probability": 0}')
     with running_storage(tmp_path / "nes", port, "intervene") as storage:
-        storage.deliver("a0", 1, policy="intervene:lift_green", task="lift_green")
+        storage.deliver("a0", 1, policy="intervene:lift_green", task="lift_green", intervention_rules=rules)
         rows = storage.metadata.query(
             "SELECT episode_type, policy_name, policy_config_json ->> '$.intervener', num_steps, "
             "policy_config_json ->> '$.driver.policy', policy_config_json ->> '$.driver.exploration_noise' "
             "FROM episodes").rows
+        [(recorded,)] = storage.metadata.query("SELECT policy_config_json ->> '$.rules' FROM episodes").rows
         with NesReader(storage.config.data_dir) as nes:
             [episode] = nes.episodes("SELECT episode_id FROM episodes")
             steps = episode.data().steps
     # the driver's own settings (its exploration noise) are recorded with the intervener's
     assert rows == [("intervention", "lift_green", "simulated", 201, "agent", 0.0)]
     assert set(np.unique(steps.acted_by)) == {int(Actor.POLICY), int(Actor.HUMAN)}
+    assert json.loads(recorded)["hold_steps"] == [40, 40] and json.loads(recorded)["random_probability"] == 0
+    human = np.asarray(steps.acted_by) == int(Actor.HUMAN)
+    edges = np.flatnonzero(np.diff(np.r_[0, human.astype(int), 0]))  # starts and ends of the expert's runs
+    runs = [(b, e) for b, e in zip(edges[::2], edges[1::2]) if e < len(human)]  # those the episode did not cut
+    assert runs and all(e - b == 40 for b, e in runs)

@@ -24,13 +24,13 @@ FILE_PREFIX = "file:"
 
 
 def bus_policy(spec: str, session, keys, exploration_noise: float = 0.0, *, env=None, task: str | None = None,
-               mistakes: Mistakes | None = None) -> Policy:
+               mistakes: Mistakes | None = None, rules=None) -> Policy:
     """The policy that `agent:<name>`, `online:<name>` or `intervene:<name>` names, following <name>'s weights
     on the bus.
 
     exploration_noise > 0 (agent: and intervene: only): Gaussian noise of that sigma on the agent's actions.
     intervene: needs the cage `env` (for its progress) and the `task` whose expert (erring as `mistakes`
-    say; default the "paper" profile) takes over."""
+    say; default the "paper" profile) takes over by `rules` (an `InterventionRules`; None: its defaults)."""
     prefix, _, name = spec.partition(":")
     if prefix + ":" == INTERVENE_PREFIX:
         from actors.policies.intervener import SimulatedIntervener
@@ -40,7 +40,7 @@ def bus_policy(spec: str, session, keys, exploration_noise: float = 0.0, *, env=
         cage = env.unwrapped
         agent = bus_policy(AGENT_PREFIX + name, session, keys, exploration_noise, env=env)
         return SimulatedIntervener(agent, lambda seed: make_policy("expert", task, seed, mistakes),
-                                   progress=lambda: cage.task.progress(cage.state()))
+                                   progress=lambda: cage.task.progress(cage.state()), rules=rules)
     if prefix + ":" == ONLINE_PREFIX:
         from actors.policies.online import OnlinePolicy  # torch: only for learned policies
 

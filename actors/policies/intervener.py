@@ -22,6 +22,8 @@ that the intervener was simulated, so SQL can tell these episodes from a person'
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 from collections import deque
 from collections.abc import Callable
@@ -66,6 +68,27 @@ class InterventionRules:
         low, high = self.hold_steps
         if not (isinstance(low, int) and isinstance(high, int) and 1 <= low <= high <= 10_000):
             raise ValueError(f"hold_steps must satisfy 1 <= low <= high, got {self.hold_steps!r}")
+
+
+def parse_rules(text: str) -> InterventionRules:
+    """`flywheel actor --intervention-rules`: a JSON object of `InterventionRules` fields, the rest as defaults,
+    e.g. '{"hold_steps": [20, 60], "stall_steps": 40}'. ValueError, naming the field, for anything else."""
+    try:
+        given = json.loads(text)
+    except (json.JSONDecodeError, RecursionError) as e:
+        raise ValueError(f"intervention rules are a JSON object, e.g. '{{\"hold_steps\": [20, 60]}}': {e}") from None
+    if not isinstance(given, dict):
+        raise ValueError(f"intervention rules are a JSON object of fields, not {type(given).__name__}")
+    fields = {f.name for f in dataclasses.fields(InterventionRules)}
+    unknown = sorted(set(given) - fields)
+    if unknown:
+        raise ValueError(f"unknown intervention rule(s) {unknown}; the rules are {sorted(fields)}")
+    if "hold_steps" in given:
+        hold = given["hold_steps"]
+        if not (isinstance(hold, list) and len(hold) == 2):
+            raise ValueError(f"hold_steps is [low, high], got {hold!r}")
+        given["hold_steps"] = tuple(hold)
+    return InterventionRules(**given)
 
 
 class SimulatedIntervener:

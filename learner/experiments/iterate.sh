@@ -18,7 +18,8 @@
 # Each generation appends one JSON line to OUT/generations.jsonl (store size, updates, evaluation, what it collected,
 # the reward model after it, wall times).
 # The store then holds the agent's episodes (episode_type 'agent' or 'intervention', policy version = the run's updates),
-# and iteration k + 1 trains on all of it. TRAIN_FLAGS are passed to every training run, and TASK_FILTER (an SQL
+# and iteration k + 1 trains on all of it. TRAIN_FLAGS are passed to every training run, ACTOR_FLAGS to every
+# deploying actor (e.g. --intervention-rules '{"hold_steps": [20, 60]}' for longer takeovers), and TASK_FILTER (an SQL
 # condition, e.g. "task = 'lift_green' AND complete AND episode_type <> 'random_watcher'") as its --task-filter.
 # To clone only what the newest reward model rates a success, add e.g. "AND EXISTS (SELECT 1 FROM reward_latest r
 # WHERE r.episode_id = episodes.episode_id AND r.task = 'lift_green' AND r.max_value >= 0.9)" (docs/LEARNER.md).
@@ -36,6 +37,8 @@ SKETCH=${SKETCH:-30}
 RETRAIN=${RETRAIN:-50}
 STEPS=${STEPS:-6000}
 TASK_FILTER=${TASK_FILTER:-}
+ACTOR_FLAGS=${ACTOR_FLAGS:-}
+eval "ACTOR_ARGS=($ACTOR_FLAGS)"  # word-split as a shell would: a JSON argument keeps its quotes' grouping
 TRAIN_FLAGS=${TRAIN_FLAGS---torso-dim 128 --core-dim 128 --actor-lr 3e-4 --critic-lr 3e-4 --normalise-inputs}
 PORT=${PORT:-7462}
 NS=${NS:-loop}
@@ -86,9 +89,11 @@ for k in $(seq "$FIRST" "$ITERATIONS"); do
   done
   ACTOR_PIDS=()
   for i in $(seq 0 $((ACTORS - 1))); do
+    # shellcheck disable=SC2086
     nice -n 10 "$FW" --log-level WARNING actor --actor-id "loop-$k-$i" --policy "$DEPLOY:loop-$k" --task "$TASK" \
       --exploration-noise "$NOISE" --episodes $((EPISODES / ACTORS)) --seed $((100000 * k + 1000 * i)) \
-      --cameras none --spool-dir "$STORE/spool" "${BUS[@]}" >>"$STORE/logs/loop-actor-$k-$i.log" 2>&1 &
+      --cameras none --spool-dir "$STORE/spool" "${BUS[@]}" ${ACTOR_FLAGS:+"${ACTOR_ARGS[@]}"} \
+      >>"$STORE/logs/loop-actor-$k-$i.log" 2>&1 &
     ACTOR_PIDS+=($!)
   done
   for pid in "${ACTOR_PIDS[@]}"; do
