@@ -4,7 +4,8 @@
 #   learner/experiments/iterate.sh /tmp/fw/store runs/loop 3        # STORE (learner/experiments/build_store.sh), OUT, ITERATIONS
 #
 # Iteration k (1..ITERATIONS) runs, one phase after the other:
-# 1. train: `python -m learner.experiments.d4pg train` on the store as it is now, from scratch, into OUT/iter-k.
+# 1. train: `python -m learner.experiments.d4pg train` on the store as it is now, from scratch, into OUT/iter-k,
+#    STEPS updates (default 6000) evaluated every EVAL_EVERY (default 1000).
 #    Training reads the store only (no cage interaction); its evaluation runs the normal / hard / unseen sets.
 # 2. deploy: one `flywheel storage` on the store; `flywheel learner --linger` resumed from a copy of that
 #    run's checkpoint serves its weights as policy `loop-k` without training further; once NES records them,
@@ -36,6 +37,7 @@ DEPLOY=${DEPLOY:-intervene}
 SKETCH=${SKETCH:-30}
 RETRAIN=${RETRAIN:-50}
 STEPS=${STEPS:-6000}
+EVAL_EVERY=${EVAL_EVERY:-1000}
 TASK_FILTER=${TASK_FILTER:-}
 ACTOR_FLAGS=${ACTOR_FLAGS:-}
 eval "ACTOR_ARGS=($ACTOR_FLAGS)"  # word-split as a shell would: a JSON argument keeps its quotes' grouping
@@ -68,7 +70,7 @@ for k in $(seq "$FIRST" "$ITERATIONS"); do
   echo "== iteration $k: train on $(query "SELECT count(*) || ' episodes, ' || sum(num_steps) || ' steps' FROM episodes WHERE complete")"
   # shellcheck disable=SC2086
   nice -n 10 "$PY" -m learner.experiments.d4pg train --data-dir "$STORE" --task "$TASK" --ablation full --steps "$STEPS" \
-    --eval-every 1000 --seed 0 $TRAIN_FLAGS ${TASK_FILTER:+--task-filter "$TASK_FILTER"} --out "$run" >"$run.log" 2>&1
+    --eval-every "$EVAL_EVERY" --seed 0 $TRAIN_FLAGS ${TASK_FILTER:+--task-filter "$TASK_FILTER"} --out "$run" >"$run.log" 2>&1
   tail -n 3 "$run.log"
   trained=$SECONDS
 
@@ -89,7 +91,6 @@ for k in $(seq "$FIRST" "$ITERATIONS"); do
   done
   ACTOR_PIDS=()
   for i in $(seq 0 $((ACTORS - 1))); do
-    # shellcheck disable=SC2086
     nice -n 10 "$FW" --log-level WARNING actor --actor-id "loop-$k-$i" --policy "$DEPLOY:loop-$k" --task "$TASK" \
       --exploration-noise "$NOISE" --episodes $((EPISODES / ACTORS)) --seed $((100000 * k + 1000 * i)) \
       --cameras none --spool-dir "$STORE/spool" "${BUS[@]}" ${ACTOR_FLAGS:+"${ACTOR_ARGS[@]}"} \
