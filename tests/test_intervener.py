@@ -137,6 +137,34 @@ def test_in_the_cage_the_expert_rescues_a_policy_that_holds_still():
     assert settings["rules"]["hold_steps"] == [60, 60]
 
 
+class Jitter:
+    """A driver that gets nowhere: seeded noise on every action dimension."""
+
+    name = "jitter"
+    version = 0
+
+    def reset(self, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, observation):
+        return np.clip(self.rng.normal(0.0, 0.5, 7), -1, 1).astype(np.float32)
+
+
+def test_the_stacking_expert_finishes_what_it_takes_over_only_with_longer_holds():
+    """The default 10-30 step holds hand back before the stacking expert (about 40 steps from a fresh start)
+    has stacked, so such episodes never show a stack; 20-60 step holds do (docs/TELEOP.md)."""
+    env = CageEnv("stack_green_on_red", cameras=())
+
+    def stacked(rules: InterventionRules) -> list[bool]:
+        intervener = SimulatedIntervener(Jitter(), lambda seed: make_policy("expert", "stack_green_on_red", seed),
+                                         progress=lambda: env.task.progress(env.state()), rules=rules)
+        ends = [list(run_episode(env, intervener, actor_id="a0", seed=seed))[-1] for seed in range(4)]
+        return [end.env_success for end in ends]
+
+    assert not any(stacked(InterventionRules()))
+    assert sum(stacked(parse_rules('{"hold_steps": [20, 60]}'))) >= 3
+
+
 def test_an_intervene_actor_stores_intervention_episodes_with_who_acted(tmp_path, port):
     """A real actor (intervene:lift_green, no learner: the agent holds still at v0) over real storage, its
     takeovers 40 steps long as its rules (given as on the command line) say."""
