@@ -13,6 +13,7 @@ import torch
 from actors.cage import CageEnv
 from learner.d4pg.config import AgentConfig
 from learner.d4pg.learning import D4PGLearner
+from learner.d4pg.networks import IMAGE_FEATURES
 from learner.d4pg.service import LearnerConfig
 from learner.d4pg.vision import EncoderRefused, with_pretrained_encoder
 from learner.d4pg.weights import policy_from_safetensors, policy_to_safetensors
@@ -114,5 +115,28 @@ def test_pve_d4pg_refuses_an_encoder_it_cannot_use_in_one_line(encoder_dir, tmp_
         D4PGLearner(good)
     with pytest.raises(ValueError, match="only such a config takes them"):
         D4PGLearner(AgentConfig(**TINY_AGENT), image_encoder=weights)
-    with pytest.raises(ValueError, match="does not load a pre-trained image encoder"):
-        LearnerConfig(bus=BusConfig(multicast_scouting=True), agent=good)
+    bus = BusConfig(multicast_scouting=True)
+    with pytest.raises(ValueError, match="needs its weights"):  # the service's config: the same contract
+        LearnerConfig(bus=bus, agent=good)
+    with pytest.raises(ValueError, match="only such an agent takes them"):
+        LearnerConfig(bus=bus, agent=AgentConfig(**TINY_AGENT), image_encoder=weights)
+    assert LearnerConfig(bus=bus, agent=good, image_encoder=weights).image_encoder is weights
+
+
+def test_pve_d4pg_networks_read_features_encoded_once_as_they_read_the_frames(encoder_dir, frames):
+    """The learner encodes a batch's frames once for all four networks (`with_image_features`): each network
+    gives the same outputs from those features as from the frames themselves."""
+    agent, weights = with_pretrained_encoder(AgentConfig(**TINY_AGENT), encoder_dir)
+    learner = D4PGLearner(agent, seed=0, image_encoder=weights)
+    batch = _batch(frames)
+    obs = batch["observation"]
+    encoded = learner.policy.encoder.with_image_features(obs)
+    assert set(encoded) == {"proprio", IMAGE_FEATURES} and encoded[IMAGE_FEATURES].shape == (2, 5, 2 * 8)
+    with torch.no_grad():
+        for net in (learner.policy, learner.target_policy):
+            torch.testing.assert_close(net(encoded), net(obs), rtol=0, atol=1e-6)
+        for net in (learner.critic, learner.target_critic):
+            torch.testing.assert_close(net(encoded, batch["action"]), net(obs, batch["action"]), rtol=0, atol=1e-6)
+    before = learner.critic.head.weight.clone()
+    metrics = learner.step(batch)
+    assert np.isfinite(metrics["critic_loss"]) and not torch.equal(before, learner.critic.head.weight)

@@ -3,6 +3,9 @@
     ckpt-0000001000/tensors.safetensors    networks (online + target) and flattened Adam state
     ckpt-0000001000/meta.json              step, run id, policy version lineage, config, optimiser layout
 
+An agent on a pre-trained vision encoder holds its frozen weights in each network (no Adam state: it does not
+train) and its file's sha256 in the config (`image_encoder_sha256`).
+
     save_checkpoint("ckpt", learner)
     learner = load_latest_checkpoint("ckpt")     # None when there is none
 """
@@ -20,6 +23,7 @@ from learner.checkpoint import (META_FILE, TENSORS_FILE, checkpoints, flatten_op
                                 unflatten_optimizer, write_checkpoint_dir)
 from learner.d4pg.config import AgentConfig
 from learner.d4pg.learning import D4PGLearner
+from learner.pve.networks import ImageEncoder
 
 __all__ = ["checkpoints", "load_checkpoint", "load_latest_checkpoint", "save_checkpoint"]
 
@@ -65,7 +69,8 @@ def load_checkpoint(path: str | os.PathLike) -> D4PGLearner:
     path = Path(path)
     meta = json.loads((path / META_FILE).read_text())
     tensors = safetensors.torch.load_file(str(path / TENSORS_FILE))
-    learner = D4PGLearner(AgentConfig.from_json_dict(meta["config"]), run_id=meta["run_id"])
+    config = AgentConfig.from_json_dict(meta["config"])
+    learner = D4PGLearner(config, run_id=meta["run_id"], image_encoder=saved_image_encoder(config, tensors))
     for prefix, module in learner.modules().items():
         own = {k[len(prefix) + 1 :]: v for k, v in tensors.items() if k.startswith(prefix + "/")}
         module.load_state_dict(own, strict=True)
@@ -74,6 +79,18 @@ def load_checkpoint(path: str | os.PathLike) -> D4PGLearner:
     learner.steps = int(meta["step"])
     learner.lineage = list(meta["lineage"])
     return learner
+
+
+def saved_image_encoder(config: AgentConfig, tensors: dict[str, torch.Tensor]) -> ImageEncoder | None:
+    """The frozen pre-trained encoder a checkpoint's networks read (its policy's copy; all four hold the same),
+    None for an agent without one: a checkpoint alone rebuilds the learner. Which file it came from is the
+    config's `image_encoder_sha256`."""
+    if config.image_encoder is None:
+        return None
+    prefix = "policy/encoder.image_encoder."
+    encoder = ImageEncoder(config.image_encoder)
+    encoder.load_state_dict({k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}, strict=True)
+    return encoder.eval().requires_grad_(False)
 
 
 def load_latest_checkpoint(directory: str | os.PathLike) -> D4PGLearner | None:

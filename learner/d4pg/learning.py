@@ -114,6 +114,8 @@ class D4PGLearner:
         """One update of critic then actor on a batch of sequences; returns scalar metrics."""
         cfg = self.config
         obs, action, reward, discount, mask = _to_tensors(batch)
+        if cfg.image_encoder is not None:  # frozen, the same weights in all four networks: its features of the
+            obs = self.policy.encoder.with_image_features(obs)  # frames once per batch, not in each of ~5 passes
         # checked before any update, so that a bad batch leaves the learner as it was
         rows = task_row_weights(batch.get("task_rows"), mask).reshape(-1) if cfg.bc_task_rows else None
         n = cfg.n_step

@@ -51,6 +51,13 @@ def add_parser(subparsers) -> None:
     p.add_argument("--policy-head-init-scale", type=float, default=0.0, metavar="S",
                    help="> 0: the policy's last layer starts at U(-S, S) weights, zero bias: near-zero first "
                         "actions (Acme's D4PG; default PyTorch's initialisation)")
+    p.add_argument("--encoder", default=None, metavar="DIR_OR_FILE",
+                   help="the pixel agent on a pre-trained vision encoder (`flywheel encoder train`'s v<n>/ or its "
+                        "encoder.safetensors): the networks read its frozen features of the stored camera frames and "
+                        "the proprio, and the weights broadcast to agent: actors carry it")
+    p.add_argument("--encoder-cameras", default="", metavar="CAMS",
+                   help="with --encoder: which of its cameras the agent reads, e.g. front_left,wrist (default: all of "
+                        "the encoder's)")
     p.add_argument("--linger", action="store_true",
                    help="after --updates, keep serving the last weights to actors until stopped (collecting agent data)")
     p.add_argument("--seed", type=int, default=0)
@@ -75,6 +82,27 @@ def agent_config(args: argparse.Namespace):
                        policy_head_init_scale=args.policy_head_init_scale)
 
 
+def encoder_agent_from_args(args: argparse.Namespace, agent):
+    """(agent, None) without `--encoder`; with it, the pixel variant of `agent`'s settings reading
+    `--encoder-cameras` (default all of the encoder's) through the encoder, and its weights. UserError, one line:
+    an encoder that does not load (`learner.d4pg.vision.encoder_agent`), a camera it was not trained on,
+    `--encoder-cameras` without `--encoder`, `--state-inputs relative` (privileged state) with it."""
+    cameras = tuple(c.strip() for c in args.encoder_cameras.split(",") if c.strip())
+    if args.encoder is None:
+        if cameras:
+            raise UserError("--encoder-cameras: give --encoder too (the cameras are the pre-trained encoder's)")
+        return agent, None
+    if agent.state_inputs != "raw":
+        raise UserError("--state-inputs relative reads the objects' privileged state; the agent on --encoder reads "
+                        "the cameras and proprio")
+    from learner.d4pg.vision import EncoderRefused, encoder_agent
+
+    try:
+        return encoder_agent(agent, args.encoder, cameras)
+    except EncoderRefused as e:
+        raise UserError(str(e)) from None
+
+
 def loss_line(step: int, metrics: dict[str, float]) -> str:
     """The learner's periodic progress line: its step and the last update's losses and statistics."""
     return f"learner: step {step} " + " ".join(f"{k}={float(v):.4g}" for k, v in sorted(metrics.items()))
@@ -88,7 +116,7 @@ def agent_for_spec(agent, start):
     itself and every episode. Another env's (`flywheel actor --env`): the state variant on every value of its
     1-D non-image streams in the order recorded, its action width, and its bounds when they are not [-1, 1];
     only that env's episodes. UserError, in one line, for what reads the cage's layouts alone: the pixel
-    variant and relative state inputs."""
+    variant and relative state inputs; and for the pixel variant, a camera it reads that the episode lacks."""
     from dataclasses import replace
 
     from learner.d4pg.config import is_cage_layout, vector_streams_of
@@ -99,6 +127,12 @@ def agent_for_spec(agent, start):
     unit = all(v == -1 for v in low) and all(v == 1 for v in high)
     if is_cage_layout(vectors, agent.proprio_dim, agent.privileged_dim) and start.action_dim == agent.action_dim \
             and unit:
+        recorded = [s.name for s in start.streams if s.kind == "camera"]
+        missing = [c for c in agent.cameras if c not in recorded] if agent.variant == "pixel" else []
+        if missing:
+            raise UserError(f"task {start.task}: its episodes record {', '.join(recorded) or 'no camera'} (episode "
+                            f"{start.episode_id}), not {', '.join(missing)}, which the agent reads; record them "
+                            "(`flywheel actor --cameras`) or choose --encoder-cameras")
         return agent, "complete"
     theirs = f"task {start.task}: its episodes record {describe(start)}, not the cage's proprio[24], privileged[60] and 7 actions"
     if agent.variant != "state":
@@ -164,8 +198,14 @@ def main(args: argparse.Namespace) -> int:
                         "or annotation:<task>:<version|latest>")
     try:
         agent = agent_config(args)
+    except ValueError as e:
+        print(f"flywheel learner: bad settings: {e}", file=sys.stderr)
+        return 2
+    agent, image_encoder = encoder_agent_from_args(args, agent)  # the encoder loaded and checked before the bus
+    try:
         config = LearnerConfig(bus=bus_config(args), policy_name=args.policy_name, task=args.task,
                                reward_source=args.reward_source, task_share=args.task_share, agent=agent,
+                               image_encoder=image_encoder,
                                safety_terminal=args.safety_terminal,
                                checkpoint_dir=args.checkpoint_dir, publish_every=args.publish_every,
                                max_steps=args.updates, seed=args.seed, linger=args.linger,
@@ -184,8 +224,12 @@ def main(args: argparse.Namespace) -> int:
             service = LearnerService(config, session)
         except CheckpointMismatch as e:
             raise UserError(str(e)) from None
-        print(f"learner: run {service.learner.run_id} at step {service.learner.steps}, policy {config.policy_name}",
-              flush=True)
+        c = service.learner.config
+        reads = "" if c.image_encoder is None else (f", reading encoder {args.encoder} (sha256 "
+                                                     f"{c.image_encoder_sha256[:12]}) on {', '.join(c.cameras)} + "
+                                                     f"proprio[{c.proprio_dim}]")
+        print(f"learner: run {service.learner.run_id} at step {service.learner.steps}, policy {config.policy_name}"
+              f"{reads}", flush=True)
         bar = progress_bar(config.max_steps, "learner", "update", initial=service.learner.steps)
         try:
             while not stop.is_set() and not service.done():  # service.run's loop, with a line every --log-every

@@ -41,6 +41,11 @@ from learner.pve.networks import ImageEncoder
 LSTMState = list[tuple[torch.Tensor, torch.Tensor]]
 """Per layer (h, c), each (B, core_dim); an empty list is the zero state."""
 
+IMAGE_FEATURES = "image_features"
+"""Observation key of a frozen image encoder's features of every camera, (B, T, K x F) float32: where an
+observation holds them (`ObservationEncoder.with_image_features`), the networks read them instead of
+encoding the frames again. No camera or stream has this name (the pixel variant reads the cage's cameras)."""
+
 
 def streams_vector(obs: Mapping[str, torch.Tensor], streams: tuple[tuple[str, int], ...]) -> torch.Tensor:
     """The named streams' (..., width) values concatenated in order -> (..., sum of widths) float32: the state
@@ -105,15 +110,28 @@ class ObservationEncoder(nn.Module):
             vector = obs["proprio"].to(torch.float32)
         features = [self.embed(vector)]  # (B, T, embed_dim)
         if self.image_encoder is not None:
-            with torch.no_grad():  # frozen: nothing the agent learns reaches it
-                for cam in self.config.cameras:
-                    image = obs[cam]
-                    encoded = self.image_encoder.encode(image.reshape(b * t, *image.shape[2:]))  # resized as trained
-                    features.append(encoded.reshape(b, t, -1))  # (B, T, feature_dim)
+            encoded = obs.get(IMAGE_FEATURES)
+            features.append(self.encode_cameras(obs) if encoded is None else encoded)  # (B, T, K x feature_dim)
         for cam, encoder in self.cameras.items():
             image = obs[cam]
             features.append(encoder(image.reshape(b * t, *image.shape[2:])).reshape(b, t, -1))  # (B, T, 2K)
         return torch.cat(features, dim=-1)
+
+    def encode_cameras(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """The frozen image encoder's features of each camera's frames (B, T, H, W, 3) uint8, in the config's
+        camera order: (B, T, K x feature_dim), without gradient."""
+        encoded = []
+        with torch.no_grad():  # frozen: nothing the agent learns reaches it
+            for cam in self.config.cameras:
+                image = obs[cam]
+                b, t = image.shape[:2]
+                encoded.append(self.image_encoder.encode(image.reshape(b * t, *image.shape[2:])).reshape(b, t, -1))
+        return torch.cat(encoded, dim=-1)
+
+    def with_image_features(self, obs: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """`obs` with its frames replaced by their features (`IMAGE_FEATURES`, `encode_cameras`): what every
+        network sharing this frozen encoder's weights reads as it would the frames, for the encoder's cost once."""
+        return {**{k: v for k, v in obs.items() if k not in self.config.cameras}, IMAGE_FEATURES: self.encode_cameras(obs)}
 
 
 class LayerNormLSTMCell(nn.Module):

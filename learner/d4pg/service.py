@@ -73,6 +73,10 @@ class LearnerConfig:
     all_filter: str = "complete"
     """"All of NES" the rest of each batch comes from (SQL over `episodes`); another env's learner narrows it
     to that env's episodes (`learner.d4pg.main.agent_for_spec`), whose streams its networks read."""
+    image_encoder: torch.nn.Module | None = None
+    """The pre-trained vision encoder's weights (`learner.pve.networks.ImageEncoder`, from
+    `learner.d4pg.vision.encoder_agent`), given exactly when `agent.image_encoder` names one: a new run copies
+    them into its networks, frozen; a resumed run keeps its checkpoint's copy, of the same file (its sha256)."""
 
     def __post_init__(self) -> None:
         check_identifier("policy_name", self.policy_name)
@@ -81,9 +85,9 @@ class LearnerConfig:
         object.__setattr__(self, "checkpoint_dir", Path(self.checkpoint_dir))
         if self.publish_every < 1 or self.prefetch < 1 or not 0 <= self.task_share <= 1:
             raise ValueError("publish_every and prefetch must be >= 1, task_share in [0, 1]")
-        if self.agent.image_encoder is not None:
-            raise ValueError("the learner service does not load a pre-trained image encoder (in process only: "
-                             "learner.d4pg.vision.with_pretrained_encoder)")
+        if (self.agent.image_encoder is None) != (self.image_encoder is None):
+            raise ValueError("an agent on a pre-trained image encoder needs its weights (learner.d4pg.vision."
+                             "encoder_agent), and only such an agent takes them")
 
     def sampler(self, agent: AgentConfig | None = None) -> dict:
         """The batch request for `agent`'s networks (default `self.agent`; a resumed run's, its checkpoint's):
@@ -106,12 +110,36 @@ class LearnerConfig:
 
 
 class CheckpointMismatch(ValueError):
-    """The checkpoint directory holds a run whose networks read other inputs than the task's episodes give."""
+    """The checkpoint directory holds a run whose networks read other inputs than the task's episodes give, or
+    read the cameras through another pre-trained encoder."""
 
 
 def layout_of(agent: AgentConfig) -> tuple:
     """What a run's networks take and give: input streams and widths, action width and bounds."""
     return (agent.variant, agent.vector_widths, agent.action_dim, agent.action_bounds())
+
+
+def encoder_reads(agent: AgentConfig) -> str:
+    """A run's pre-trained encoder and the cameras its networks read through it, in words: "no pre-trained
+    encoder", or "encoder sha256 0123456789ab on front_left, wrist"."""
+    if agent.image_encoder is None:
+        return "no pre-trained encoder"
+    return f"encoder sha256 {agent.image_encoder_sha256[:12]} on {', '.join(agent.cameras)}"
+
+
+def checkpoint_mismatch(saved: AgentConfig, now: AgentConfig, directory: Path, run_id: str) -> str | None:
+    """Why a checkpoint's run (`saved`) cannot resume as `now`, in one line, or None: another pre-trained
+    encoder (its file's sha256) or other cameras through it, or networks of other inputs or actions."""
+    if (saved.image_encoder_sha256, saved.cameras if saved.image_encoder else ()) != \
+            (now.image_encoder_sha256, now.cameras if now.image_encoder else ()):
+        return (f"{directory} holds run {run_id}, trained with {encoder_reads(saved)}; this run has "
+                f"{encoder_reads(now)}: give the same --encoder and --encoder-cameras, or another --checkpoint-dir")
+    if layout_of(saved) != layout_of(now):
+        return (f"{directory} holds run {run_id}, whose networks read "
+                f"{', '.join(f'{n}[{w}]' for n, w in saved.vector_widths)} and act with {saved.action_dim} actions, "
+                f"not this task's {', '.join(f'{n}[{w}]' for n, w in now.vector_widths)} and "
+                f"{now.action_dim}; give another --checkpoint-dir")
+    return None
 
 
 class LearnerService:
@@ -122,17 +150,13 @@ class LearnerService:
         self.keys = Keys(config.bus.namespace)
         self.learner = load_latest_checkpoint(config.checkpoint_dir)
         if self.learner is None:
-            self.learner = D4PGLearner(config.agent, seed=config.seed)
+            self.learner = D4PGLearner(config.agent, seed=config.seed, image_encoder=config.image_encoder)
             log.info("learner: new run %s", self.learner.run_id)
         else:
             log.info("learner: resumed run %s at step %d", self.learner.run_id, self.learner.steps)
-            if layout_of(self.learner.config) != layout_of(config.agent):
-                c = self.learner.config
-                raise CheckpointMismatch(
-                    f"{config.checkpoint_dir} holds run {self.learner.run_id}, whose networks read "
-                    f"{', '.join(f'{n}[{w}]' for n, w in c.vector_widths)} and act with {c.action_dim} actions, "
-                    f"not this task's {', '.join(f'{n}[{w}]' for n, w in config.agent.vector_widths)} and "
-                    f"{config.agent.action_dim}; give another --checkpoint-dir")
+            problem = checkpoint_mismatch(self.learner.config, config.agent, config.checkpoint_dir, self.learner.run_id)
+            if problem:
+                raise CheckpointMismatch(problem)
         self.metrics: dict[str, float] = {}
         self.published = 0
         self._published_step: int | None = None  # the learner step of the last broadcast
