@@ -20,6 +20,10 @@ class RewardServiceConfig:
     """Weights go to <model_dir>/<task>/v<version>/."""
     variant: str = "state"
     """"state" (proprio + privileged; fast on CPU) or "pixel" (cameras + proprio)."""
+    encoder: Path | None = None
+    """Pixel variant: a pre-trained vision encoder (`flywheel encoder train`'s v<n>/ or its encoder.safetensors)
+    whose frozen features of the cameras the models read, a small head trained on them and the proprio
+    (`reward_service.vision`). None: the paper's pixel network, trained whole."""
     min_sketches: int = 20
     """Train a task's first model once it has this many sketches."""
     retrain_every: int = 50
@@ -44,11 +48,15 @@ class RewardServiceConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "tasks", tuple(self.tasks))
         object.__setattr__(self, "model_dir", Path(self.model_dir))
+        if self.encoder is not None:
+            object.__setattr__(self, "encoder", Path(self.encoder))
         for task in self.tasks:
             check_identifier("task", task)
         check_identifier("service_id", self.service_id)
         if self.variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
+        if self.encoder is not None and self.variant != "pixel":
+            raise ValueError(f"an encoder reads cameras: the {self.variant} variant reads none (--variant pixel does)")
         if min(self.min_sketches, self.retrain_every, self.train_steps, self.annotate_batch) < 1:
             raise ValueError("min_sketches, retrain_every, train_steps and annotate_batch must be >= 1")
         if not (0 <= self.mu_s <= 1 and 0 <= self.mu_r <= 1):

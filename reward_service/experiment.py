@@ -12,6 +12,10 @@ with oracle annotators, trains a reward model (90/10 split by episode inside), e
                  (red dashes), with a legend (matplotlib, reward_service.plots)
   model/         weights.safetensors + config.json
 
+With `--variant pixel --encoder DIR` the model reads a pre-trained vision encoder's frozen features of the
+cameras (`reward_service.vision`), trained with the pixel variant's settings; metrics.json then has the
+encoder's sha256 and the seconds spent encoding the frames once (`training.encode_s`).
+
 This is a script, not library code: it imports actors/ to run the cage.
 """
 
@@ -37,6 +41,7 @@ from reward_service.networks import RewardModelConfig, predict_rewards
 from reward_service.oracle import oracle_sketch
 from reward_service.plots import EpisodeCurves, episodes_figure, save_png
 from reward_service.training import RewardExample, TrainConfig, save_reward_model, train_reward_model
+from reward_service.vision import with_pretrained_encoder
 from wire.episode_file import EpisodeData, concat_batches
 from wire.messages import EpisodeEnd, EpisodeStart, StepBatch
 
@@ -167,6 +172,9 @@ def run_experiment(args: argparse.Namespace) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     cameras = PIXEL_CAMERAS if args.variant == "pixel" else ()
     config, train_config, steps = configs_for(args)
+    weights = None
+    if args.encoder:
+        config, weights = with_pretrained_encoder(config, args.encoder)  # EncoderRefused, one line
     timings = {}
 
     began = time.perf_counter()
@@ -177,7 +185,7 @@ def run_experiment(args: argparse.Namespace) -> dict:
     log.info("generated %d + %d episodes in %.1f s", len(train_episodes), len(test_episodes), timings["generate_s"])
 
     examples = sketch_episodes(train_episodes, args.annotators, args.sketches_per_episode, args.seed)
-    model, report = train_reward_model(examples, config, steps, args.seed, train_config)
+    model, report = train_reward_model(examples, config, steps, args.seed, train_config, image_encoder=weights)
     timings["train_s"] = report.wall_time_s
     log.info("trained %d steps in %.1f s; best val loss %.4f at %d", steps, report.wall_time_s, report.best_val_loss, report.best_step)
 
@@ -198,6 +206,7 @@ def run_experiment(args: argparse.Namespace) -> dict:
         "command": " ".join(["python -m reward_service.experiment", *sys.argv[1:]]),
         "task": args.task,
         "variant": args.variant,
+        "encoder": {"path": args.encoder, "sha256": config.image_encoder_sha256} if args.encoder else None,
         "episodes": {"train": len(train_episodes), "test": len(test_episodes),
                      "train_expert": sum(e.start.policy_name == "expert" for e in train_episodes),
                      "train_successes": sum(bool(e.end.env_success) for e in train_episodes),
@@ -232,6 +241,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--episodes", type=int, default=300, help="training episodes (sketched)")
     p.add_argument("--test-episodes", type=int, default=60, help="held-out episodes for the metrics")
     p.add_argument("--variant", default="state", choices=("state", "pixel"))
+    p.add_argument("--encoder", default="", metavar="DIR_OR_FILE",
+                   help="with --variant pixel: a pre-trained vision encoder (flywheel encoder train's v<n>/) read frozen")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--steps", type=int, default=0, help="training steps (0: 4000 state, 1500 pixel)")
     p.add_argument("--eval-every", type=int, default=250, help="steps between validation losses")

@@ -33,6 +33,10 @@ def add_parsers(subparsers) -> None:
     p.add_argument("--tasks", default="lift_green,stack_green_on_red", help="comma-separated tasks")
     p.add_argument("--model-dir", default="data/reward_models")
     p.add_argument("--variant", choices=VARIANTS, default="state")
+    p.add_argument("--encoder", default=None, metavar="DIR_OR_FILE",
+                   help="with --variant pixel: a pre-trained vision encoder (`flywheel encoder train`'s v<n>/ or its "
+                        "encoder.safetensors); the reward models read its frozen features of the cameras, only a small "
+                        "head on them and the proprio trains (its sha256 recorded with every model)")
     p.add_argument("--min-sketches", type=int, default=20)
     p.add_argument("--retrain-every", type=int, default=50)
     p.add_argument("--train-steps", type=int, default=RewardServiceConfig.train_steps)
@@ -93,17 +97,29 @@ def main(args: argparse.Namespace) -> int:
     try:
         config = RewardServiceConfig(
             bus=bus_config(args), tasks=tuple(t for t in args.tasks.split(",") if t), model_dir=args.model_dir,
-            variant=args.variant, min_sketches=args.min_sketches, retrain_every=args.retrain_every,
+            variant=args.variant, encoder=args.encoder, min_sketches=args.min_sketches, retrain_every=args.retrain_every,
             train_steps=args.train_steps, mu_s=args.mu_s, mu_r=args.mu_r, annotate_batch=args.annotate_batch,
             poll_interval_s=args.poll_interval_s, service_id=args.service_id,
         )
     except ValueError as e:
         raise UserError(f"bad settings: {e}") from None
+    reads = ""
+    if config.encoder is not None:  # refused in one line before the bus: no such file, not an encoder, other cameras
+        from reward_service.networks import RewardModelConfig
+        from reward_service.vision import EncoderRefused, with_pretrained_encoder
+
+        try:
+            reading, _ = with_pretrained_encoder(RewardModelConfig(variant=config.variant), config.encoder)
+        except EncoderRefused as e:
+            raise UserError(str(e)) from None
+        reads = (f", reading encoder {config.encoder} (sha256 {reading.image_encoder_sha256[:12]}) on "
+                 f"{', '.join(reading.cameras)} + proprio")
     stop = stop_event_on_signals()
     with open_session(config.bus, stop=stop) as session:
         check_task_layouts(session, config)
         service = RewardService(config, session)
-        print(f"reward {config.service_id}: tasks {', '.join(config.tasks)}, models in {config.model_dir}", flush=True)
+        print(f"reward {config.service_id}: tasks {', '.join(config.tasks)}, models in {config.model_dir}{reads}",
+              flush=True)
         try:
             run_with_progress(service, stop)
         finally:

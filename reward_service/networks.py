@@ -6,6 +6,11 @@ logits in training only "so that the network learns to concentrate its predictio
 through linear -> layer norm -> tanh; the joint features through an MLP ending in a sigmoid, because
 sketches lie in [0, 1].
 
+Pixel variant on a pre-trained vision encoder (SAC-PVE's, `flywheel encoder train`; `RewardModelConfig.image_encoder`):
+that encoder, frozen, reads every camera instead of the per-camera networks, and only the proprio embedding
+and the MLP head train. Its weights are part of the model's, so a loaded model annotates with exactly the
+encoder it was trained on, and its config names the encoder's file by sha256.
+
 State variant (ours, for fast CPU runs): proprioception and privileged object state concatenated (another
 env's: every value of its recorded 1-D streams, `RewardModelConfig.streams`), through linear -> layer
 norm -> tanh, an MLP and a sigmoid.
@@ -28,8 +33,14 @@ import torch
 from torch import nn
 
 from reward_service.config import VARIANTS
-from learner.d4pg.config import check_camera_encoder, check_vector_streams
+from learner.d4pg.config import check_camera_encoder, check_image_encoder, check_vector_streams
 from learner.encoders import CameraEncoder, vector_embedding
+from learner.pve.config import EncoderConfig
+from learner.pve.networks import ImageEncoder
+
+IMAGE_FEATURES = "image_features"
+"""The observation key under which a model on a frozen encoder takes its cameras' features already computed
+(`encode_frames`; float32 (B, cameras x feature_dim)) instead of the frames: training encodes each frame once."""
 
 
 
@@ -63,6 +74,13 @@ class RewardModelConfig:
     """State variant of another env (`flywheel actor --env`): the 1-D streams (name, width) whose values,
     concatenated in this order, are the vector input, as the task's stored episodes record them
     (`learner.d4pg.config.vector_streams_of`). (): the cage's proprio and privileged (and their features)."""
+    image_encoder: EncoderConfig | None = None
+    """Pixel variant: a pre-trained vision encoder (SAC-PVE's, `flywheel encoder train`) reads every camera,
+    frozen, instead of the per-camera ResNet + keypoints; its features and the proprio embedding feed the
+    MLP head, the only part trained. Its weights are the model's too (`reward_service.vision` loads them
+    from the encoder's file). None: the paper's networks, trained with the head."""
+    image_encoder_sha256: str = ""
+    """sha256 of that encoder's weights file: which encoder the model, and so every annotation it makes, reads."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "cameras", tuple(self.cameras))
@@ -81,6 +99,8 @@ class RewardModelConfig:
             raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
         if self.variant == "pixel":
             check_camera_encoder(self.cameras, self.resnet_channels)
+        encoder = check_image_encoder(self.image_encoder, self.image_encoder_sha256, self.variant, self.cameras)
+        object.__setattr__(self, "image_encoder", encoder)
         for name in ("proprio_dim", "privileged_dim", "embed_dim", "keypoints"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
@@ -123,11 +143,14 @@ class RewardModelConfig:
         return tuple((k, widths[k]) for k in self.vector_keys)
 
     def to_json_dict(self) -> dict:
-        """The fields as JSON; `streams` only when set, so that a cage model's config reads exactly as before."""
+        """The fields as JSON; `streams` and the image encoder's only when set, so that a cage model's config
+        reads exactly as before they existed."""
         d = asdict(self)
         d = {k: [list(p) for p in v] if k == "streams" else list(v) if isinstance(v, tuple) else v for k, v in d.items()}
-        if not d["streams"]:
-            del d["streams"]
+        d["image_encoder"] = self.image_encoder.to_json_dict() if self.image_encoder is not None else None
+        for name in ("streams", "image_encoder", "image_encoder_sha256"):
+            if not d[name]:
+                del d[name]
         return d
 
     @classmethod
@@ -197,27 +220,53 @@ class StateRewardNet(nn.Module):
 
 
 class PixelRewardNet(nn.Module):
-    """r(cameras, proprio) in (0, 1): per-camera ResNet + keypoints, proprio linear/LN/tanh, MLP, sigmoid."""
+    """r(cameras, proprio) in (0, 1): per-camera ResNet + keypoints (or the frozen pre-trained encoder's
+    features of every camera), proprio linear/LN/tanh, MLP, sigmoid."""
 
     def __init__(self, config: RewardModelConfig) -> None:
         super().__init__()
         self.config = config
-        self.encoders = nn.ModuleDict(
-            {cam: CameraEncoder(config.resnet_channels, config.keypoints, config.logit_noise) for cam in config.cameras}
-        )
+        self.image_encoder: ImageEncoder | None = None
+        if config.image_encoder is not None:  # one frozen encoder for every camera; its weights are loaded
+            self.encoders = nn.ModuleDict()
+            self.image_encoder = ImageEncoder(config.image_encoder).eval().requires_grad_(False)
+            per_camera = config.image_encoder.feature_dim
+        else:
+            self.encoders = nn.ModuleDict(
+                {cam: CameraEncoder(config.resnet_channels, config.keypoints, config.logit_noise) for cam in config.cameras}
+            )
+            per_camera = 2 * config.keypoints
         self.normalize = Standardize(config.vector_dim)
         self.embed = vector_embedding(config.vector_dim, config.embed_dim)
-        joint = 2 * config.keypoints * len(config.cameras) + config.embed_dim
+        joint = per_camera * len(config.cameras) + config.embed_dim
         self.head = mlp_head(joint, config.hidden)
+
+    def train(self, mode: bool = True) -> PixelRewardNet:
+        super().train(mode)
+        if self.image_encoder is not None:  # frozen: always as it was trained to be used
+            self.image_encoder.eval()
+        return self
 
     def vector_input(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
         return _columns(obs["proprio"].to(torch.float32), self.config.proprio_features)  # (B, P)
 
+    def image_features(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """The frozen encoder's features of each camera's uint8 (B, H, W, 3) frames (resized as the encoder was
+        trained), concatenated in config order: (B, cameras x feature_dim), without gradients."""
+        with torch.no_grad():
+            return torch.cat([self.image_encoder.encode(obs[cam]) for cam in self.config.cameras], dim=-1)
+
     def forward(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        """obs: each camera uint8 (B, H, W, 3), "proprio" (B, 24) float -> reward (B,) in (0, 1)."""
-        keypoints = [self.encoders[cam](obs[cam]) for cam in self.config.cameras]  # each (B, 2K)
+        """obs: each camera uint8 (B, H, W, 3) (a model on a frozen encoder: or their features under
+        IMAGE_FEATURES), "proprio" (B, 24) float -> reward (B,) in (0, 1)."""
+        if self.image_encoder is None:
+            images = [self.encoders[cam](obs[cam]) for cam in self.config.cameras]  # each (B, 2K)
+        elif IMAGE_FEATURES in obs:
+            images = [obs[IMAGE_FEATURES].to(torch.float32)]  # (B, cameras x F), encoded once (`encode_frames`)
+        else:
+            images = [self.image_features(obs)]
         proprio = self.embed(self.normalize(self.vector_input(obs)))  # (B, embed_dim)
-        return torch.sigmoid(self.head(torch.cat((*keypoints, proprio), dim=-1)).squeeze(-1))
+        return torch.sigmoid(self.head(torch.cat((*images, proprio), dim=-1)).squeeze(-1))
 
 
 RewardNet = StateRewardNet | PixelRewardNet
@@ -233,6 +282,27 @@ def fit_input_normalization(model: RewardNet, observations: Mapping[str, np.ndar
     obs = {k: torch.as_tensor(np.asarray(observations[k])) for k in model.config.vector_keys if k in observations}
     with torch.no_grad():
         model.normalize.fit(model.vector_input(obs))
+
+
+def encode_frames(model: RewardNet, observations: Mapping[str, np.ndarray], batch_size: int = 256) -> dict[str, np.ndarray]:
+    """One episode's observations (T, ...) per stream for a model on a frozen encoder: the cameras' frames replaced
+    by their features under IMAGE_FEATURES, float32 (T, cameras x feature_dim), the vector streams as they are.
+    The encoder never changes, so training computes each frame's features once instead of every step."""
+    frames = {cam: observations[cam] for cam in model.config.cameras}
+    n = len(frames[model.config.cameras[0]])
+    chunks = [model.image_features({c: torch.from_numpy(np.array(f[i:i + batch_size])) for c, f in frames.items()})
+              for i in range(0, n, batch_size)]  # np.array copies: stored episodes' arrays are read-only
+    width = len(model.config.cameras) * model.config.image_encoder.feature_dim
+    features = torch.cat(chunks).numpy() if chunks else np.zeros((0, width), np.float32)
+    return {IMAGE_FEATURES: features, **{k: observations[k] for k in model.config.vector_keys}}
+
+
+def input_keys_of(config: RewardModelConfig, observations: Mapping) -> tuple[str, ...]:
+    """The streams a model of `config` reads from `observations`: its input keys, or for a model on a frozen
+    encoder given its features already (`encode_frames`), IMAGE_FEATURES and the vector streams."""
+    if config.image_encoder is not None and IMAGE_FEATURES in observations:
+        return (IMAGE_FEATURES, *config.vector_keys)
+    return config.input_keys
 
 
 def shape_problem(config: RewardModelConfig, observations: Mapping[str, np.ndarray]) -> str | None:
@@ -252,7 +322,7 @@ def predict_rewards(model: RewardNet, observations: Mapping[str, np.ndarray], ba
 
     Runs in eval mode (no keypoint noise) without gradients; restores the model's previous mode.
     """
-    keys = model.config.input_keys
+    keys = input_keys_of(model.config, observations)
     missing = [k for k in keys if k not in observations]
     if missing:
         raise KeyError(f"observations lack streams {missing}; the model reads {keys}")

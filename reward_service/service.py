@@ -10,7 +10,10 @@ Each `step()`, for every configured task:
 The network's inputs come from the task's recorded spec (`model_config_for_spec`, read from the task's first
 stored episode): the cage's proprio and privileged (or cameras) for the cage's tasks, every value of the 1-D
 streams for another env's (`flywheel actor --env`). Episodes whose streams do not fit a model are left
-unannotated by it.
+unannotated by it. With `config.encoder`, the pixel models read a pre-trained vision encoder's frozen features
+(`reward_service.vision`): each model's weights hold that encoder, and its config and its NES record name the
+file's sha256; a task whose newest model read another encoder (or none) gets a model on this one as soon as
+it has `min_sketches` sketches.
 
 Everything goes through NES's queryables (`wire.nes.NesClient`); nothing is kept only in memory. After
 a crash the same queries find what is left; NES stores an annotation at most once per model version,
@@ -40,6 +43,7 @@ from reward_service.losses import PAPER_CONSTANTS
 from learner.d4pg.config import is_cage_layout, vector_streams_of
 from reward_service.networks import RewardModelConfig, RewardNet, predict_rewards, shape_problem
 from reward_service.training import RewardExample, TrainConfig, load_reward_model, save_reward_model, train_reward_model
+from reward_service.vision import with_pretrained_encoder
 from wire.keys import Keys
 from wire.messages import EpisodeStart, RewardAnnotation, RewardModelRecord
 from wire.nes import NesClient, NesError
@@ -94,11 +98,14 @@ def values_from_blob(value) -> np.ndarray:
 
 class RewardService:
     def __init__(self, config: RewardServiceConfig, session: zenoh.Session, telemetry: Telemetry | None = None) -> None:
-        if config.variant == "state":
-            # The state MLP is tiny: on a shared 2-core machine two OpenMP threads made a training step
-            # ~40x slower than one (docs/REWARD.md).
+        if config.variant == "state" or config.encoder is not None:
+            # The state MLP is tiny (so is the head on a frozen encoder's features): on a shared 2-core machine
+            # two OpenMP threads made a training step ~40x slower than one (docs/REWARD.md).
             torch.set_num_threads(1)
         self.config = config
+        # (a pixel config naming the encoder, its weights): EncoderRefused, one line, for one it cannot use
+        self._encoder = None if config.encoder is None else \
+            with_pretrained_encoder(RewardModelConfig(variant=config.variant), config.encoder)
         self.telemetry = telemetry or Telemetry.from_env(config.service_id)  # live view (docs/RERUN.md)
         self.keys = Keys(config.bus.namespace)
         self.nes = NesClient(session, self.keys, timeout_s=config.nes_timeout_s)
@@ -125,9 +132,19 @@ class RewardService:
 
     def needs_training(self, task: str) -> bool:
         latest, count = self.latest_model(task), self.sketch_count(task)
-        if latest is None:
+        if latest is None or (self._encoder is not None and self.model_encoder(task, latest[0]) != self.encoder_sha256):
             return count >= self.config.min_sketches
         return count - latest[1] >= self.config.retrain_every
+
+    @property
+    def encoder_sha256(self) -> str:
+        """The sha256 of the encoder file the service's models read ("" without one)."""
+        return "" if self._encoder is None else self._encoder[0].image_encoder_sha256
+
+    def model_encoder(self, task: str, version: int) -> str:
+        """The sha256 of the encoder a recorded model version read, as its NES record says ("": none)."""
+        rows = self.nes.query("SELECT metrics_json FROM reward_models WHERE task = ? AND version = ?", [task, version]).rows
+        return str(json.loads(rows[0][0]).get("encoder_sha256", "")) if rows else ""
 
     def model_config(self, task: str) -> RewardModelConfig:
         """The task's reward network (`model_config_for_spec` of its first stored episode), asked of NES once
@@ -135,6 +152,10 @@ class RewardService:
         if task not in self.model_configs:
             start = first_episode_start(self.nes, task)
             config = model_config_for_spec(self.config.variant, start)
+            if self._encoder is not None:  # the cage's cameras through the frozen encoder
+                reading = self._encoder[0]
+                config = replace(config, image_encoder=reading.image_encoder,
+                                 image_encoder_sha256=reading.image_encoder_sha256)
             if start is None:
                 return config
             self.model_configs[task] = config
@@ -168,12 +189,15 @@ class RewardService:
         latest = self.latest_model(task)
         version = 1 if latest is None else latest[0] + 1
         constants = replace(PAPER_CONSTANTS, mu_s=self.config.mu_s, mu_r=self.config.mu_r)
+        weights = self._encoder[1] if model_config.image_encoder is not None else None
         model, report = train_reward_model(examples, model_config, self.config.train_steps, seed=self.config.seed + version,
-                                           train_config=TrainConfig(constants=constants))
+                                           train_config=TrainConfig(constants=constants), image_encoder=weights)
         save_reward_model(model, self.config.model_dir / task / f"v{version}")  # weights first, then the record
         metrics = {**report.to_json_dict(), "episodes": len({x.episode_id for x in examples}),
                    "wall_s": round(time.perf_counter() - began, 2), "variant": self.config.variant,
                    "train_steps": self.config.train_steps, "mu_s": self.config.mu_s, "mu_r": self.config.mu_r}
+        if model_config.image_encoder is not None:  # which encoder this version, and every annotation it makes, reads
+            metrics.update(encoder=str(self.config.encoder), encoder_sha256=model_config.image_encoder_sha256)
         self.nes.record(RewardModelRecord(task, version, len(examples), json.dumps(metrics, default=float),
                                           created_time_ns=time.time_ns()))
         self._models[(task, version)] = model

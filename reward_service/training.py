@@ -10,6 +10,11 @@ train/validation split is by episode, so no sketch of a validation episode is ev
 mini-batch draws `episodes_per_batch` examples and `frames_per_episode` frames of each, and the losses
 compare frames only within an example (intra-episode pairs). Weights are stored as safetensors (never
 pickle) with the config as JSON.
+
+A pixel model on a pre-trained vision encoder (`RewardModelConfig.image_encoder`) takes that encoder's
+weights (`train_reward_model(..., image_encoder=...)`, from `reward_service.vision.with_pretrained_encoder`);
+the encoder is frozen, so every training and validation frame is encoded once, and the steps train the head
+on those features.
 """
 
 from __future__ import annotations
@@ -30,7 +35,16 @@ import safetensors.torch
 import torch
 
 from reward_service.losses import PAPER_CONSTANTS, SketchLossConstants, sketch_loss
-from reward_service.networks import RewardModelConfig, RewardNet, build_reward_model, fit_input_normalization, predict_rewards
+from learner.pve.networks import ImageEncoder
+from reward_service.networks import (
+    IMAGE_FEATURES,
+    RewardModelConfig,
+    RewardNet,
+    build_reward_model,
+    encode_frames,
+    fit_input_normalization,
+    predict_rewards,
+)
 from wire.episode_file import EpisodeData
 
 log = logging.getLogger(__name__)
@@ -144,10 +158,13 @@ class TrainReport:
     best_step: int = 0
     best_val_loss: float = float("nan")
     wall_time_s: float = 0.0
+    encode_s: float | None = None  # a model on a frozen encoder: the seconds spent encoding every frame once
 
     def to_json_dict(self) -> dict:
         d = asdict(self)
         d["train_episode_ids"], d["val_episode_ids"] = len(self.train_episode_ids), len(self.val_episode_ids)
+        if self.encode_s is None:  # the models without one report as before
+            del d["encode_s"]
         return d
 
 
@@ -200,25 +217,38 @@ def train_reward_model(
     steps: int,
     seed: int = 0,
     train_config: TrainConfig = TrainConfig(),
+    image_encoder: ImageEncoder | None = None,
 ) -> tuple[RewardNet, TrainReport]:
     """Train a reward model on sketched episodes: returns (model in eval mode, report).
 
     The validation split is by episode (seeded by `seed`); the validation loss is logged every
-    `train_config.eval_every` steps and at the end.
+    `train_config.eval_every` steps and at the end. `image_encoder`: the weights of the pre-trained encoder
+    that a config with `image_encoder` reads (and only such a config takes them), copied in and frozen.
     """
     began = time.perf_counter()
     torch.manual_seed(seed)
+    if config.image_encoder is not None and image_encoder is None:
+        raise ValueError("the config reads a pre-trained image encoder: training needs its weights (image_encoder=)")
+    if config.image_encoder is None and image_encoder is not None:
+        raise ValueError("image encoder weights given, but the config reads no pre-trained image encoder")
     all_examples = [as_example(x) for x in examples]
     train_ids, val_ids = split_by_episode((x.episode_id for x in all_examples), train_config.val_fraction, seed)
     train_set, val_ids_set = set(train_ids), set(val_ids)
     train_examples = [x for x in all_examples if x.episode_id in train_set]
     val_examples = [x for x in all_examples if x.episode_id in val_ids_set]
-    keys = config.input_keys
     model = build_reward_model(config)
-    fit_input_normalization(model, _unique_vectors(train_examples, keys, config.vector_keys))
-    optimizer = torch.optim.AdamW(model.parameters(), lr=train_config.learning_rate, weight_decay=train_config.weight_decay)
-    batcher = SketchBatcher(train_examples, keys, train_config.episodes_per_batch, train_config.frames_per_episode, seed)
     report = TrainReport(steps, train_ids, val_ids, len(train_examples), len(val_examples))
+    keys = config.input_keys
+    if image_encoder is not None:
+        model.image_encoder.load_state_dict(image_encoder.state_dict())
+        encoding = time.perf_counter()
+        train_examples, val_examples = _encoded(model, train_examples), _encoded(model, val_examples)
+        report.encode_s = time.perf_counter() - encoding
+        keys = (IMAGE_FEATURES, *config.vector_keys)
+    fit_input_normalization(model, _unique_vectors(train_examples, keys, config.vector_keys))
+    trainable = [p for p in model.parameters() if p.requires_grad]  # not a frozen encoder's
+    optimizer = torch.optim.AdamW(trainable, lr=train_config.learning_rate, weight_decay=train_config.weight_decay)
+    batcher = SketchBatcher(train_examples, keys, train_config.episodes_per_batch, train_config.frames_per_episode, seed)
     best_state, running = None, []
     for step in range(1, steps + 1):
         model.train()
@@ -244,6 +274,18 @@ def train_reward_model(
     model.eval()
     report.wall_time_s = time.perf_counter() - began
     return model, report
+
+
+def _encoded(model: RewardNet, examples: Sequence[RewardExample]) -> list[RewardExample]:
+    """The examples with their frames replaced by the frozen encoder's features (`encode_frames`), each episode
+    encoded once however many annotators sketched it."""
+    encoded: dict[str, dict[str, np.ndarray]] = {}
+    out = []
+    for ex in examples:
+        if ex.episode_id not in encoded:
+            encoded[ex.episode_id] = encode_frames(model, ex.observations)
+        out.append(RewardExample(ex.episode_id, encoded[ex.episode_id], ex.sketch, ex.annotator))
+    return out
 
 
 def _unique_vectors(examples: Sequence[RewardExample], keys: tuple[str, ...],

@@ -119,6 +119,9 @@ def test_actors_import_of_the_learner_only_its_network_definitions():
 
 
 def test_the_reward_service_shares_only_the_encoder_with_the_learner():
-    bad = offending(("reward_service",), lambda m: m.startswith("learner")
-                    and not m.startswith(("learner.encoders", "learner.d4pg.config")))
+    """The paper's image encoder and the agent's config checks, and SAC-PVE's pre-trained encoder: its network,
+    its config and its loader (the pixel reward model on it, `reward_service.vision`); no other learner code."""
+    shared = ("learner.encoders", "learner.d4pg.config", "learner.pve.config", "learner.pve.networks",
+              "learner.pve.training.load_pretrained_encoder", "learner.pve.training.EncoderRefused")
+    bad = offending(("reward_service",), lambda m: m.startswith("learner") and not m.startswith(shared))
     assert bad == []

@@ -131,6 +131,30 @@ def check_camera_encoder(cameras: tuple[str, ...], resnet_channels: tuple[int, .
         raise ValueError(f"unknown cameras {sorted(unknown)}; the cage has {CAMERA_NAMES}")
     if not resnet_channels or min(resnet_channels) < 1:
         raise ValueError("resnet_channels must be positive and non-empty")
+
+
+def check_image_encoder(encoder: EncoderConfig | Mapping | None, sha256: str, variant: str,
+                        cameras: tuple[str, ...]) -> EncoderConfig | None:
+    """A pixel network's pre-trained vision encoder (SAC-PVE's, read frozen: the D4PG agent's and the reward
+    model's `image_encoder` and `image_encoder_sha256`): its config, as given or from the JSON of a config
+    (weights' metadata, checkpoints). ValueError: a sha256 without an encoder, not an encoder's config, not the
+    pixel `variant`, `cameras` the encoder was not trained on, a sha256 that is not 64 lowercase hex digits."""
+    if isinstance(encoder, Mapping):
+        encoder = EncoderConfig.from_json_dict(encoder)
+    if encoder is None:
+        if sha256:
+            raise ValueError("image_encoder_sha256 names an image_encoder, and there is none")
+        return None
+    if not isinstance(encoder, EncoderConfig):
+        raise ValueError(f"image_encoder must be an encoder's config, got {type(encoder).__name__}")
+    if variant != "pixel":
+        raise ValueError("image_encoder reads cameras: it is the pixel variant's")
+    foreign = [c for c in cameras if c not in encoder.cameras]
+    if foreign:
+        raise ValueError(f"the image encoder was trained on {', '.join(encoder.cameras)}, not on {', '.join(foreign)}")
+    if not isinstance(sha256, str) or not re.fullmatch(r"[0-9a-f]{64}", sha256):
+        raise ValueError(f"image_encoder_sha256 must be 64 lowercase hex digits, got {sha256!r}"[:200])
+    return encoder
 """TD losses of the non-distributional (scalar) critic ablation."""
 
 
@@ -321,23 +345,8 @@ class AgentConfig:
             raise ValueError(f"logit_noise must be in [0, 10), got {self.logit_noise}")
 
     def _check_image_encoder(self) -> None:
-        encoder = self.image_encoder
-        if isinstance(encoder, Mapping):  # as the JSON of a config (weights' metadata, checkpoints) carries it
-            encoder = EncoderConfig.from_json_dict(encoder)
-            object.__setattr__(self, "image_encoder", encoder)
-        if encoder is None:
-            if self.image_encoder_sha256:
-                raise ValueError("image_encoder_sha256 names an image_encoder, and there is none")
-            return
-        if not isinstance(encoder, EncoderConfig):
-            raise ValueError(f"image_encoder must be an encoder's config, got {type(encoder).__name__}")
-        if self.variant != "pixel":
-            raise ValueError("image_encoder reads cameras: it is the pixel variant's")
-        foreign = [c for c in self.cameras if c not in encoder.cameras]
-        if foreign:
-            raise ValueError(f"the image encoder was trained on {', '.join(encoder.cameras)}, not on {', '.join(foreign)}")
-        if not isinstance(self.image_encoder_sha256, str) or not re.fullmatch(r"[0-9a-f]{64}", self.image_encoder_sha256):
-            raise ValueError(f"image_encoder_sha256 must be 64 lowercase hex digits, got {self.image_encoder_sha256!r}"[:200])
+        encoder = check_image_encoder(self.image_encoder, self.image_encoder_sha256, self.variant, self.cameras)
+        object.__setattr__(self, "image_encoder", encoder)
 
     @property
     def state_dim(self) -> int:
