@@ -189,7 +189,7 @@ def test_teleop_episodes_are_demonstrations_driven_by_the_keys(cluster):
         p.expect(re.compile(rb"keys: w/s"), 30)  # the help line comes first
         keys = {(0, 0): "h", (0, 3): "w", (0, 4): "r", (0, 5): "ww", (0, 6): "\x1b[A", (0, 7): " ", (0, 8): "]w",
                 (0, 9): "t", (0, 10): "g", (0, 11): "W"}
-        ends = p.drive(keys, episodes=1)
+        p.drive(keys, episodes=1)
         assert p.wait() == 0, p.log()[-2000:]
         assert termios.tcgetattr(p.slave) == p.tty_before, "terminal not restored"
     finally:
