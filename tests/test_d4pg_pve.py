@@ -10,19 +10,17 @@ import numpy as np
 import pytest
 import torch
 
-from actors.cage import CageEnv
 from learner.d4pg.config import AgentConfig
 from learner.d4pg.learning import D4PGLearner
 from learner.d4pg.networks import IMAGE_FEATURES
 from learner.d4pg.service import LearnerConfig
 from learner.d4pg.vision import EncoderRefused, with_pretrained_encoder
 from learner.d4pg.weights import policy_from_safetensors, policy_to_safetensors
-from learner.pve.config import EncoderConfig
 from learner.pve.networks import PveModel
 from learner.pve.training import WEIGHTS_FILE, file_sha256, save_encoder
 from wire.bus import BusConfig
+from tests.pve_fixtures import TINY_ENCODER, cage_frames
 
-TINY_ENCODER = EncoderConfig(image_size=16, channels=(4, 8), feature_dim=8, regression_dim=5, regression_hidden=16)
 TINY_AGENT = dict(variant="pixel", embed_dim=8, torso_dim=16, core_dim=16, num_atoms=11, v_max=10.0, n_step=2,
                   sequence_length=5, recurrent=False)
 
@@ -35,13 +33,7 @@ def encoder_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def frames() -> dict[str, np.ndarray]:
-    """Six steps of the cage's front_left and wrist frames, (6, H, W, 3) uint8 each, and proprio (6, 24)."""
-    env = CageEnv("reach", cameras=("front_left", "wrist"))
-    try:
-        steps = [env.reset(seed=2)[0]] + [env.step(env.action_space.sample())[0] for _ in range(5)]
-    finally:
-        env.close()
-    return {k: np.stack([s[k] for s in steps]) for k in ("front_left", "wrist", "proprio")}
+    return cage_frames()
 
 
 def _batch(frames: dict, b: int = 2) -> dict:

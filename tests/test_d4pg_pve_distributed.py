@@ -21,18 +21,16 @@ from deploy import cli
 from learner.d4pg.config import AgentConfig
 from learner.d4pg.service import CheckpointMismatch, LearnerConfig, LearnerService
 from learner.d4pg.vision import encoder_agent
-from learner.pve.config import EncoderConfig
-from learner.pve.networks import PveModel
-from learner.pve.training import WEIGHTS_FILE, file_sha256, save_encoder
+from learner.pve.training import WEIGHTS_FILE, file_sha256
 from tests.cluster import Cluster, wait_for
 from tests.inprocess import running_storage
+from tests.pve_fixtures import random_encoder
 from tests.test_nes_processes import wait_exit, wait_ready
 from wire import codec
 from wire.bus import declare_data_publisher
 from wire.keys import Keys
 from wire.messages import PolicyWeights
 
-TINY_ENCODER = EncoderConfig(image_size=16, channels=(4, 8), feature_dim=8, regression_dim=5, regression_hidden=16)
 CAMERAS = ("front_left", "wrist")
 TINY = AgentConfig(recurrent=False, batch_size=4, sequence_length=6, n_step=2, embed_dim=8, torso_dim=16, core_dim=16,
                    num_atoms=11, v_max=10.0, actor_lr=3e-3, critic_lr=3e-3, target_update_period=5, discount=0.5)
@@ -43,8 +41,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
 
 def _encoder(directory, seed: int):
-    torch.manual_seed(seed)
-    return save_encoder(PveModel(TINY_ENCODER).eval(), directory, {"note": f"random init, seed {seed}"})
+    return random_encoder(directory, seed)
 
 
 @pytest.fixture(scope="module")

@@ -24,18 +24,15 @@ from learner.online.loop import _episode
 from learner.online.networks import actor_from_safetensors
 from learner.online.sac import OnlineLearner
 from learner.online.service import OnlineLearnerService, OnlineServiceConfig, episode_transitions, spec_problems
-from learner.pve.config import EncoderConfig
-from learner.pve.networks import PveModel
-from learner.pve.training import save_encoder
 from tests.cluster import Cluster, wait_for
 from tests.inprocess import running_storage
+from tests.pve_fixtures import random_encoder
 from tests.test_nes_processes import wait_exit, wait_ready
 from wire.episode_file import read_episode_file, write_episode_file
 from wire.keys import Keys
 from wire.messages import EpisodeEnd, EpisodeStart, PolicyWeights, StepBatch
 from wire.policy_weights import WeightsError
 
-TINY_ENCODER = EncoderConfig(image_size=16, channels=(4, 8), feature_dim=8, regression_dim=5, regression_hidden=16)
 CAMERAS = ("front_left", "wrist")
 MAX = 64 << 20
 
@@ -44,8 +41,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
 
 def _encoder(directory, seed: int):
-    torch.manual_seed(seed)
-    return save_encoder(PveModel(TINY_ENCODER).eval(), directory, {"note": f"random init, seed {seed}"})
+    return random_encoder(directory, seed)
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 import torch
 
-from actors.cage import CageEnv
 from deploy import cli
 from learner.pve.config import EncoderConfig
 from learner.pve.networks import PveModel
@@ -33,10 +32,10 @@ from reward_service.vision import EncoderRefused, with_pretrained_encoder
 from tests.inprocess import running_storage
 from wire.keys import Keys
 from wire.nes import NesClient
+from tests.pve_fixtures import TINY_ENCODER, cage_frames
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
-TINY_ENCODER = EncoderConfig(image_size=16, channels=(4, 8), feature_dim=8, regression_dim=5, regression_hidden=16)
 TINY_PIXEL = RewardModelConfig(variant="pixel", embed_dim=16, hidden=(32,))
 
 
@@ -52,13 +51,7 @@ def encoder_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def frames() -> dict[str, np.ndarray]:
-    """Six steps of the cage's front_left and wrist frames, (6, H, W, 3) uint8 each, and proprio (6, 24)."""
-    env = CageEnv("reach", cameras=("front_left", "wrist"))
-    try:
-        steps = [env.reset(seed=2)[0]] + [env.step(env.action_space.sample())[0] for _ in range(5)]
-    finally:
-        env.close()
-    return {k: np.stack([s[k] for s in steps]) for k in ("front_left", "wrist", "proprio")}
+    return cage_frames()
 
 
 def test_reward_pve_model_reads_the_frozen_encoders_features(encoder_dir, frames):
