@@ -4,6 +4,7 @@ path (`learner.pve.training.save_encoder`), and a few real cage frames of two ca
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from actors.cage import CageEnv
@@ -18,6 +19,13 @@ def random_encoder(directory, seed: int = 0, config: EncoderConfig = TINY_ENCODE
     """A randomly initialised encoder (seeded) saved as the next version under `directory`; its folder."""
     torch.manual_seed(seed)
     return save_encoder(PveModel(config).eval(), directory, {"note": f"random init, seed {seed}"})
+
+
+@pytest.fixture(scope="module")
+def encoders(tmp_path_factory):
+    """Two tiny random encoders (front_left, wrist) saved by the real save path: v1 (seed 0) and v2 (seed 1)."""
+    out = tmp_path_factory.mktemp("encoders")
+    return random_encoder(out, 0), random_encoder(out, 1)
 
 
 def cage_frames() -> dict[str, np.ndarray]:

@@ -24,7 +24,7 @@ from learner.d4pg.vision import encoder_agent
 from learner.pve.training import WEIGHTS_FILE, file_sha256
 from tests.cluster import Cluster, wait_for
 from tests.inprocess import running_storage
-from tests.pve_fixtures import random_encoder
+from tests.pve_fixtures import encoders  # noqa: F401 (a fixture)
 from tests.test_nes_processes import wait_exit, wait_ready
 from wire import codec
 from wire.bus import declare_data_publisher
@@ -38,17 +38,6 @@ TINY = AgentConfig(recurrent=False, batch_size=4, sequence_length=6, n_step=2, e
 falls from ~2.39 (near uniform, ln 11 = 2.40) to ~0.2-1.1 in 40 updates on reach's stored rewards (measured)."""
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
-
-
-def _encoder(directory, seed: int):
-    return random_encoder(directory, seed)
-
-
-@pytest.fixture(scope="module")
-def encoders(tmp_path_factory):
-    """Two tiny randomly initialised encoders (front_left, wrist) saved by the real save path: v1 and v2."""
-    out = tmp_path_factory.mktemp("encoders")
-    return _encoder(out, 0), _encoder(out, 1)
 
 
 def _service(storage, encoder_dir, ckpt, **overrides) -> LearnerService:

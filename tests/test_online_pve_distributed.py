@@ -26,7 +26,7 @@ from learner.online.sac import OnlineLearner
 from learner.online.service import OnlineLearnerService, OnlineServiceConfig, episode_transitions, spec_problems
 from tests.cluster import Cluster, wait_for
 from tests.inprocess import running_storage
-from tests.pve_fixtures import random_encoder
+from tests.pve_fixtures import encoders  # noqa: F401 (a fixture)
 from tests.test_nes_processes import wait_exit, wait_ready
 from wire.episode_file import read_episode_file, write_episode_file
 from wire.keys import Keys
@@ -38,17 +38,6 @@ MAX = 64 << 20
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
-
-
-def _encoder(directory, seed: int):
-    return random_encoder(directory, seed)
-
-
-@pytest.fixture(scope="module")
-def encoders(tmp_path_factory):
-    """Two tiny randomly initialised encoders (front_left, wrist) saved by the real save path: v1 and v2."""
-    out = tmp_path_factory.mktemp("encoders")
-    return _encoder(out, 0), _encoder(out, 1)
 
 
 def _learner(encoder_dir, method: str = "sac-stir2"):
