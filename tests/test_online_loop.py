@@ -47,6 +47,28 @@ def test_r2_loop_relabels_demos_and_successes_and_keeps_the_demo_share():
     assert [h.updates for h in summary.history] == sorted(h.updates for h in summary.history)
 
 
+def test_records_carry_the_q_filter_pass_rate_sail_correction_and_over_estimation():
+    loop = OnlineLoop(method_config("sac-stir2", num_initial_demos=3, **TINY), cage_task("reach"))
+    seen = []
+    original = loop.learner.q_values
+    loop.learner.q_values = lambda f, a: seen.append((f.copy(), a.copy())) or original(f, a)
+    summary = loop.run(total_updates=80)
+    after = [h for h in summary.history if h.updates > 0]
+    assert after and all(h.q_target is not None and h.sail_correction is not None for h in after)
+    passes = [h.bc_filter_pass for h in after if h.bc_filter_pass is not None]
+    assert passes and all(0.0 <= p <= 1.0 for p in passes)
+    # every recorded episode's Q is the critic's on its own steps (T states, T actions), G_t its env rewards
+    assert len(seen) == len(after)
+    for (feats, actions), h in zip(seen, after):
+        assert len(feats) == len(actions) == h.steps and h.q_episode is not None
+        g = 100.0 * 0.99 ** np.arange(h.steps)[::-1] if h.success else np.zeros(h.steps)
+        assert h.return_episode == pytest.approx(float(g.mean()), rel=1e-5)
+    # without BC's filter there is no pass rate; without SAIL no correction
+    demo = OnlineLoop(method_config("sac-demo", num_initial_demos=3, **TINY), cage_task("reach")).run(total_updates=30)
+    assert all(h.bc_filter_pass is None and h.sail_correction is None for h in demo.history)
+    assert any(h.q_episode is not None for h in demo.history)
+
+
 def test_no_demonstrations_experiment_never_adds_any():
     loop = OnlineLoop(method_config("sac-r2", num_initial_demos=0, **TINY), cage_task("reach"))
     summary = loop.run(total_updates=30)

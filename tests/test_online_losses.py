@@ -53,6 +53,26 @@ def test_bc_loss_q_filtered_over_demonstrations():
     assert pi.grad.tolist() == [[-1.0, 0.0], [0.0, 0.0], [0.0, 0.0]]
 
 
+def test_bc_loss_summed_over_demonstrations_as_eq_5_3_reads():
+    pi = T([[0.0, 0.0], [1.0, 1.0], [0.5, 0.0]])
+    demo = T([[1.0, 0.0], [0.0, 3.0], [0.5, 1.0]])
+    is_demo = T([True, True, False])
+    # squared distances 1 and 5 over the two demonstrations; row 2 is no demo
+    assert float(L.bc_loss(pi, demo, is_demo, reduction="sum")) == pytest.approx(6.0)
+    assert float(L.bc_loss(pi, demo, is_demo, reduction="mean")) == pytest.approx(3.0)
+    assert float(L.bc_loss(pi, demo, is_demo, T([2.0, 0.0, 5.0]), T([1.0, 1.0, 0.0]), reduction="sum")) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="reduction"):
+        L.bc_loss(pi, demo, is_demo, reduction="max")
+
+
+def test_bc_reduction_config_refused_unless_known_and_left_out_of_json_at_its_default():
+    assert method_config("sac-stir2").bc_reduction == "mean"
+    assert "bc_reduction" not in method_config("sac-stir2").to_json_dict()  # configs before the field read as before
+    assert method_config("sac-stir2", bc_reduction="sum").to_json_dict()["bc_reduction"] == "sum"
+    with pytest.raises(ValueError, match="bc_reduction"):
+        method_config("sac-stir2", bc_reduction="median")
+
+
 def test_actor_losses():
     # SAC: mean(0.5 * 0 - min(1, 2), 0.5 * 1 - min(3, 2)) = mean(-1, -1.5)
     assert float(L.sac_actor_loss(T([1.0, 3.0]), T([2.0, 2.0]), T([0.0, 1.0]), 0.5)) == pytest.approx(-1.25)

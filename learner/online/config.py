@@ -29,6 +29,9 @@ DEMO_BUFFERS = ("shared", "separate")
 DEFAULT_PIXEL_CAMERAS = ("front_left", "wrist")
 """The end-to-end pixel agent's cameras unless told: the vision encoder's (`EncoderConfig().cameras`)."""
 PIXEL_FIELDS = ("pixels", "pixel_cameras", "pixel_image_size", "pixel_channels", "pixel_feature_dim")
+OPTIONAL_FIELDS = {"bc_reduction": "mean"}
+"""Fields written by `to_json_dict` only when they differ from these defaults, so that configs (and checkpoints'
+identities) made before the field existed read exactly as before."""
 MAX_PIXEL_REPLAY_BYTES = 32 * 2**30
 """The most the pixel replay's frames may take (allocated at the start, filled as transitions arrive)."""
 PIXEL_REPLAY_CAPACITY = 100_000
@@ -113,6 +116,9 @@ class OnlineConfig:
     """lambda_BC: L_actor = L + lambda_BC L_BC over the batch's demonstrations (paper: 2 when on)."""
     bc_q_filter: bool = True
     """Keep a demo's BC term only where Q(s, a_demo) > Q(s, pi(s)) (thesis eq. 5.3; sacr2 dropped it)."""
+    bc_reduction: str = "mean"
+    """How the BC term adds up the batch's demonstrations: "mean" over them (ours, as before) or "sum" (eq. 5.3
+    read literally: a sum over the demonstrations, 6-10x stronger at batch 64 with 10% demonstrations)."""
     sail_weight: float = 0.0
     """lambda_SAIL of r~ = r + lambda (max(G_t, Q'(s, a)) - V(s)) (paper: 0.9 when on, 0 off)."""
 
@@ -202,6 +208,8 @@ class OnlineConfig:
             raise ValueError(f"is_exponent_start must be in [0, 1], got {self.is_exponent_start}")
         if not 0.0 < self.target_smoothing <= 1.0:
             raise ValueError(f"target_smoothing must be in (0, 1], got {self.target_smoothing}")
+        if self.bc_reduction not in ("mean", "sum"):
+            raise ValueError(f"bc_reduction must be 'mean' or 'sum', got {self.bc_reduction!r}")
         if self.r2_bonus is not None and not (math.isfinite(self.r2_bonus) and self.r2_bonus >= 0):
             raise ValueError(f"r2_bonus must be None or >= 0, got {self.r2_bonus}")
         if not self.hidden_dims or min(self.hidden_dims) < 1:
@@ -274,6 +282,7 @@ class OnlineConfig:
         """Every field; the pixel agent's only when `pixels` is on, so a state or SAC-PVE config reads exactly as
         before they existed (its checkpoints' identity too)."""
         d = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        d = {k: v for k, v in d.items() if OPTIONAL_FIELDS.get(k, object()) != v}
         return d if self.pixels else {k: v for k, v in d.items() if k not in PIXEL_FIELDS}
 
 

@@ -74,17 +74,24 @@ def value_loss(value: torch.Tensor, q1: torch.Tensor, q2: torch.Tensor, log_prob
 
 
 def bc_loss(policy_actions: torch.Tensor, demo_actions: torch.Tensor, is_demo: torch.Tensor,
-            q_demo: torch.Tensor | None = None, q_policy: torch.Tensor | None = None) -> torch.Tensor:
+            q_demo: torch.Tensor | None = None, q_policy: torch.Tensor | None = None,
+            reduction: str = "mean") -> torch.Tensor:
     """Q-filtered behaviour cloning (Nair et al. 2018; thesis eq. 5.3) over the batch's demonstrations.
 
     policy_actions, demo_actions (B, A); is_demo (B,) bool; q_demo = Q(s, a_demo), q_policy =
-    Q(s, pi(s)) (B,) or both None for no filter. Mean over demonstrations of the squared distance
-    where the filter holds; 0 when the batch holds no demonstration."""
+    Q(s, pi(s)) (B,) or both None for no filter. The squared distance where the filter holds, averaged
+    over the demonstrations (`reduction` "mean") or summed (eq. 5.3's sum, "sum"); 0 when the batch
+    holds no demonstration."""
     keep = is_demo.to(policy_actions.dtype)
     if q_demo is not None and q_policy is not None:
         keep = keep * (q_demo > q_policy).to(policy_actions.dtype).detach()
     squared = (policy_actions - demo_actions.detach()).pow(2).sum(dim=-1)
-    return (keep * squared).sum() / is_demo.to(policy_actions.dtype).sum().clamp(min=1.0)
+    total = (keep * squared).sum()
+    if reduction == "sum":
+        return total
+    if reduction != "mean":
+        raise ValueError(f"reduction must be 'mean' or 'sum', got {reduction!r}")
+    return total / is_demo.to(policy_actions.dtype).sum().clamp(min=1.0)
 
 
 def l2_penalty(*modules: nn.Module) -> torch.Tensor:

@@ -183,6 +183,16 @@ class OnlineLearner:
             tensors.update({f"encoder.{k}": v for k, v in features.encoder.state_dict().items()})
         return actor_to_safetensors(self.actor_config(features), tensors)
 
+    @torch.no_grad()
+    def q_values(self, features: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """The critic's Q(s_t, a_t) (T,) of an episode's features (T, D) and actions (T, A): SAC's smaller twin, as
+        its targets take them; DDPG's one critic. For the over-estimation against the Monte-Carlo return."""
+        obs = self._norm(features)
+        action = torch.as_tensor(actions, dtype=torch.float32)
+        if self.sac:
+            return torch.minimum(*(q(obs, action) for q in self.critics)).numpy()
+        return self.critics[0](obs, action).numpy()
+
     # --- learning -------------------------------------------------------------------------------
 
     def _inputs(self, sample: Sample, use_n: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -228,6 +238,7 @@ class OnlineLearner:
             reward, n_reward = t(sample.reward), t(sample.n_reward)
             if c.sail_weight > 0:
                 correction = self._sail_correction(obs, action, t(sample.return_to_go))
+                sail_correction = float(correction.mean())
                 reward, n_reward = reward + correction, n_reward + correction
             b = len(obs)
             target_1 = L.td_target(reward, t(sample.discount), boot[:b])
@@ -247,7 +258,7 @@ class OnlineLearner:
         # alone (on state a no-op). The critics only pass the gradient on to the actions:
         # gradients for their own parameters would be discarded by the next critic step's zero_grad, so
         # none are computed (a third of the critics' backward work in this step)
-        metrics: dict = {}
+        metrics: dict = {} if c.sail_weight <= 0 else {"sail_correction": sail_correction}
         alpha = self.alpha
         obs = obs.detach()
         for p in self._critic_params:
@@ -270,7 +281,10 @@ class OnlineLearner:
                                   else self.critics[0](obs, action))
                         q_policy = (torch.minimum(*(q(obs, policy_action) for q in self.critics)) if self.sac
                                     else self.critics[0](obs, policy_action))
-                bc = L.bc_loss(policy_action, action, is_demo, q_demo, q_policy)
+                bc = L.bc_loss(policy_action, action, is_demo, q_demo, q_policy, c.bc_reduction)
+                metrics["bc_demos"] = int(is_demo.sum())
+                if q_demo is not None:  # how many of them the Q-filter lets through (the review: 0-17% after 500 updates)
+                    metrics["bc_passed"] = int((is_demo & (q_demo > q_policy)).sum())
             actor_total = actor_loss + c.bc_weight * bc if c.bc_weight > 0 else actor_loss
             self.actor_opt.zero_grad()
             actor_total.backward()

@@ -47,6 +47,19 @@ class EpisodeRecord:
     """The critic loss of the last update before this episode was recorded (None before any update)."""
     actor_loss: float | None = None
     """The actor loss of that update (SAC's or DDPG's term, without BC and L2, as `OnlineLearner.update` reports it)."""
+    q_target: float | None = None
+    """Mean 1-step Q target of the updates since the previous record (None before any update)."""
+    bc_filter_pass: float | None = None
+    """Share of the batches' demonstrations the BC Q-filter let through over those updates (None: no BC or no filter)."""
+    sail_correction: float | None = None
+    """Mean SAIL correction lambda (max(G, Q') - V) added to the batches' rewards over those updates (None: no SAIL)."""
+    q_episode: float | None = None
+    """Mean over this episode's steps of the critic's Q(s_t, a_t) (SAC: the smaller twin), from the critic that was
+    current when it was collected (None before any update, and for the end-to-end pixel agent)."""
+    return_episode: float | None = None
+    """Mean over its steps of the Monte-Carlo return G_t = sum_k gamma^k r_{t+k} of the env's rewards to the episode's
+    end (without R2's bonus or SAIL's correction); q_episode - return_episode is the critic's over-estimation. A
+    time-limit cut counts nothing after it, so on failed episodes G_t is a lower bound."""
 
 
 @dataclass
@@ -83,6 +96,9 @@ class OnlineTrainer:
         self.summary = RunSummary()
         self.last_losses: tuple[float, float] | None = None
         """(critic, actor) loss of the latest update, for the history."""
+        self._since_record = collections.Counter()
+        """Sums over the updates since the last record: Q targets, BC demonstrations and passes, SAIL corrections."""
+        self._last_agent_episode: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     # --- data -----------------------------------------------------------------------------------
 
@@ -115,6 +131,7 @@ class OnlineTrainer:
     def add_agent_episode(self, feats, actions, rewards, terminated: bool, success: bool, frames=None) -> None:
         """An agent episode into the buffer, relabelled in hindsight by R2 if it succeeded."""
         relabel = success and self.config.r2_relabel_online
+        self._last_agent_episode = (np.asarray(feats)[: len(actions)], np.asarray(actions), np.asarray(rewards))
         self.agent_buffer.add_episode(feats, actions, rewards, terminated, self._bonuses(len(actions), relabel),
                                       frames=frames)
         self.summary.env_steps += len(actions)
@@ -126,9 +143,36 @@ class OnlineTrainer:
             episode=len(self.summary.history), updates=self.summary.updates, env_steps=self.summary.env_steps,
             steps=steps, success=success, success_rate=rolling_success(self.successes, self.config.success_window),
             bonus=float(self.schedule.bonus), wall_s=wall_s,
-            **(dict(zip(("critic_loss", "actor_loss"), self.last_losses)) if self.last_losses else {}))
+            **(dict(zip(("critic_loss", "actor_loss"), self.last_losses)) if self.last_losses else {}),
+            **self._update_statistics(), **self._value_gap())
         self.summary.history.append(record)
         return record
+
+    def _update_statistics(self) -> dict:
+        """The record's means over the updates since the previous record, then start counting afresh."""
+        n, out = self._since_record, {}
+        if n["updates"]:
+            out["q_target"] = n["q_target"] / n["updates"]
+            if n["sail_updates"]:
+                out["sail_correction"] = n["sail_correction"] / n["sail_updates"]
+        if n["bc_demos"] and n["bc_filtered"]:
+            out["bc_filter_pass"] = n["bc_passed"] / n["bc_demos"]
+        self._since_record = collections.Counter()
+        return out
+
+    def _value_gap(self) -> dict:
+        """q_episode and return_episode of the agent episode added last (see EpisodeRecord)."""
+        if self._last_agent_episode is None or self.summary.updates == 0 or self.config.pixels:
+            return {}
+        feats, actions, rewards = self._last_agent_episode
+        self._last_agent_episode = None
+        returns = np.zeros(len(rewards), np.float64)
+        running = 0.0
+        for t in range(len(rewards) - 1, -1, -1):
+            running = float(rewards[t]) + self.config.discount * running
+            returns[t] = running
+        q = self.learner.q_values(feats, actions)
+        return {"q_episode": float(np.mean(q)), "return_episode": float(returns.mean())}
 
     def feature_statistics(self) -> tuple[np.ndarray, np.ndarray]:
         """Mean and std of every stored observation (both buffers)."""
@@ -174,4 +218,14 @@ class OnlineTrainer:
             start += n
         self.summary.updates += 1
         self.last_losses = (metrics["critic_loss"], metrics["actor_loss"])
+        n = self._since_record
+        n["updates"] += 1
+        n["q_target"] += metrics["q_mean"]
+        if "sail_correction" in metrics:
+            n["sail_updates"] += 1
+            n["sail_correction"] += metrics["sail_correction"]
+        if "bc_passed" in metrics:
+            n["bc_filtered"] += 1
+            n["bc_demos"] += metrics["bc_demos"]
+            n["bc_passed"] += metrics["bc_passed"]
         return metrics
