@@ -145,3 +145,45 @@ def test_online_curves_figure_one_line_per_method_and_the_threshold():
     assert [t.get_text() for t in ax.get_legend().get_texts()] == [
         "SAC-fD (3 seeds)", "SAC-R2, no demonstrations (1 seed)", "90% success"]
     assert [t for t in ax.get_xticks() if 0 <= t <= 12000] == [0, 5000, 10000]
+
+
+def test_table_records_round_trip_and_the_table_is_made_from_them_alone(tmp_path):
+    from learner.experiments.online import (generated_tables, markdown_table, per_run_table, records_json,
+                                            results_from_records, summarise, table_records)
+
+    def run(task, method, seed, rates):
+        hist = [{"episode": i, "updates": 100 * i, "env_steps": 10 * i, "success": r > 0.5, "success_rate": r}
+                for i, r in enumerate(rates)]
+        return {"task": task, "method": method, "seed": seed, "summary": {"history": hist, "updates": 100 * len(rates),
+                "env_steps": 10 * len(rates), "wall_s": 2.0, "demo_episodes": 3, "updates_per_s": 50.0}, "cpu_s": 1.5}
+
+    results = summarise([run("reach", "sac-fd", 1, [0.0, 0.95]), run("reach", "sac-fd", 0, [0.0, 0.5]),
+                         run("push_button", "sac-stir2", 0, [0.1, 0.2])], min_episodes=1)
+    records = table_records(results)
+    assert [(r["task"], r["method"], r["seed"]) for r in records] == [
+        ("push_button", "sac-stir2", 0), ("reach", "sac-fd", 0), ("reach", "sac-fd", 1)]
+    assert records[2]["final"] == 0.95 and records[2]["updates_to_90"] == 100 and records[1]["updates_to_90"] is None
+    assert {"task", "method", "seed", "updates", "env_steps", "final", "best", "updates_to_90"} <= set(records[0])
+    back = json.loads(records_json(records))
+    assert back == records
+    again = results_from_records(back)
+    assert generated_tables(back) == markdown_table(results) + "\n\n" + per_run_table(results) + "\n"
+    assert again["reach"]["sac-fd"]["final_success_rate_mean"] == pytest.approx(0.725)
+
+
+def test_online_table_cli_prints_the_tables_and_refuses_what_is_not_records(tmp_path, capsys):
+    from learner.experiments.online import generated_tables
+    from deploy.cli import main as flywheel
+
+    good = tmp_path / "t.json"
+    records = [{"task": "reach", "method": "sac-fd", "seed": 0, "updates": 200, "env_steps": 20, "final": 0.9,
+                "best": 0.9, "updates_to_90": 100, "episodes": 2, "successes": 1, "demo_episodes": 3, "wall_s": 2.0,
+                "cpu_s": 1.0, "partial": False, "curve": [[0, 0.0], [100, 0.9]]}]
+    good.write_text(json.dumps(records))
+    assert flywheel(["online", "table", str(good)]) == 0
+    assert capsys.readouterr().out == generated_tables(records)
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"reach": {}}))
+    assert flywheel(["online", "table", str(bad)]) != 0
+    assert "expected a list of run records" in capsys.readouterr().err
+    assert flywheel(["online", "table", str(tmp_path / "none.json")]) != 0

@@ -266,9 +266,50 @@ def per_run_table(results: dict) -> str:
     return "\n".join(lines)
 
 
+RECORD_KEYS = {  # a record's key: its seed entry's key (seed_entry)
+    "seed": "seed", "updates": "updates", "env_steps": "env_steps", "final": "final_success_rate",
+    "best": "best_success_rate", "updates_to_90": "updates_to_90", "env_steps_to_90": "env_steps_to_90",
+    "episodes": "episodes", "successes": "successes", "demo_episodes": "demo_episodes", "wall_s": "wall_s",
+    "cpu_s": "cpu_s", "updates_per_s": "updates_per_s", "partial": "partial", "curve": "curve"}
+
+
+def table_records(results: dict) -> list[dict]:
+    """results.json flattened to one record per run: {task, method, seed, updates, env_steps, final, best,
+    updates_to_90, ...} (RECORD_KEYS), in task, method, seed order: what docs/results/table_5_1.json holds."""
+    return [{"task": task, "method": method, **{k: s.get(v) for k, v in RECORD_KEYS.items()}}
+            for task, methods in sorted(results.items()) for method, entry in sorted(methods.items())
+            for s in sorted(entry["seeds"], key=lambda s: s["seed"])]
+
+
+def results_from_records(records: list[dict]) -> dict:
+    """The inverse of `table_records`, aggregated: the tables are made from the records alone."""
+    results: dict = {}
+    for r in records:
+        results.setdefault(r["task"], {}).setdefault(r["method"], {"seeds": []})["seeds"].append(
+            {v: r.get(k) for k, v in RECORD_KEYS.items()})
+    return aggregate(results)
+
+
+def records_json(records: list[dict]) -> str:
+    """The records, one per line-group, each curve on one line."""
+    return "[\n" + ",\n".join(json.dumps(r, separators=(", ", ": ")) for r in records) + "\n]\n"
+
+
+def generated_tables(records: list[dict]) -> str:
+    """Table 5.1's layout and the per-run table, made from the records alone (`flywheel online table`)."""
+    results = results_from_records(records)
+    return markdown_table(results) + "\n\n" + per_run_table(results) + "\n"
+
+
+def table(args: argparse.Namespace) -> int:
+    print(generated_tables(json.loads(Path(args.records).read_text())), end="")
+    return 0
+
+
 def report(args: argparse.Namespace) -> dict:
     out = Path(args.out)
-    runs = [json.loads(p.read_text()) for p in sorted(out.glob("*__*__s*.json"))]
+    paths = [p for d in (out, *(Path(d) for d in getattr(args, "runs_from", None) or ())) for p in sorted(d.glob("*__*__s*.json"))]
+    runs = [json.loads(p.read_text()) for p in paths]
     results = summarise(runs, args.min_episodes)
     for earlier in getattr(args, "include", None) or ():  # earlier results.json files: their seeds join the table
         for task, method, seed in merge_results(results, json.loads(Path(earlier).read_text())):
@@ -279,6 +320,8 @@ def report(args: argparse.Namespace) -> dict:
             print(f"curves_{task}.png: no stored curve for " + ", ".join(f"{m} s{s}" for m, s in missing)
                   + " (left out)", file=sys.stderr)
     (out / "results.json").write_text(results_json(results))
+    if getattr(args, "records", None):
+        Path(args.records).write_text(records_json(table_records(results)))
     print(markdown_table(results))
     print()
     print(per_run_table(results))

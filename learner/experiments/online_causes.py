@@ -31,6 +31,7 @@ from learner.experiments.online import THRESHOLD, first_reaching
 from learner.online.r2 import max_bonus
 
 TASK = "reach"
+"""The study's task; `--task push_button` runs the same variants there (Table 5.1's other column)."""
 DEMO_STEPS = 5.7
 """Mean length of reach's successful expert demonstrations (docs/ONLINE.md); sacr2's N."""
 SACR2_BONUS = round(100.0 / (DEMO_STEPS - 1.0), 2)
@@ -58,8 +59,8 @@ HIDDEN = "128,128"
 """The hidden widths of every results row in docs/ONLINE.md (half the config's cost per update)."""
 
 
-def run_file(out: Path, variant: str, seed: int) -> Path:
-    return out / variant / f"{TASK}__{VARIANTS[variant][1]}__s{seed}.json"
+def run_file(out: Path, variant: str, seed: int, task: str = TASK) -> Path:
+    return out / variant / f"{task}__{VARIANTS[variant][1]}__s{seed}.json"
 
 
 def done(path: Path) -> bool:
@@ -69,9 +70,9 @@ def done(path: Path) -> bool:
         return False
 
 
-def command(out: Path, variant: str, seed: int, updates: int) -> list[str]:
+def command(out: Path, variant: str, seed: int, updates: int, task: str = TASK) -> list[str]:
     _, method, overrides = VARIANTS[variant]
-    cmd = [sys.executable, "-m", "learner.experiments.online", "run", "--task", TASK, "--method", method,
+    cmd = [sys.executable, "-m", "learner.experiments.online", "run", "--task", task, "--method", method,
            "--seed", str(seed), "--updates", str(updates), "--hidden", HIDDEN, "--out", str(out / variant),
            "--log-every", "1000000"]
     for key, value in overrides.items():
@@ -84,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     unknown = sorted(set(args.only or ()) - set(VARIANTS))
     if unknown:
         raise SystemExit(f"unknown variant(s) {unknown}; known: {sorted(VARIANTS)}")
-    todo = [(v, s) for v in (args.only or VARIANTS) for s in args.seeds if not done(run_file(out, v, s))]
+    todo = [(v, s) for v in (args.only or VARIANTS) for s in args.seeds if not done(run_file(out, v, s, args.task))]
     print(f"online causes: {len(todo)} runs to do, {args.jobs} at a time, {args.updates} updates each", flush=True)
 
     def one(job: tuple[str, int]) -> int:
@@ -92,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
         (out / variant).mkdir(parents=True, exist_ok=True)
         log = (out / variant / f"s{seed}.log").open("w")
         started = time.time()
-        rc = subprocess.call(["nice", "-n", str(args.nice), *command(out, variant, seed, args.updates)],
+        rc = subprocess.call(["nice", "-n", str(args.nice), *command(out, variant, seed, args.updates, args.task)],
                              stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "MUJOCO_GL": os.environ.get(
                                  "MUJOCO_GL", "egl")})
         print(f"online causes: {variant} seed {seed} rc {rc} in {time.time() - started:.0f} s", flush=True)
@@ -167,7 +168,7 @@ def report(args: argparse.Namespace) -> int:
     out = Path(args.out)
     records = []
     for variant in VARIANTS:
-        for path in sorted((out / variant).glob(f"{TASK}__*__s*.json")):
+        for path in sorted((out / variant).glob(f"{args.task}__*__s*.json")):
             doc = json.loads(path.read_text())
             if doc.get("partial"):
                 print(f"{path}: still partial, left out", file=sys.stderr)
@@ -184,6 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="run the variants' seeds that are not done yet")
     r.add_argument("--out", default="runs/online_causes")
+    r.add_argument("--task", default=TASK, choices=("reach", "push_button"))
     r.add_argument("--only", nargs="*", help=f"variants to run (default: all of {', '.join(VARIANTS)})")
     r.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2])
     r.add_argument("--updates", type=int, default=12000)
@@ -192,6 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     r.set_defaults(func=run)
     p = sub.add_parser("report", help="one record per finished run, and the table of means")
     p.add_argument("--out", default="runs/online_causes")
+    p.add_argument("--task", default=TASK, choices=("reach", "push_button"))
     p.add_argument("--json", help="write the records here (a list of objects)")
     p.add_argument("--min-episodes", type=int, default=100)
     p.set_defaults(func=report)

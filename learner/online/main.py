@@ -7,6 +7,7 @@ imports it.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -234,7 +235,16 @@ def add_run_parsers(sub) -> None:
     rep.add_argument("--include", action="append", metavar="RESULTS_JSON",
                      help="also take the seeds of an earlier report's results.json (repeatable; a task, method "
                           "and seed run in --out wins; seeds without a stored curve are left out of the PNGs)")
+    rep.add_argument("--from", dest="runs_from", action="append", metavar="DIR",
+                     help="also read the runs in DIR (repeatable; results.json and the PNGs still go to --out)")
+    rep.add_argument("--records", metavar="JSON",
+                     help="also write every run as one record {task, method, seed, updates, env_steps, final, best, "
+                          "updates_to_90, ...} to this file (docs/results/table_5_1.json), which `table` reads")
     rep.set_defaults(func=report_main)
+    tab = sub.add_parser("table", help="Table 5.1's layout and the per-run table from a records file "
+                                       "(`report --records`), as docs/ONLINE.md embeds them")
+    tab.add_argument("records", help="the records, e.g. docs/results/table_5_1.json")
+    tab.set_defaults(func=table_main)
 
 
 RUN_FILES = "*__*__s*.json"
@@ -266,9 +276,25 @@ def report_main(args: argparse.Namespace) -> int:
             raise UserError(f"--include {earlier}: no such results.json")
     if not out.is_dir():
         raise UserError(f"--out {out}: no such directory (`flywheel online run --out {out}` writes runs there)")
-    if not any(out.glob(RUN_FILES)) and not args.include:
+    for extra in args.runs_from or ():
+        if not Path(extra).is_dir():
+            raise UserError(f"--from {extra}: no such directory")
+    if not any(d.glob(RUN_FILES) for d in (out, *map(Path, args.runs_from or ()))) and not args.include:
         raise UserError(f"--out {out}: no online runs in it (`flywheel online run --out {out}` writes them)")
     return _experiment().report(args) and 0
+
+
+def table_main(args: argparse.Namespace) -> int:
+    path = Path(args.records)
+    try:
+        records = json.loads(path.read_text())
+    except OSError as e:
+        raise UserError(f"{path}: cannot read it ({e.strerror})") from None
+    except ValueError as e:
+        raise UserError(f"{path}: not JSON ({e})") from None
+    if not isinstance(records, list) or not all(isinstance(r, dict) and {"task", "method", "seed"} <= set(r) for r in records):
+        raise UserError(f"{path}: expected a list of run records with task, method and seed (`online report --records`)")
+    return _experiment().table(args)
 
 
 def _experiment():
