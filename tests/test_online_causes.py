@@ -49,7 +49,8 @@ def test_a_runs_record_from_its_episodes():
     r = causes.record("r2-L5", _doc(hist, r2_relabel_steps=5), min_episodes=1)
     assert (r["variant"], r["method"], r["overrides"], r["r2_window"]) == ("r2-L5", "sac-stir2", {"r2_relabel_steps": 5}, 5)
     assert r["r2_bonus"] == pytest.approx(max_bonus(100.0, 0.99, 5))
-    assert r["over_estimation"] == pytest.approx(((90 - 97) + (40 - 0)) / 2)
+    assert r["over_estimation"] == pytest.approx(((90 - 97) + (40 - 0)) / 2) and r["q_failed_episodes"] == 40.0
+    assert r["over_estimation_relabelled"] is None  # runs before the field: none
     assert r["bc_filter_pass"] == pytest.approx(0.3) and r["sail_correction"] == pytest.approx(-15.0)
     assert r["q_target"] == pytest.approx(70.0) and r["success_steps_last_100"] == 6 and r["demo_steps_mean"] == 5.7
     assert r["final"] == 0.01 and r["best"] == 0.01 and r["updates_to_90"] is None

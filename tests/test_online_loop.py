@@ -63,6 +63,10 @@ def test_records_carry_the_q_filter_pass_rate_sail_correction_and_over_estimatio
         assert len(feats) == len(actions) == h.steps and h.q_episode is not None
         g = 100.0 * 0.99 ** np.arange(h.steps)[::-1] if h.success else np.zeros(h.steps)
         assert h.return_episode == pytest.approx(float(g.mean()), rel=1e-5)
+        if not h.success:
+            assert h.return_episode_relabelled == h.return_episode == 0.0
+        else:  # R2's bonus on the last L non-final steps at most b each: more than the env's return, not more than b / step
+            assert h.return_episode < h.return_episode_relabelled <= h.return_episode + max_bonus(100.0, 0.99, 10) * 100
     # without BC's filter there is no pass rate; without SAIL no correction
     demo = OnlineLoop(method_config("sac-demo", num_initial_demos=3, **TINY), cage_task("reach")).run(total_updates=30)
     assert all(h.bc_filter_pass is None and h.sail_correction is None for h in demo.history)

@@ -4,11 +4,13 @@
     python -m learner.experiments.online_causes run --out runs/online_causes --only r2-L5 bc-sum
     python -m learner.experiments.online_causes report --out runs/online_causes \
         --json docs/results/online_causes_reach.json                                    # the records + the table
+    python -m learner.experiments.online_causes run --records docs/results/online_causes_reach.json  # the rest
 
 `run` runs each variant of `VARIANTS` (a method of Table 5.1 plus `--set` overrides of its config) for each
 seed as its own `python -m learner.experiments.online run` process, `--jobs` at a time, into
-`<out>/<variant>/`. A run whose file is already there and complete is skipped, so an interrupted study
-resumes where it stopped (a session's processes end with it). `report` reads every run and writes one
+`<out>/<variant>/`. A run whose file is already there and complete is skipped, and so is one that the
+records file given with `--records` holds (a report's `--json`, committed), so an interrupted study
+resumes where it stopped (a session's processes end with it, and runs/ with the machine). `report` reads every run and writes one
 record per run: final and best training success, updates to 90%, how long its successes are, the BC
 Q-filter's pass rate, SAIL's correction, and the critic's over-estimation (its Q of the agent's own
 steps against their Monte-Carlo return), then prints the table of means over seeds.
@@ -85,7 +87,11 @@ def run(args: argparse.Namespace) -> int:
     unknown = sorted(set(args.only or ()) - set(VARIANTS))
     if unknown:
         raise SystemExit(f"unknown variant(s) {unknown}; known: {sorted(VARIANTS)}")
-    todo = [(v, s) for v in (args.only or VARIANTS) for s in args.seeds if not done(run_file(out, v, s, args.task))]
+    recorded = set()
+    if args.records and Path(args.records).is_file():  # runs a report committed: runs/ does not outlive a session
+        recorded = {(r["variant"], r["seed"]) for r in json.loads(Path(args.records).read_text()) if r["task"] == args.task}
+    todo = [(v, s) for v in (args.only or VARIANTS) for s in args.seeds
+            if (v, s) not in recorded and not done(run_file(out, v, s, args.task))]
     print(f"online causes: {len(todo)} runs to do, {args.jobs} at a time, {args.updates} updates each", flush=True)
 
     def one(job: tuple[str, int]) -> int:
@@ -118,6 +124,9 @@ def record(variant: str, doc: dict, min_episodes: int) -> dict:
     last = hist[-100:]
     hit = first_reaching(hist, THRESHOLD, min_episodes)
     gaps = [h["q_episode"] - h["return_episode"] for h in online if h.get("q_episode") is not None]
+    relabelled_gaps = [h["q_episode"] - h["return_episode_relabelled"] for h in online
+                       if h.get("return_episode_relabelled") is not None]
+    failed_q = [h["q_episode"] for h in online if h.get("q_episode") is not None and not h["success"]]
     last_gaps = [h["q_episode"] - h["return_episode"] for h in last if h.get("q_episode") is not None]
     success_steps = [h["steps"] for h in last if h["success"]]
     bonus = config["r2_bonus"] if config["r2_bonus"] is not None else max_bonus(
@@ -136,6 +145,7 @@ def record(variant: str, doc: dict, min_episodes: int) -> dict:
         "sail_correction": _mean([h.get("sail_correction") for h in online]),
         "q_target": _mean([h.get("q_target") for h in online]),
         "over_estimation": _mean(gaps), "over_estimation_last_100": _mean(last_gaps),
+        "over_estimation_relabelled": _mean(relabelled_gaps), "q_failed_episodes": _mean(failed_q),
         "q_episode_last_100": _mean([h.get("q_episode") for h in last]),
         "return_last_100": _mean([h.get("return_episode") for h in last]),
         "wall_s": doc["wall_s"], "cpu_s": doc["cpu_s"], "load_average": doc["compute"]["load_average"],
@@ -149,7 +159,7 @@ def _fmt(value, spec: str) -> str:
 def table(records: list[dict]) -> str:
     """Means over seeds per variant, in VARIANTS' order."""
     lines = ["| variant | study | seeds | final | best | to 90% (seeds) | success steps | BC filter pass | SAIL correction "
-             "| Q - G (all) | Q - G (last 100) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| Q - G (all) | Q - G (last 100) | Q of failed episodes |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for variant in VARIANTS:
         rs = [r for r in records if r["variant"] == variant]
         if not rs:
@@ -160,7 +170,8 @@ def table(records: list[dict]) -> str:
         lines.append(f"| {variant} | {rs[0]['study']} | {','.join(str(r['seed']) for r in rs)} | {_fmt(m('final'), '.2f')} "
                      f"| {_fmt(m('best'), '.2f')} | {to90} | {_fmt(m('success_steps_last_100'), '.1f')} "
                      f"| {_fmt(m('bc_filter_pass'), '.2f')} | {_fmt(m('sail_correction'), '.1f')} "
-                     f"| {_fmt(m('over_estimation'), '.1f')} | {_fmt(m('over_estimation_last_100'), '.1f')} |")
+                     f"| {_fmt(m('over_estimation'), '.1f')} | {_fmt(m('over_estimation_last_100'), '.1f')} "
+                     f"| {_fmt(m('q_failed_episodes'), '.1f')} |")
     return "\n".join(lines)
 
 
@@ -174,6 +185,10 @@ def report(args: argparse.Namespace) -> int:
                 print(f"{path}: still partial, left out", file=sys.stderr)
                 continue
             records.append(record(variant, doc, args.min_episodes))
+    if args.json and Path(args.json).is_file():  # an earlier session's records stay, unless rerun here
+        have = {(r["variant"], r["seed"]) for r in records}
+        earlier = [r for r in json.loads(Path(args.json).read_text()) if (r["variant"], r["seed"]) not in have]
+        records = sorted(earlier + records, key=lambda r: (list(VARIANTS).index(r["variant"]), r["seed"]))
     if args.json:
         Path(args.json).write_text(json.dumps(records, indent=1) + "\n")
     print(table(records))
@@ -189,6 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--only", nargs="*", help=f"variants to run (default: all of {', '.join(VARIANTS)})")
     r.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2])
     r.add_argument("--updates", type=int, default=12000)
+    r.add_argument("--records", help="skip the runs this report's records file already holds (report --json)")
     r.add_argument("--jobs", type=int, default=2)
     r.add_argument("--nice", type=int, default=10)
     r.set_defaults(func=run)

@@ -60,6 +60,9 @@ class EpisodeRecord:
     """Mean over its steps of the Monte-Carlo return G_t = sum_k gamma^k r_{t+k} of the env's rewards to the episode's
     end (without R2's bonus or SAIL's correction); q_episode - return_episode is the critic's over-estimation. A
     time-limit cut counts nothing after it, so on failed episodes G_t is a lower bound."""
+    return_episode_relabelled: float | None = None
+    """The same with the R2 bonus this episode was relabelled with (the rewards its transitions train the critic
+    on, SAIL's correction apart); equal to return_episode without R2 or when it failed."""
 
 
 @dataclass
@@ -98,7 +101,8 @@ class OnlineTrainer:
         """(critic, actor) loss of the latest update, for the history."""
         self._since_record = collections.Counter()
         """Sums over the updates since the last record: Q targets, BC demonstrations and passes, SAIL corrections."""
-        self._last_agent_episode: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._last_agent_episode: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+        """The features, actions, env rewards and R2 bonuses of the agent episode added last."""
 
     # --- data -----------------------------------------------------------------------------------
 
@@ -131,9 +135,9 @@ class OnlineTrainer:
     def add_agent_episode(self, feats, actions, rewards, terminated: bool, success: bool, frames=None) -> None:
         """An agent episode into the buffer, relabelled in hindsight by R2 if it succeeded."""
         relabel = success and self.config.r2_relabel_online
-        self._last_agent_episode = (np.asarray(feats)[: len(actions)], np.asarray(actions), np.asarray(rewards))
-        self.agent_buffer.add_episode(feats, actions, rewards, terminated, self._bonuses(len(actions), relabel),
-                                      frames=frames)
+        bonuses = self._bonuses(len(actions), relabel)
+        self._last_agent_episode = (np.asarray(feats)[: len(actions)], np.asarray(actions), np.asarray(rewards), bonuses)
+        self.agent_buffer.add_episode(feats, actions, rewards, terminated, bonuses, frames=frames)
         self.summary.env_steps += len(actions)
 
     def record_episode(self, steps: int, success: bool, wall_s: float) -> EpisodeRecord:
@@ -164,15 +168,20 @@ class OnlineTrainer:
         """q_episode and return_episode of the agent episode added last (see EpisodeRecord)."""
         if self._last_agent_episode is None or self.summary.updates == 0 or self.config.pixels:
             return {}
-        feats, actions, rewards = self._last_agent_episode
+        feats, actions, rewards, bonuses = self._last_agent_episode
         self._last_agent_episode = None
+        q = self.learner.q_values(feats, actions)
+        return {"q_episode": float(np.mean(q)), "return_episode": self._mean_return(rewards),
+                "return_episode_relabelled": self._mean_return(rewards + bonuses)}
+
+    def _mean_return(self, rewards: np.ndarray) -> float:
+        """Mean over t of G_t = sum_k gamma^k r_{t+k} to the episode's end."""
         returns = np.zeros(len(rewards), np.float64)
         running = 0.0
         for t in range(len(rewards) - 1, -1, -1):
             running = float(rewards[t]) + self.config.discount * running
             returns[t] = running
-        q = self.learner.q_values(feats, actions)
-        return {"q_episode": float(np.mean(q)), "return_episode": float(returns.mean())}
+        return float(returns.mean())
 
     def feature_statistics(self) -> tuple[np.ndarray, np.ndarray]:
         """Mean and std of every stored observation (both buffers)."""
