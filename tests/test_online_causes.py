@@ -70,3 +70,24 @@ def test_finished_runs_are_skipped_and_partial_ones_rerun(tmp_path):
     assert not causes.done(path)
     with pytest.raises(SystemExit, match="unknown variant"):
         causes.main(["run", "--out", str(tmp_path), "--only", "nope"])
+
+
+def _generated_block(doc: str, source: str) -> str:
+    """The text between docs/ONLINE.md's marker naming `source` and the end marker after it."""
+    start = doc.index(f"<!-- generated from {source}")
+    body = doc[doc.index("-->", start) + 3:]
+    return body[:body.index("<!-- end of generated table -->")].strip("\n")
+
+
+def test_docs_tables_are_the_committed_records_tables():
+    from pathlib import Path
+
+    from learner.experiments.online import generated_tables
+
+    root = Path(__file__).resolve().parents[1]
+    doc = (root / "docs" / "ONLINE.md").read_text()
+    causes_records = json.loads((root / "docs" / "results" / "online_causes_reach.json").read_text())
+    assert _generated_block(doc, "docs/results/online_causes_reach.json") == causes.table(causes_records)
+    table_records = json.loads((root / "docs" / "results" / "table_5_1.json").read_text())
+    assert _generated_block(doc, "docs/results/table_5_1.json") == generated_tables(table_records).strip("\n")
+    assert {"task", "method", "seed", "updates", "env_steps", "final", "best", "updates_to_90"} <= set(table_records[0])

@@ -5,6 +5,7 @@
     python -m learner.experiments.online_causes report --out runs/online_causes \
         --json docs/results/online_causes_reach.json                                    # the records + the table
     python -m learner.experiments.online_causes run --records docs/results/online_causes_reach.json  # the rest
+    python -m learner.experiments.online_causes table docs/results/online_causes_reach.json         # the docs' table
 
 `run` runs each variant of `VARIANTS` (a method of Table 5.1 plus `--set` overrides of its config) for each
 seed as its own `python -m learner.experiments.online run` process, `--jobs` at a time, into
@@ -158,7 +159,7 @@ def _fmt(value, spec: str) -> str:
 
 def table(records: list[dict]) -> str:
     """Means over seeds per variant, in VARIANTS' order."""
-    lines = ["| variant | study | seeds | final | best | to 90% (seeds) | success steps | BC filter pass | SAIL correction "
+    lines = ["| variant | study | seeds | final (per seed) | best | to 90% (seeds) | success steps | BC filter pass | SAIL correction "
              "| Q - G (all) | Q - G (last 100) | Q of failed episodes |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for variant in VARIANTS:
         rs = [r for r in records if r["variant"] == variant]
@@ -168,6 +169,7 @@ def table(records: list[dict]) -> str:
         to90 = f"{np.mean(reached) / 1000:.1f}k ({len(reached)}/{len(rs)})" if reached else f"- (0/{len(rs)})"
         m = lambda key: _mean([r[key] for r in rs])  # noqa: E731
         lines.append(f"| {variant} | {rs[0]['study']} | {','.join(str(r['seed']) for r in rs)} | {_fmt(m('final'), '.2f')} "
+                     f"({', '.join(format(r['final'], '.2f') for r in rs)}) "
                      f"| {_fmt(m('best'), '.2f')} | {to90} | {_fmt(m('success_steps_last_100'), '.1f')} "
                      f"| {_fmt(m('bc_filter_pass'), '.2f')} | {_fmt(m('sail_correction'), '.1f')} "
                      f"| {_fmt(m('over_estimation'), '.1f')} | {_fmt(m('over_estimation_last_100'), '.1f')} "
@@ -195,6 +197,11 @@ def report(args: argparse.Namespace) -> int:
     return 0
 
 
+def table_main(args: argparse.Namespace) -> int:
+    print(table(json.loads(Path(args.records).read_text())))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -214,6 +221,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", help="write the records here (a list of objects)")
     p.add_argument("--min-episodes", type=int, default=100)
     p.set_defaults(func=report)
+    t = sub.add_parser("table", help="the table of means from a records file (report --json), as docs/ONLINE.md embeds it")
+    t.add_argument("records")
+    t.set_defaults(func=table_main)
     args = parser.parse_args(argv)
     return args.func(args)
 
