@@ -279,7 +279,7 @@ def report_main(args: argparse.Namespace) -> int:
     for extra in args.runs_from or ():
         if not Path(extra).is_dir():
             raise UserError(f"--from {extra}: no such directory")
-    if not any(d.glob(RUN_FILES) for d in (out, *map(Path, args.runs_from or ()))) and not args.include:
+    if not any(any(d.glob(RUN_FILES)) for d in (out, *map(Path, args.runs_from or ()))) and not args.include:
         raise UserError(f"--out {out}: no online runs in it (`flywheel online run --out {out}` writes them)")
     return _experiment().report(args) and 0
 
