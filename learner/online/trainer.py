@@ -24,7 +24,7 @@ import numpy as np
 from learner.online.config import OnlineConfig
 from learner.online.r2 import R2Schedule, episode_bonuses, max_bonus, rolling_success
 from learner.online.pixels import make_buffer, make_learner
-from learner.online.replay import ReplayBuffer, concat_samples
+from learner.online.replay import ReplayBuffer, concat_samples, discounted_return_to_go
 
 
 @dataclass
@@ -176,12 +176,7 @@ class OnlineTrainer:
 
     def _mean_return(self, rewards: np.ndarray) -> float:
         """Mean over t of G_t = sum_k gamma^k r_{t+k} to the episode's end."""
-        returns = np.zeros(len(rewards), np.float64)
-        running = 0.0
-        for t in range(len(rewards) - 1, -1, -1):
-            running = float(rewards[t]) + self.config.discount * running
-            returns[t] = running
-        return float(returns.mean())
+        return float(discounted_return_to_go(rewards, self.config.discount).mean())
 
     def feature_statistics(self) -> tuple[np.ndarray, np.ndarray]:
         """Mean and std of every stored observation (both buffers)."""
