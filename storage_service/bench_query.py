@@ -43,13 +43,11 @@ QUERIES = {
     "by_type": ("SELECT episode_id, task, start_time_ns FROM episodes WHERE episode_type = ? AND start_time_ns >= ? "
                 "ORDER BY start_time_ns LIMIT 1000"),
     "by_time_range": "SELECT episode_id, task, episode_type, env_success FROM episodes WHERE start_time_ns BETWEEN ? AND ?",
-    "by_tag": ("SELECT e.episode_id, e.task, e.num_steps FROM tags t JOIN episodes e ON e.episode_id = t.episode_id "
-               "WHERE t.tag = ?"),
-    # The same slice a page at a time (MetadataStore.query_pages): the 1000 rows after a random id, the page
-    # cut on the tag's index before the join (PostgreSQL would otherwise merge-join from the first id).
-    "by_tag_page": ("SELECT t.episode_id, e.task, e.num_steps FROM (SELECT episode_id FROM tags WHERE tag = ? "
-                    "AND episode_id > ? ORDER BY episode_id LIMIT 1000) t JOIN episodes e ON e.episode_id = t.episode_id "
-                    "ORDER BY t.episode_id"),
+    # The tagged episodes' summary columns are on their tags rows (schema v10): no join with episodes.
+    "by_tag": "SELECT episode_id, task, num_steps FROM tags WHERE tag = ?",
+    # The same slice a page at a time (MetadataStore.query_pages): the 1000 rows after a random id.
+    "by_tag_page": ("SELECT episode_id, task, num_steps FROM tags WHERE tag = ? AND episode_id > ? "
+                    "ORDER BY episode_id LIMIT 1000"),
     "task_type_success": "SELECT episode_id, file_path FROM episodes WHERE task = ? AND episode_type = ? AND env_success = ?",
     # From the counts the store keeps (schema v7), not a scan: see SCANS for the GROUP BY over episodes.
     "count_per_task": ("SELECT task, sum(episodes) AS episodes, sum(successes) AS successes FROM episode_counts "

@@ -45,6 +45,8 @@ from storage_service.schema import (
     POSTGRES,
     SCHEMA_VERSION,
     SQLITE,
+    TAG_SUMMARY,
+    TAG_SUMMARY_VERSION,
     Dialect,
     Execute,
     MetadataError,
@@ -415,22 +417,27 @@ class MetadataStore:
         if ex("SELECT 1 FROM episodes WHERE episode_id = ?", (episode_id,)).fetchone() is None:
             raise UnknownEpisodeError(f"no episode {episode_id!r} in the store")
 
+    def _tag_insert_sql(self) -> str:
+        """One tags row from its episode's row (params: tag, created_time_ns, episode_id), with the
+        episode's summary columns from schema v10 on (the trigger would fill them, at a second write)."""
+        summary = ", ".join(TAG_SUMMARY) if self.schema_version >= TAG_SUMMARY_VERSION else ""
+        return (f"INSERT INTO tags (episode_id, tag, created_time_ns{', ' + summary if summary else ''}) "
+                f"SELECT episode_id, ?, ?{', ' + summary if summary else ''} FROM episodes WHERE episode_id = ? "
+                "ON CONFLICT (episode_id, tag) DO NOTHING")
+
     def add_tag(self, episode_id: str, tag: str) -> bool:
         """Label an episode; False if it had the tag already."""
         tag = _check_tag(tag)
         with self._db.transaction() as ex:
             self._require_episode(ex, episode_id)
-            cursor = ex("INSERT INTO tags (episode_id, tag, created_time_ns) VALUES (?, ?, ?) "
-                        "ON CONFLICT (episode_id, tag) DO NOTHING RETURNING tag", (episode_id, tag, time.time_ns()))
+            cursor = ex(self._tag_insert_sql() + " RETURNING tag", (tag, time.time_ns(), episode_id))
             return cursor.fetchone() is not None
 
     def tag_episodes(self, episode_ids: Iterable[str], tag: str) -> None:
         """Give many episodes one tag in one transaction (e.g. a query's result); unknown ids are skipped."""
         tag = _check_tag(tag)
         now = time.time_ns()
-        self._db.executemany("INSERT INTO tags (episode_id, tag, created_time_ns) SELECT episode_id, ?, ? FROM episodes "
-                             "WHERE episode_id = ? ON CONFLICT (episode_id, tag) DO NOTHING",
-                             [(tag, now, eid) for eid in episode_ids])
+        self._db.executemany(self._tag_insert_sql(), [(tag, now, eid) for eid in episode_ids])
 
     def remove_tag(self, episode_id: str, tag: str) -> bool:
         """False if the episode did not have the tag."""

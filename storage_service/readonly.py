@@ -263,8 +263,7 @@ def pages(query: Callable[..., Any], sql: str, params: Sequence = (), *, after: 
     For a slice too large for one result (a query's `max_rows`, a reply's bytes). `sql` takes the last
     key seen as its final `?` and pages on a column that orders the rows uniquely, through an index:
 
-        SELECT t.episode_id, e.task FROM tags t JOIN episodes e ON e.episode_id = t.episode_id
-        WHERE t.tag = ? AND t.episode_id > ? ORDER BY t.episode_id LIMIT 1000
+        SELECT episode_id, task FROM tags WHERE tag = ? AND episode_id > ? ORDER BY episode_id LIMIT 1000
 
     `after`: a key below every row's (`''` for text ids); `key_column`: where the key is in a row. The
     next page starts after the last row of this one, so a page cut short by `max_bytes` loses nothing,

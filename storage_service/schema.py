@@ -285,6 +285,67 @@ def _v9_statements(d: Dialect) -> list[str]:
     ]
 
 
+# The summary of each tagged episode on its tags rows, so that a tag's slice is read from one index alone
+# (`SELECT episode_id, task, num_steps FROM tags WHERE tag = ?`) instead of a join that looks every row up
+# in episodes_id_summary (at 1M episodes 10 000 lookups, about half of the join's time; docs/NES.md,
+# "Measured query latency"). The columns are episodes' own, kept equal to them by the writing code and by
+# triggers in the writing transaction: a tags row inserted without them (raw SQL, a process still running
+# older code) is filled from its episode, and a change to an episode's summary (a start-only row replaced
+# by the whole episode, an operator's UPDATE) is copied to its tags rows; deleting an episode deletes its
+# tags (the foreign key). The migration fills the rows already there. `tags_tag` becomes covering under its
+# old name (the summary after (tag, episode_id)), and `episodes_task_type_success_files` holds the id and
+# file after (task, episode_type, env_success), so "a task's successes of a type, with their files" reads
+# no table rows either; PostgreSQL keeps the extra columns as INCLUDE (not sorted on). The narrow
+# `episodes_task_type_success` stays: whole-store aggregates by task scan it (on PostgreSQL it is 7 MB at
+# 1M episodes, its repeated keys deduplicated, against the covering one's 129 MB).
+TAG_SUMMARY = ("task", "episode_type", "start_time_ns", "num_steps", "env_success", "complete")
+_TAG_SUMMARY_TYPES = ("TEXT", "TEXT", "BIGINT", "BIGINT", "BOOLEAN", "BOOLEAN")
+TAG_SUMMARY_VERSION = 10
+_SUMMARY = ", ".join(TAG_SUMMARY)
+
+
+def _summary_changed(d: Dialect) -> str:
+    """SQL over OLD and NEW: true where an episode's summary changed (NULLs compare as values)."""
+    differs = "IS NOT" if d.name == "sqlite" else "IS DISTINCT FROM"  # SQLite has the latter only since 3.39
+    return " OR ".join(f"OLD.{c} {differs} NEW.{c}" for c in TAG_SUMMARY)
+
+
+def _v10_statements(d: Dialect) -> list[str]:
+    added = [f"ALTER TABLE tags ADD COLUMN {c} {t}" for c, t in zip(TAG_SUMMARY, _TAG_SUMMARY_TYPES)]
+    fill = (f"UPDATE tags SET ({_SUMMARY}) = (SELECT {_SUMMARY} FROM episodes e WHERE e.episode_id = tags.episode_id)")
+    if d.name == "sqlite":
+        indexes = [f"CREATE INDEX tags_tag ON tags (tag, episode_id, {_SUMMARY})",
+                   "CREATE INDEX episodes_task_type_success_files ON episodes "
+                   "(task, episode_type, env_success, episode_id, file_path)"]
+        triggers = [
+            f"CREATE TRIGGER tags_summary_insert AFTER INSERT ON tags WHEN NEW.task IS NULL BEGIN "
+            f"UPDATE tags SET ({_SUMMARY}) = (SELECT {_SUMMARY} FROM episodes e WHERE e.episode_id = NEW.episode_id) "
+            "WHERE episode_id = NEW.episode_id AND tag = NEW.tag; END",
+            f"CREATE TRIGGER tags_summary_update AFTER UPDATE OF {_SUMMARY} ON episodes WHEN {_summary_changed(d)} BEGIN "
+            f"UPDATE tags SET {', '.join(f'{c} = NEW.{c}' for c in TAG_SUMMARY)} WHERE episode_id = NEW.episode_id; END",
+        ]
+    else:
+        indexes = [f"CREATE INDEX tags_tag ON tags (tag, episode_id) INCLUDE ({_SUMMARY})",
+                   "CREATE INDEX episodes_task_type_success_files ON episodes (task, episode_type, env_success) "
+                   "INCLUDE (episode_id, file_path)"]
+        # Row triggers, but neither fires on an INSERT into episodes (a bulk load stays one COPY, as in v9):
+        # the fill is per tags row before it is written, the copy only for an UPDATE that changes a summary.
+        triggers = [
+            "CREATE FUNCTION tags_summary_fill() RETURNS trigger LANGUAGE plpgsql AS $$ BEGIN "
+            f"SELECT {_SUMMARY} INTO {', '.join(f'NEW.{c}' for c in TAG_SUMMARY)} FROM episodes e "
+            "WHERE e.episode_id = NEW.episode_id; RETURN NEW; END $$",
+            "CREATE TRIGGER tags_summary_insert BEFORE INSERT ON tags FOR EACH ROW WHEN (NEW.task IS NULL) "
+            "EXECUTE FUNCTION tags_summary_fill()",
+            "CREATE FUNCTION tags_summary_follow() RETURNS trigger LANGUAGE plpgsql AS $$ BEGIN "
+            f"UPDATE tags SET {', '.join(f'{c} = NEW.{c}' for c in TAG_SUMMARY)} WHERE episode_id = NEW.episode_id; "
+            "RETURN NULL; END $$",
+            f"CREATE TRIGGER tags_summary_update AFTER UPDATE OF {_SUMMARY} ON episodes FOR EACH ROW "
+            f"WHEN ({_summary_changed(d)}) EXECUTE FUNCTION tags_summary_follow()",
+        ]
+    # filled before the indexes are built (once, not entry by entry); the replaced one dropped first
+    return [*added, fill, "DROP INDEX tags_tag", *indexes, *triggers]
+
+
 def _statements(script: str) -> Callable[[Dialect], list[str]]:
     return lambda d: [s.strip().format(blob=d.blob, autoid=d.autoid) for s in script.split(";") if s.strip()]
 
@@ -334,7 +395,10 @@ MIGRATIONS: tuple[Migration, ...] = (
               _statements(_V8_STORAGES)),
     Migration(9, "PostgreSQL: episode_counts kept per statement (transition tables), so bulk loads stay fast",
               _v9_statements),
+    Migration(10, "each tagged episode's summary on its tags rows (kept by triggers), a covering tags_tag and "
+                  "episodes_task_type_success_files (ids and files by task, type, success)", _v10_statements),
 )
+assert MIGRATIONS[TAG_SUMMARY_VERSION - 1].statements is _v10_statements
 assert [m.version for m in MIGRATIONS] == list(range(1, len(MIGRATIONS) + 1)), "migrations must be numbered 1..N"
 SCHEMA_VERSION = MIGRATIONS[-1].version
 

@@ -1,7 +1,7 @@
-"""NES at scale (schema v7): the migration adds its indexes and counts to an existing store on both
-backends, every benchmarked query returns the same rows before and after it, the counts follow every
-write, and SQLite's planner uses the index meant for each typical query. No timings here: those are
-`flywheel bench query`'s (docs/BENCHMARKS.md)."""
+"""NES at scale (schema v7, v10): the migrations add their indexes, counts and tag summaries to an existing
+store on both backends, every benchmarked query returns the same rows before and after them, the counts
+and the tags' copies of their episodes' summaries follow every write, and the planners use the index
+meant for each typical query. No timings here: those are `flywheel bench query`'s (docs/BENCHMARKS.md)."""
 
 from __future__ import annotations
 
@@ -40,7 +40,8 @@ def _indexes(store) -> set[str]:
 
 
 def test_migration_7_adds_indexes_and_counts_to_an_old_store_and_changes_no_result(db_url, tmp_path):  # noqa: F811
-    names = [n for n in bench_query.ALL_QUERIES if n != "count_per_task"]  # that one reads the v7 table
+    # count_per_task reads the v7 table, the tag queries v10's columns (tested below against the old join)
+    names = [n for n in bench_query.ALL_QUERIES if n not in ("count_per_task", "by_tag", "by_tag_page")]
     with open_metadata(db_url, tmp_path, migrations=MIGRATIONS[:6]) as old:
         assert old.schema_version == 6
         bench_query.load(old, EPISODES, seed=3)
@@ -91,17 +92,21 @@ PLANS = {
     "by_task": ["INDEX episodes_task_time (task=?)"],
     "by_type": ["INDEX episodes_type_time (episode_type=? AND start_time_ns>?)"],
     "by_time_range": ["INDEX episodes_time (start_time_ns>? AND start_time_ns<?)"],
-    "by_tag": ["COVERING INDEX tags_tag (tag=?)", "COVERING INDEX episodes_id_summary (episode_id=?)"],
-    # a page: read from the key on, in the index's order; only the page's rows are joined (and sorted)
-    "by_tag_page": ["MATERIALIZE t", "COVERING INDEX tags_tag (tag=? AND episode_id>?)",
-                    "COVERING INDEX episodes_id_summary (episode_id=?)"],
-    "task_type_success": ["INDEX episodes_task_type_success (task=? AND episode_type=? AND env_success=?)"],
+    # schema v10: the tag's index entries alone, no lookup in episodes (NOT_IN_PLANS)
+    "by_tag": ["COVERING INDEX tags_tag (tag=?)"],
+    # a page: read from the key on, in the index's order, not sorted
+    "by_tag_page": ["COVERING INDEX tags_tag (tag=? AND episode_id>?)"],
+    "task_type_success": ["COVERING INDEX episodes_task_type_success_files (task=? AND episode_type=? AND env_success=?)"],
     "count_per_task": ["SCAN episode_counts"],
+    "count_per_task_scan": ["SCAN episodes USING COVERING INDEX episodes_task_type_success"],  # the narrow one
     "by_id": ["INDEX sqlite_autoindex_episodes_1 (episode_id=?)"],
     "sampler_task": ["INDEX episodes_ready_task (task=?)"],
     "learner_new": ["INDEX episodes_ready_task_stored (task=? AND stored_time_ns>?)"],
     "reward_unsketched": ["COVERING INDEX reward_sketches_episode_task (episode_id=? AND task=?)"],
 }
+
+NOT_IN_PLANS = {"by_tag": ["episodes"], "by_tag_page": ["episodes", "TEMP B-TREE"],
+                "count_per_task_scan": ["episodes_task_type_success_files"]}
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +124,10 @@ def test_sqlite_planner_uses_the_index_of_each_typical_query(bench_store, name):
     plan = " / ".join(r[3] for r in bench_store.query("EXPLAIN QUERY PLAN " + bench_query.ALL_QUERIES[name], params).rows)
     for expected in PLANS[name]:
         assert expected in plan, plan
-    assert "SCAN episodes" not in plan and "SCAN e " not in plan + " ", plan
+    for unexpected in NOT_IN_PLANS.get(name, ()):
+        assert unexpected not in plan, plan
+    if name not in bench_query.SCANS:
+        assert "SCAN episodes" not in plan and "SCAN e " not in plan + " ", plan
     if name in ("by_task", "by_type"):
         assert "TEMP B-TREE" not in plan, plan  # the first rows come without sorting the whole slice
 
@@ -167,11 +175,107 @@ def test_episode_counts_exact_after_bulk_loads_and_per_episode_writes(db_url, tm
 
 
 def test_postgres_keeps_counts_with_statement_triggers(pg_schema_url, tmp_path):  # noqa: F811
-    """Schema v9: no per-row trigger on episodes (a bulk load updated each counts row once per episode)."""
+    """Schema v9: no per-row trigger on episodes fires on an INSERT (a bulk load updated each counts row once
+    per episode); v10's tags_summary_update is per row, but only for an UPDATE (pg_trigger.tgtype: 1 row,
+    4 insert, 8 delete, 16 update)."""
     with open_metadata(pg_schema_url(), tmp_path) as store:
-        rows = store.query("SELECT t.tgname, (t.tgtype & 1) = 1 AS per_row FROM pg_trigger t "
+        rows = store.query("SELECT t.tgname, (t.tgtype & 1) = 1 AS per_row, t.tgtype & 28 AS events FROM pg_trigger t "
                            "JOIN pg_class c ON c.oid = t.tgrelid JOIN pg_namespace n ON n.oid = c.relnamespace "
                            "WHERE c.relname = 'episodes' AND n.nspname = current_schema() AND NOT t.tgisinternal "
                            "ORDER BY 1").rows
-        assert rows == [("episode_counts_delete", False), ("episode_counts_insert", False),
-                        ("episode_counts_update", False)]
+        assert rows == [("episode_counts_delete", False, 8), ("episode_counts_insert", False, 4),
+                        ("episode_counts_update", False, 16), ("tags_summary_update", True, 16)]
+
+
+# ---------------------------------------------------------------------------------------------
+# schema v10: each tagged episode's summary on its tags rows
+
+SUMMARY = "task, episode_type, start_time_ns, num_steps, env_success, complete"
+# tags rows whose copy differs from their episode's row, or whose episode is gone: always none
+TAGS_OFF_SQL = ("SELECT count(*) FROM tags t LEFT JOIN episodes e ON e.episode_id = t.episode_id WHERE e.episode_id IS NULL "
+                + "".join(f" OR t.{c} IS DISTINCT FROM e.{c}" for c in SUMMARY.split(", ")))
+# by_tag as it was written before v10: a join for the summary
+BY_TAG_JOIN = ("SELECT e.episode_id, e.task, e.num_steps FROM tags t JOIN episodes e ON e.episode_id = t.episode_id "
+               "WHERE t.tag = ?")
+
+
+def _tag_summaries(store) -> list[tuple]:
+    return store.query(f"SELECT episode_id, tag, {SUMMARY} FROM tags ORDER BY episode_id, tag", max_rows=100_000).rows
+
+
+def test_migration_10_fills_the_tags_of_an_old_store_and_changes_no_tag_slice(db_url, tmp_path):  # noqa: F811
+    with open_metadata(db_url, tmp_path, migrations=MIGRATIONS[:9]) as old:
+        bench_query.load(old, EPISODES, seed=3)
+        # a tagged start recorded alone: its summary is incomplete (no steps, no outcome)
+        old.record_episode(row(0, complete=False, ended=False, file_path="", file_bytes=0))
+        old.add_tag(row(0).episode_id, "reviewed")
+        before = {tag: sorted(old.query(BY_TAG_JOIN, (tag,)).rows) for tag in bench_query.TAGS}
+        assert sum(map(len, before.values())) > 400
+    with open_metadata(db_url, tmp_path) as new:
+        assert new.schema_version == SCHEMA_VERSION >= 10
+        assert new.query(TAGS_OFF_SQL).rows == [(0,)]
+        assert new.query("SELECT count(*) FROM tags WHERE task IS NULL").rows == [(0,)]
+        assert new.query(f"SELECT {SUMMARY} FROM tags WHERE episode_id = ?", (row(0).episode_id,)).rows == [
+            (row(0).task, row(0).episode_type, row(0).start_time_ns, None, None, False)]
+        for tag, rows in before.items():
+            assert sorted(new.query(bench_query.QUERIES["by_tag"], (tag,)).rows) == rows
+            assert sorted(new.query(BY_TAG_JOIN, (tag,)).rows) == rows
+        filled = _tag_summaries(new)
+    with open_metadata(db_url, tmp_path) as again:  # reopening changes nothing
+        assert _tag_summaries(again) == filled
+
+
+def test_tag_summaries_follow_inserts_replacements_updates_and_deletes(db_url, tmp_path):  # noqa: F811
+    with open_metadata(db_url, tmp_path) as store:
+        def summary(episode_id: str, tag: str) -> tuple:
+            rows = store.query(f"SELECT {SUMMARY} FROM tags WHERE episode_id = ? AND tag = ?", (episode_id, tag)).rows
+            return rows[0] if rows else None
+
+        def assert_consistent():
+            assert store.query(TAGS_OFF_SQL).rows == [(0,)]
+
+        eid = row(0).episode_id
+        # tagged while only its start is recorded, then the whole episode replaces the row: the tag follows
+        assert store.record_episode(row(0, complete=False, ended=False, file_path="", file_bytes=0))
+        assert store.add_tag(eid, "hard")
+        assert summary(eid, "hard") == (row(0).task, row(0).episode_type, row(0).start_time_ns, None, None, False)
+        assert store.record_episode(row(0))
+        assert summary(eid, "hard") == (row(0).task, row(0).episode_type, row(0).start_time_ns, row(0).num_steps,
+                                        row(0).env_success, True)
+        assert row(0).num_steps is not None
+        assert_consistent()
+        store.record_episodes([row(i, start={"task": "stack_green_on_red"}) for i in range(1, 6)])
+        store.tag_episodes([row(i).episode_id for i in range(0, 6)], "reviewed")
+        assert summary(row(3).episode_id, "reviewed")[0] == "stack_green_on_red"
+        assert_consistent()
+        with store._db.transaction() as ex:
+            # a tags row written without the summary (raw SQL, or a process still running v9 code) is filled
+            ex("INSERT INTO tags (episode_id, tag, created_time_ns) VALUES (?, 'raw', 0)", (row(4).episode_id,))
+            # an operator's UPDATEs: of summary columns (copied), of others (nothing to copy)
+            ex("UPDATE episodes SET task = 'lift_red', env_success = NOT env_success, num_steps = 7 WHERE episode_id = ?",
+               (row(3).episode_id,))
+            ex("UPDATE episodes SET file_bytes = file_bytes + 1, num_steps = num_steps WHERE episode_type = 'agent'")
+            ex("DELETE FROM episodes WHERE episode_id = ?", (row(2).episode_id,))
+        assert summary(row(4).episode_id, "raw") == summary(row(4).episode_id, "reviewed") != (None,) * 6
+        assert summary(row(3).episode_id, "reviewed")[0::3] == ("lift_red", 7)
+        assert store.query("SELECT count(*) FROM tags WHERE episode_id = ?", (row(2).episode_id,)).rows == [(0,)]
+        assert_consistent()
+        assert store.remove_tag(eid, "reviewed") and store.tags(eid) == ["hard"]
+        assert sorted(store.query(bench_query.QUERIES["by_tag"], ("reviewed",)).rows) == sorted(
+            store.query(BY_TAG_JOIN, ("reviewed",)).rows)
+
+
+@pytest.mark.parametrize("name, index", [("by_tag", "tags_tag"), ("by_tag_page", "tags_tag"),
+                                         ("task_type_success", "episodes_task_type_success_files")])
+def test_postgres_reads_the_tag_and_success_slices_from_their_index_alone(pg_schema_url, tmp_path, name, index):  # noqa: F811
+    """The indexes hold every column these queries read (INCLUDE): PostgreSQL can plan an index-only scan
+    (here forced over the small store's sequential and bitmap scans; at 1M it is the plan it picks)."""
+    with open_metadata(pg_schema_url(), tmp_path) as store:
+        bench_query.load(store, 1000, seed=4)  # its optimize() vacuums: the visibility map is set
+        params = bench_query._params(name, np.random.default_rng(0), [])
+        with store._db.transaction() as ex:
+            ex("SET LOCAL enable_seqscan = off")
+            ex("SET LOCAL enable_bitmapscan = off")
+            plan = " / ".join(r[0] for r in ex("EXPLAIN " + bench_query.QUERIES[name], params).fetchall())
+        assert f"Index Only Scan using {index} " in plan, plan
+        assert name == "task_type_success" or "episodes" not in plan, plan  # the tag's slice: no join
