@@ -191,3 +191,18 @@ def test_online_table_cli_prints_the_tables_and_refuses_what_is_not_records(tmp_
     assert flywheel(["online", "table", str(bad)]) != 0
     assert "expected a list of run records" in capsys.readouterr().err
     assert flywheel(["online", "table", str(tmp_path / "none.json")]) != 0
+
+
+def test_time_limit_terminal_ends_every_agent_episode_in_a_terminal():
+    def last_steps_terminal(**extra):
+        loop = OnlineLoop(method_config("sac-demo", num_initial_demos=2, **TINY, **extra), cage_task("reach"))
+        loop.run(total_updates=20)
+        buf = loop.agent_buffer
+        agent = [idx for idx in _episodes(buf) if not buf.is_demo[idx[0]]]
+        assert agent
+        return [bool(buf.terminal[idx[-1]]) for idx in agent], [bool(buf.terminal[idx[:-1]].any()) for idx in agent]
+
+    ends, inner = last_steps_terminal(time_limit_terminal=True)
+    assert all(ends) and not any(inner)
+    ends, _ = last_steps_terminal()  # the default bootstraps at the time limit: random episodes of reach rarely end in success
+    assert not all(ends)

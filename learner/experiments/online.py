@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from learner.online.audit import value_audit
 from learner.online.cage import cage_encoder, cage_pixels, cage_task
 from learner.online.loop import OnlineLoop
 from learner.online.main import add_run_parsers, method_config_from_args
@@ -57,8 +58,21 @@ THESIS_TABLE = {  # Table 5.1 (RLBench), final training success / iterations to 
     "slide": {"demo": ".78 / 300k", "bc": ".78 / 300k", "sail": ".80 / 300k", "fd": ".80 / 300k", "r2": ".78 / 300k",
               "stir2": ".82 / 300k"},
 }
+def _cpu_model() -> str | None:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return None
+
+
 def compute_info() -> dict:
-    return {"machine": platform.machine(), "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+    """The machine a run ran on: torch's CPU kernels round differently on different CPUs, and one rounding apart
+    a seed's run takes another course (docs/ONLINE.md, "Reproducibility")."""
+    return {"machine": platform.machine(), "cpu": _cpu_model(), "cpu_count": os.cpu_count(),
+            "torch_threads": torch.get_num_threads(),
             "python": platform.python_version(), "torch": torch.__version__,
             "load_average": list(os.getloadavg())}
 
@@ -82,6 +96,7 @@ def run_one(args: argparse.Namespace) -> Path:
         "features": loop.learner.encoder.dim + loop.obs_dim, "replay_memory": pixel_replay_memory(loop.agent_buffer)}
     started = time.time()
     cpu0 = time.process_time()
+    audit: dict | None = None
 
     bar = progress_bar(args.updates, f"online run {args.task} {name}", "update")
 
@@ -97,7 +112,8 @@ def run_one(args: argparse.Namespace) -> Path:
         doc = {"task": args.task, "method": name, "seed": args.seed, "partial": partial,
                "config": config.to_json_dict(), **({"encoder": frozen} if frozen else {}),
                **({"pixels": end_to_end} if end_to_end else {}), "summary": loop.summary.to_json_dict(),
-               "cpu_s": time.process_time() - cpu0, "wall_s": time.time() - started, "compute": compute_info()}
+               "cpu_s": time.process_time() - cpu0, "wall_s": time.time() - started, "compute": compute_info(),
+               **({"value_audit": audit} if audit else {})}
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(doc))
         tmp.replace(path)
@@ -107,6 +123,10 @@ def run_one(args: argparse.Namespace) -> Path:
     finally:
         bar.update(loop.summary.updates - bar.n)  # the updates after the last episode
         bar.close()
+    if args.audit_episodes > 0 and not config.pixels:
+        write(partial=True)  # the run itself is kept while the audit rolls out
+        say(f"online run: value audit, {args.audit_episodes} episodes up to {args.audit_horizon} steps")
+        audit = value_audit(loop, args.audit_episodes, args.audit_horizon)
     write(partial=False)
     last = summary.history[-1] if summary.history else None
     print(json.dumps({"file": str(path), "updates": summary.updates, "env_steps": summary.env_steps,

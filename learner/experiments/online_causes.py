@@ -52,6 +52,8 @@ VARIANTS: dict[str, tuple[str, str, dict]] = {
     "bc-sum": ("BC summed", "sac-stir2", {"bc_reduction": "sum"}),
     "sail-0": ("SAIL's weight", "sac-stir2", {"sail_weight": 0.0}),
     "sail-0.3": ("SAIL's weight", "sac-stir2", {"sail_weight": 0.3}),
+    "timeout-terminal": ("value levers", "sac-stir2", {"time_limit_terminal": True}),
+    "tau-0.02": ("value levers", "sac-stir2", {"target_smoothing": 0.02}),
     "sac-demo": ("over-estimation per method", "sac-demo", {}),
     "sac-bc": ("over-estimation per method", "sac-bc", {}),
     "sac-sail": ("over-estimation per method", "sac-sail", {}),
@@ -73,11 +75,15 @@ def done(path: Path) -> bool:
         return False
 
 
-def command(out: Path, variant: str, seed: int, updates: int, task: str = TASK) -> list[str]:
+AUDIT_EPISODES = 20
+"""Each run ends with a value audit of this many rollouts (learner.online.audit); 0 in `run --audit 0`."""
+
+
+def command(out: Path, variant: str, seed: int, updates: int, task: str = TASK, audit: int = AUDIT_EPISODES) -> list[str]:
     _, method, overrides = VARIANTS[variant]
     cmd = [sys.executable, "-m", "learner.experiments.online", "run", "--task", task, "--method", method,
            "--seed", str(seed), "--updates", str(updates), "--hidden", HIDDEN, "--out", str(out / variant),
-           "--log-every", "1000000"]
+           "--log-every", "1000000", "--audit-episodes", str(audit)]
     for key, value in overrides.items():
         cmd += ["--set", f"{key}={json.dumps(value)}"]
     return cmd
@@ -89,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
     if unknown:
         raise SystemExit(f"unknown variant(s) {unknown}; known: {sorted(VARIANTS)}")
     recorded = set()
-    if args.records and Path(args.records).is_file():  # runs a report committed: runs/ does not outlive a session
+    if args.records and Path(args.records).is_file() and not args.rerun:  # runs a report committed: runs/ does not outlive a session
         recorded = {(r["variant"], r["seed"]) for r in json.loads(Path(args.records).read_text()) if r["task"] == args.task}
     todo = [(v, s) for v in (args.only or VARIANTS) for s in args.seeds
             if (v, s) not in recorded and not done(run_file(out, v, s, args.task))]
@@ -100,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
         (out / variant).mkdir(parents=True, exist_ok=True)
         log = (out / variant / f"s{seed}.log").open("w")
         started = time.time()
-        rc = subprocess.call(["nice", "-n", str(args.nice), *command(out, variant, seed, args.updates, args.task)],
+        rc = subprocess.call(["nice", "-n", str(args.nice), *command(out, variant, seed, args.updates, args.task, args.audit)],
                              stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "MUJOCO_GL": os.environ.get(
                                  "MUJOCO_GL", "egl")})
         print(f"online causes: {variant} seed {seed} rc {rc} in {time.time() - started:.0f} s", flush=True)
@@ -150,6 +156,7 @@ def record(variant: str, doc: dict, min_episodes: int) -> dict:
         "q_episode_last_100": _mean([h.get("q_episode") for h in last]),
         "return_last_100": _mean([h.get("return_episode") for h in last]),
         "wall_s": doc["wall_s"], "cpu_s": doc["cpu_s"], "load_average": doc["compute"]["load_average"],
+        **({f"audit_{k}": v for k, v in doc["value_audit"].items() if k != "first_steps"} if "value_audit" in doc else {}),
     }
 
 
@@ -174,6 +181,21 @@ def table(records: list[dict]) -> str:
                      f"| {_fmt(m('bc_filter_pass'), '.2f')} | {_fmt(m('sail_correction'), '.1f')} "
                      f"| {_fmt(m('over_estimation'), '.1f')} | {_fmt(m('over_estimation_last_100'), '.1f')} "
                      f"| {_fmt(m('q_failed_episodes'), '.1f')} |")
+    audited = [v for v in VARIANTS if any(r["variant"] == v and "audit_q" in r for r in records)]
+    if audited:
+        lines += ["", "The value audit at each run's end (learner.online.audit: the trained policy rolled out from the task's "
+                  "start states with the time limit raised to the audit's horizon; Q against the returns the critic is trained "
+                  "towards; means over seeds):", "",
+                  "| variant | seeds | rollouts x horizon | rollout success | alpha | Q | G (env) | G soft (+ entropy) "
+                  "| G R2 (+ bonus) | Q - G R2 | Q - G |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for variant in audited:
+        rs = [r for r in records if r["variant"] == variant and "audit_q" in r]
+        m = lambda key: _mean([r[key] for r in rs])  # noqa: E731
+        lines.append(f"| {variant} | {','.join(str(r['seed']) for r in rs)} | {rs[0]['audit_episodes']} x {rs[0]['audit_horizon']} "
+                     f"| {_fmt(m('audit_success_rate'), '.2f')} | {_fmt(m('audit_alpha'), '.3f')} | {_fmt(m('audit_q'), '.1f')} "
+                     f"| {_fmt(m('audit_return'), '.1f')} | {_fmt(m('audit_soft_return'), '.1f')} "
+                     f"| {_fmt(m('audit_relabelled_return'), '.1f')} | {_fmt(m('audit_over_estimation'), '.1f')} "
+                     f"| {_fmt(m('audit_over_estimation_env'), '.1f')} |")
     return "\n".join(lines)
 
 
@@ -212,6 +234,9 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2])
     r.add_argument("--updates", type=int, default=12000)
     r.add_argument("--records", help="skip the runs this report's records file already holds (report --json)")
+    r.add_argument("--rerun", action="store_true", help="run the records file's runs again too (e.g. to add an audit)")
+    r.add_argument("--audit", type=int, default=AUDIT_EPISODES, metavar="N",
+                   help=f"value-audit rollouts at each run's end (default {AUDIT_EPISODES}; 0: none)")
     r.add_argument("--jobs", type=int, default=2)
     r.add_argument("--nice", type=int, default=10)
     r.set_defaults(func=run)

@@ -29,7 +29,7 @@ DEMO_BUFFERS = ("shared", "separate")
 DEFAULT_PIXEL_CAMERAS = ("front_left", "wrist")
 """The end-to-end pixel agent's cameras unless told: the vision encoder's (`EncoderConfig().cameras`)."""
 PIXEL_FIELDS = ("pixels", "pixel_cameras", "pixel_image_size", "pixel_channels", "pixel_feature_dim")
-OPTIONAL_FIELDS = {"bc_reduction": "mean"}
+OPTIONAL_FIELDS = {"bc_reduction": "mean", "time_limit_terminal": False}
 """Fields written by `to_json_dict` only when they differ from these defaults, so that configs (and checkpoints'
 identities) made before the field existed read exactly as before."""
 MAX_PIXEL_REPLAY_BYTES = 32 * 2**30
@@ -121,6 +121,11 @@ class OnlineConfig:
     read literally: a sum over the demonstrations, 6-10x stronger at batch 64 with 10% demonstrations)."""
     sail_weight: float = 0.0
     """lambda_SAIL of r~ = r + lambda (max(G_t, Q'(s, a)) - V(s)) (paper: 0.9 when on, 0 off)."""
+    time_limit_terminal: bool = False
+    """True: an agent episode cut by the time limit (or the cage's safety stop) ends in a terminal, discount 0
+    after its last step, as many SAC implementations store it; False (the default, correct for a time limit
+    the state does not show): the critic bootstraps there. A variant for the value audit's finding that
+    reach's stalled episodes never succeed later (docs/ONLINE.md)."""
 
     # --- SAC / DDPG (ours: the usual values) ---
     discount: float = 0.99

@@ -228,6 +228,10 @@ def add_run_parsers(sub) -> None:
     run.add_argument("--set", type=config_override, action="append", metavar="FIELD=VALUE",
                      help="override an OnlineConfig field, e.g. --set bc_weight=10 (repeatable)")
     run.add_argument("--out", default="runs/online")
+    run.add_argument("--audit-episodes", type=int, default=0, metavar="N",
+                     help="after training, roll the policy out N times with the time limit raised and compare the "
+                          "critic's Q with the returns (learner.online.audit; default 0: none)")
+    run.add_argument("--audit-horizon", type=positive_int, default=1000, help="the audit's time limit (default 1000)")
     run.set_defaults(func=run_main)
     rep = sub.add_parser("report", help="table, results.json and learning curves from the runs in --out")
     rep.add_argument("--out", default="runs/online")

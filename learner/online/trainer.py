@@ -135,6 +135,7 @@ class OnlineTrainer:
     def add_agent_episode(self, feats, actions, rewards, terminated: bool, success: bool, frames=None) -> None:
         """An agent episode into the buffer, relabelled in hindsight by R2 if it succeeded."""
         relabel = success and self.config.r2_relabel_online
+        terminated = bool(terminated) or self.config.time_limit_terminal
         bonuses = self._bonuses(len(actions), relabel)
         self._last_agent_episode = (np.asarray(feats)[: len(actions)], np.asarray(actions), np.asarray(rewards), bonuses)
         self.agent_buffer.add_episode(feats, actions, rewards, terminated, bonuses, frames=frames)
