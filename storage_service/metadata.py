@@ -419,10 +419,15 @@ class MetadataStore:
 
     def _tag_insert_sql(self) -> str:
         """One tags row from its episode's row (params: tag, created_time_ns, episode_id), with the
-        episode's summary columns from schema v10 on (the trigger would fill them, at a second write)."""
+        episode's summary columns from schema v10 on (the trigger would fill them, at a second write).
+        On PostgreSQL the episode's row is read FOR SHARE: under READ COMMITTED a plain read would copy the
+        last committed summary while another transaction replaces it, and that one's trigger cannot see this
+        uncommitted tags row, so the copy would stay stale; locked, the read waits for the replacement and
+        copies it, and a later replacement waits for this tag's commit (tests/test_nes_scale.py)."""
         summary = ", ".join(TAG_SUMMARY) if self.schema_version >= TAG_SUMMARY_VERSION else ""
+        lock = " FOR SHARE" if summary and self.dialect.name == "postgresql" else ""
         return (f"INSERT INTO tags (episode_id, tag, created_time_ns{', ' + summary if summary else ''}) "
-                f"SELECT episode_id, ?, ?{', ' + summary if summary else ''} FROM episodes WHERE episode_id = ? "
+                f"SELECT episode_id, ?, ?{', ' + summary if summary else ''} FROM episodes WHERE episode_id = ?{lock} "
                 "ON CONFLICT (episode_id, tag) DO NOTHING")
 
     def add_tag(self, episode_id: str, tag: str) -> bool:

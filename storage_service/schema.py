@@ -333,7 +333,7 @@ def _v10_statements(d: Dialect) -> list[str]:
         triggers = [
             "CREATE FUNCTION tags_summary_fill() RETURNS trigger LANGUAGE plpgsql AS $$ BEGIN "
             f"SELECT {_SUMMARY} INTO {', '.join(f'NEW.{c}' for c in TAG_SUMMARY)} FROM episodes e "
-            "WHERE e.episode_id = NEW.episode_id; RETURN NEW; END $$",
+            "WHERE e.episode_id = NEW.episode_id FOR SHARE; RETURN NEW; END $$",  # see MetadataStore._tag_insert_sql
             "CREATE TRIGGER tags_summary_insert BEFORE INSERT ON tags FOR EACH ROW WHEN (NEW.task IS NULL) "
             "EXECUTE FUNCTION tags_summary_fill()",
             "CREATE FUNCTION tags_summary_follow() RETURNS trigger LANGUAGE plpgsql AS $$ BEGIN "

@@ -265,6 +265,36 @@ def test_tag_summaries_follow_inserts_replacements_updates_and_deletes(db_url, t
             store.query(BY_TAG_JOIN, ("reviewed",)).rows)
 
 
+def test_postgres_a_tag_added_while_its_episode_is_replaced_copies_the_replacement(pg_schema_url, tmp_path):  # noqa: F811
+    """READ COMMITTED: a tag added while another transaction replaces its episode's row must not copy the old
+    summary (that transaction's trigger cannot see the uncommitted tags row, so nothing would mend it). The
+    episode's row is read FOR SHARE: the tag waits for the replacement's commit, then copies it."""
+    import threading
+
+    import psycopg
+
+    url = pg_schema_url()
+    with open_metadata(url, tmp_path) as store:
+        eid = row(0).episode_id
+        assert store.record_episode(row(0, complete=False, ended=False, file_path="", file_bytes=0))  # the start only
+        for tag_it in (lambda: store.add_tag(eid, "one"), lambda: store.tag_episodes([eid], "many")):
+            with psycopg.connect(url) as other:  # an operator's (or a storage's) replacement, not committed yet
+                other.execute("UPDATE episodes SET num_steps = num_steps_or_zero, complete = true FROM "
+                              "(SELECT coalesce(max(num_steps), 0) + 42 AS num_steps_or_zero FROM episodes) n "
+                              "WHERE episode_id = %s", (eid,))
+                done = threading.Event()
+                worker = threading.Thread(target=lambda: (tag_it(), done.set()))
+                worker.start()
+                waited = not done.wait(0.5)
+                other.commit()
+            worker.join(10)
+            assert waited, "the tag did not wait for the episode's replacement to commit"
+        steps = store.query("SELECT num_steps FROM episodes WHERE episode_id = ?", (eid,)).rows[0][0]
+        assert store.query("SELECT tag, num_steps, complete FROM tags ORDER BY tag").rows == [
+            ("many", steps, True), ("one", steps, True)]
+        assert store.query(TAGS_OFF_SQL).rows == [(0,)]
+
+
 @pytest.mark.parametrize("name, index", [("by_tag", "tags_tag"), ("by_tag_page", "tags_tag"),
                                          ("task_type_success", "episodes_task_type_success_files")])
 def test_postgres_reads_the_tag_and_success_slices_from_their_index_alone(pg_schema_url, tmp_path, name, index):  # noqa: F811

@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 
 from learner.online.audit import returns, value_audit
 from learner.online.cage import cage_task
@@ -32,34 +33,51 @@ def test_returns_by_hand():
     np.testing.assert_allclose(soft2, g2)
 
 
-def test_audit_runs_past_the_time_limit_and_compares_the_critic_with_the_returns(one_torch_thread):
+def test_audit_runs_past_the_time_limit_and_leaves_the_run_as_it_was(one_torch_thread):
     loop = OnlineLoop(method_config("sac-stir2", num_initial_demos=3, **TINY), cage_task("reach"))
     loop.run(total_updates=40)
-    audit = value_audit(loop, episodes=2, horizon=600)
-    assert audit["episodes"] == 2 and audit["horizon"] == 600
-    # an untrained policy rarely reaches: its episodes run past reach's 100-step limit
-    assert audit["steps"] > 2 * loop.task.make_env().unwrapped.max_steps or audit["success_rate"] > 0
-    assert all(1 <= f["steps"] <= 600 for f in audit["first_steps"])
-    # a terminated episode is compared whole, one cut short only where gamma^(T - t) < 1% (0.99^459 < 0.01)
+    before = (torch.get_rng_state(), loop.rng.bit_generator.state, len(loop.agent_buffer), loop.summary.env_steps,
+              {k: v.clone() for k, v in loop.learner.critics.state_dict().items()}, loop.env.unwrapped.max_steps)
+    audit = value_audit(loop, episodes=2, horizon=500)
+    assert audit["episodes"] == 2 and audit["horizon"] == 500 and audit["alpha"] > 0
+    # an untrained policy rarely reaches: an episode runs on past reach's 100-step limit, to the horizon
+    cut = [f for f in audit["first_steps"] if not f["terminated"]]
+    assert any(f["steps"] == 500 for f in cut), audit["first_steps"]
+    assert all(f["steps"] <= 500 for f in audit["first_steps"])
+    # of a cut episode only the steps with gamma^(T - t) < 1% count: 0.99^459 < 0.01 <= 0.99^458
     assert audit["compared_steps"] == sum(f["steps"] if f["terminated"] else max(0, f["steps"] - 459)
                                           for f in audit["first_steps"])
-    assert audit["alpha"] > 0 and audit["q"] is not None
-    assert audit["over_estimation"] == pytest.approx(audit["q"] - audit["relabelled_return"], abs=1e-6)
-    assert audit["over_estimation_env"] == pytest.approx(audit["q"] - audit["return"], abs=1e-6)
-    assert loop.env.unwrapped.max_steps == 100  # the training env is not the audit's
+    assert 0.99 ** 459 < 0.01 <= 0.99 ** 458
+    # the first step's Q is the critic's on that state and action: an untrained critic is nowhere near 0 return
+    assert all(np.isfinite(f["q"]) and f["return"] == 0.0 for f in cut)
+    after = (torch.get_rng_state(), loop.rng.bit_generator.state, len(loop.agent_buffer), loop.summary.env_steps,
+             loop.learner.critics.state_dict(), loop.env.unwrapped.max_steps)
+    assert torch.equal(before[0], after[0]) and before[1] == after[1] and before[2:4] == after[2:4]
+    assert all(torch.equal(before[4][k], after[4][k]) for k in before[4])
+    assert before[5] == after[5] == 100  # the training env keeps its limit; the audit's own env is raised
+    assert value_audit(loop, episodes=2, horizon=500)["first_steps"] == audit["first_steps"]  # seeded: the same again
 
 
-def test_an_audited_run_is_the_same_run(tmp_path, one_torch_thread):
+def test_a_horizon_that_compares_nothing_is_refused(tmp_path):
+    loop = OnlineLoop(method_config("sac-demo", num_initial_demos=0, **TINY), cage_task("reach"))
+    with pytest.raises(ValueError, match="must exceed 459"):
+        value_audit(loop, episodes=1, horizon=300)
+    run = subprocess.run([sys.executable, "-m", "learner.experiments.online", "run", "--updates", "10", "--out", str(tmp_path),
+                          "--audit-episodes", "2", "--audit-horizon", "200"], capture_output=True, text=True)
+    assert run.returncode != 0 and "must exceed 459" in run.stderr and not list(tmp_path.glob("*.json"))
+
+
+def test_an_audited_run_writes_its_audit_and_the_same_curve(tmp_path, one_torch_thread):
     def run(audit: int) -> dict:
         out = tmp_path / f"a{audit}"
         subprocess.run([sys.executable, "-m", "learner.experiments.online", "run", "--task", "reach", "--method", "sac-demo",
-                        "--updates", "40", "--hidden", "16,16", "--pretrain-updates", "5", "--out", str(out),
+                        "--updates", "160", "--hidden", "16,16", "--pretrain-updates", "5", "--out", str(out),
                         "--set", "random_interactions=100", "--set", "num_initial_demos=3",
-                        "--audit-episodes", str(audit), "--audit-horizon", "150"], check=True, capture_output=True)
+                        "--audit-episodes", str(audit), "--audit-horizon", "460"], check=True, capture_output=True)
         return json.loads(next(out.glob("*.json")).read_text())
 
     plain, audited = run(0), run(2)
-    assert "value_audit" not in plain and audited["value_audit"]["episodes"] == 2
-    assert not audited["partial"]
-    assert [h["success_rate"] for h in plain["summary"]["history"]] == [h["success_rate"] for h in audited["summary"]["history"]]
-    assert [h.get("q_episode") for h in plain["summary"]["history"]] == [h.get("q_episode") for h in audited["summary"]["history"]]
+    assert "value_audit" not in plain and audited["value_audit"]["episodes"] == 2 and not audited["partial"]
+    assert audited["compute"]["cpu"]  # the machine is named: another CPU parts a seed's run
+    curve = lambda doc: [{k: v for k, v in h.items() if k != "wall_s"} for h in doc["summary"]["history"]]  # noqa: E731
+    assert curve(plain) == curve(audited) and len(curve(plain)) > 1

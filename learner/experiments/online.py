@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from learner.online.audit import value_audit
+from learner.online.audit import check_horizon, value_audit
 from learner.online.cage import cage_encoder, cage_pixels, cage_task
 from learner.online.loop import OnlineLoop
 from learner.online.main import add_run_parsers, method_config_from_args
@@ -81,6 +81,11 @@ def run_one(args: argparse.Namespace) -> Path:
     torch.set_num_threads(1)
     config = method_config_from_args(args, **({"num_initial_demos": 0} if args.no_demos else {}))
     encoder = cage_encoder(config)  # EncoderRefused before anything runs
+    if args.audit_episodes > 0:
+        try:
+            check_horizon(args.audit_horizon, config.discount)
+        except ValueError as e:
+            raise SystemExit(f"online run: {e}") from None
     name = (args.method + ("-nodemo" if args.no_demos else "") + ("-pve" if encoder is not None else "")
             + ("-pixels" if config.pixels else ""))
     out = Path(args.out)

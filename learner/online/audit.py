@@ -17,7 +17,12 @@ so its target there is the value of going on, not 0; and SAC's soft Q counts the
   the critic's 1-step target is G^R2's recursion, its n-step target (lambda_n) counts no entropy in its
   first n rewards, so its fixed point lies between G^R2 without entropy and G^R2; SAIL's correction is
   left out (it is itself a function of the critic);
-- steps of episodes cut at `horizon` are compared only where gamma^(T - t) < 0.01.
+- steps of episodes cut at `horizon` (or by the cage's safety stop) are compared only where
+  gamma^(T - t) < 0.01, so `horizon` must exceed 459 steps at gamma 0.99.
+
+A critic trained with `time_limit_terminal` learns the return within the task's time limit, not beyond
+it; its audit row compares it with the longer rollout all the same (for reach the two agree on
+failures, which do not succeed later, and differ by what successes after step 100 add).
 
 It uses its own env and seeds and draws its actions under `torch.random.fork_rng`, so a run audited at its
 end is the same run as one that is not.
@@ -37,6 +42,21 @@ AUDIT_SEED_OFFSET = 700_000
 """Audit episode i of a run with seed s starts from env seed s * 1e6 + 700000 + i (unused by training)."""
 CUTOFF = 0.01
 """Steps of an episode cut at the horizon count only where gamma^(T - t) is below this."""
+
+
+def compared_tail(gamma: float) -> int | None:
+    """How many last steps of an episode cut at the horizon are not compared: gamma^k >= CUTOFF for k below it
+    (459 at gamma 0.99); None for gamma 1 (no step of a cut episode is)."""
+    return math.ceil(math.log(CUTOFF) / math.log(gamma)) if gamma < 1.0 else None
+
+
+def check_horizon(horizon: int, gamma: float) -> None:
+    """Refuse a horizon at which no step of an episode it cuts could be compared."""
+    tail = compared_tail(gamma)
+    if tail is None or horizon <= tail:
+        raise ValueError(f"an audit horizon of {horizon} steps compares no step of an episode it cuts at discount {gamma}: "
+                         f"it must exceed {tail} (gamma^k < {CUTOFF} after k = {tail} steps)" if tail is not None else
+                         f"the value audit needs a discount below 1, got {gamma}")
 
 
 def _rollout(loop, seed: int, horizon: int) -> dict:
@@ -85,9 +105,10 @@ def value_audit(loop, episodes: int = 10, horizon: int = 1000) -> dict:
         raise ValueError("the value audit runs on state or frozen-encoder features, not end-to-end pixels")
     c, learner = loop.config, loop.learner
     gamma = c.discount
+    check_horizon(horizon, gamma)
     if not hasattr(loop, "audit_env"):
         loop.audit_env = loop.task.make_env()
-    tail = math.ceil(math.log(CUTOFF) / math.log(gamma)) if gamma < 1.0 else None
+    tail = compared_tail(gamma)
     alpha = float(learner.alpha)
     bonus = float(loop.schedule.bonus) if c.r2 else 0.0
     q_all, g_all, soft_all, r2_all, first = [], [], [], [], []
@@ -100,13 +121,11 @@ def value_audit(loop, episodes: int = 10, horizon: int = 1000) -> dict:
             steps += n
             successes += ep["success"]
             q = learner.q_values(ep["feats"], ep["actions"]).astype(np.float64)
-            bonuses = episode_bonuses(n, ep["success"], bonus, c.r2_relabel_steps)
+            bonuses = episode_bonuses(n, ep["success"] and c.r2_relabel_online, bonus, c.r2_relabel_steps)
             g, soft, relabelled = returns(ep["rewards"], ep["entropy"] if learner.sac else None, alpha, gamma, bonuses)
             keep = np.ones(n, bool)
-            if not ep["terminated"] and tail is not None:
+            if not ep["terminated"]:
                 keep[max(0, n - tail):] = False
-            elif not ep["terminated"]:
-                keep[:] = False
             first.append({"q": float(q[0]), "return": float(g[0]), "soft_return": float(soft[0]),
                           "relabelled_return": float(relabelled[0]), "steps": n, "success": ep["success"], "terminated": ep["terminated"],
                           "compared": bool(keep[0])})
