@@ -171,7 +171,7 @@ def seed_entry(run: dict, min_episodes: int) -> dict:
         "best_success_rate": max(h["success_rate"] for h in hist if h["episode"] + 1 >= min(min_episodes, len(hist))),
         "successes": int(sum(h["success"] for h in hist)),
         "updates_to_90": hit["updates"] if hit else None, "env_steps_to_90": hit["env_steps"] if hit else None,
-        "wall_s": run["summary"]["wall_s"], "cpu_s": run.get("cpu_s"),
+        "wall_s": run["summary"]["wall_s"], "cpu_s": run.get("cpu_s"), "cpu": run.get("compute", {}).get("cpu"),
         "demo_episodes": run["summary"]["demo_episodes"], "updates_per_s": run["summary"]["updates_per_s"],
         "curve": [[h["updates"], h["success_rate"]] for h in hist],
     }
@@ -295,7 +295,7 @@ RECORD_KEYS = {  # a record's key: its seed entry's key (seed_entry)
     "seed": "seed", "updates": "updates", "env_steps": "env_steps", "final": "final_success_rate",
     "best": "best_success_rate", "updates_to_90": "updates_to_90", "env_steps_to_90": "env_steps_to_90",
     "episodes": "episodes", "successes": "successes", "demo_episodes": "demo_episodes", "wall_s": "wall_s",
-    "cpu_s": "cpu_s", "updates_per_s": "updates_per_s", "partial": "partial", "curve": "curve"}
+    "cpu_s": "cpu_s", "updates_per_s": "updates_per_s", "partial": "partial", "cpu": "cpu", "curve": "curve"}
 
 
 def table_records(results: dict) -> list[dict]:

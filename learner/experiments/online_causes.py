@@ -55,6 +55,7 @@ VARIANTS: dict[str, tuple[str, str, dict]] = {
     "timeout-terminal": ("value levers", "sac-stir2", {"time_limit_terminal": True}),
     "tau-0.02": ("value levers", "sac-stir2", {"target_smoothing": 0.02}),
     "r2-L5-tt": ("value levers", "sac-stir2", {"r2_relabel_steps": 5, "time_limit_terminal": True}),
+    "stir2-no-r2": ("value levers", "sac-stir2", {"r2": False}),
     "sac-demo-tt": ("value levers", "sac-demo", {"time_limit_terminal": True}),
     "sac-fd-tt": ("value levers", "sac-fd", {"time_limit_terminal": True}),
     "sac-demo": ("over-estimation per method", "sac-demo", {}),
@@ -159,6 +160,7 @@ def record(variant: str, doc: dict, min_episodes: int) -> dict:
         "q_episode_last_100": _mean([h.get("q_episode") for h in last]),
         "return_last_100": _mean([h.get("return_episode") for h in last]),
         "wall_s": doc["wall_s"], "cpu_s": doc["cpu_s"], "load_average": doc["compute"]["load_average"],
+        "cpu": doc["compute"].get("cpu"),
         **({f"audit_{k}": v for k, v in doc["value_audit"].items() if k != "first_steps"} if "value_audit" in doc else {}),
     }
 
@@ -170,7 +172,7 @@ def _fmt(value, spec: str) -> str:
 def table(records: list[dict]) -> str:
     """Means over seeds per variant, in VARIANTS' order."""
     lines = ["| variant | study | seeds | final (per seed) | best | to 90% (seeds) | success steps | BC filter pass | SAIL correction "
-             "| Q - G (all) | Q - G (last 100) | Q of failed episodes |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| Q - G (all) | Q - G (last 100) | Q of failed episodes | CPU |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for variant in VARIANTS:
         rs = [r for r in records if r["variant"] == variant]
         if not rs:
@@ -183,7 +185,7 @@ def table(records: list[dict]) -> str:
                      f"| {_fmt(m('best'), '.2f')} | {to90} | {_fmt(m('success_steps_last_100'), '.1f')} "
                      f"| {_fmt(m('bc_filter_pass'), '.2f')} | {_fmt(m('sail_correction'), '.1f')} "
                      f"| {_fmt(m('over_estimation'), '.1f')} | {_fmt(m('over_estimation_last_100'), '.1f')} "
-                     f"| {_fmt(m('q_failed_episodes'), '.1f')} |")
+                     f"| {_fmt(m('q_failed_episodes'), '.1f')} | {', '.join(sorted({r.get('cpu') or 'not recorded' for r in rs}))} |")
     audited = [v for v in VARIANTS if any(r["variant"] == v and "audit_q" in r for r in records)]
     if audited:
         lines += ["", "The value audit at each run's end (learner.online.audit: the trained policy rolled out from the task's "
