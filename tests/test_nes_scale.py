@@ -10,6 +10,7 @@ import pytest
 
 from storage_service import bench_query
 from storage_service.metadata import MIGRATIONS, SCHEMA_VERSION, open_metadata
+from storage_service.schema import TAG_SUMMARY
 from tests.test_metadata import db_url, pg_schema_url, row  # noqa: F401 - fixtures
 
 EPISODES = 4000
@@ -190,7 +191,7 @@ def test_postgres_keeps_counts_with_statement_triggers(pg_schema_url, tmp_path):
 # ---------------------------------------------------------------------------------------------
 # schema v10: each tagged episode's summary on its tags rows
 
-SUMMARY = "task, episode_type, start_time_ns, num_steps, env_success, complete"
+SUMMARY = ", ".join(TAG_SUMMARY)
 # tags rows whose copy differs from their episode's row, or whose episode is gone: always none
 TAGS_OFF_SQL = ("SELECT count(*) FROM tags t LEFT JOIN episodes e ON e.episode_id = t.episode_id WHERE e.episode_id IS NULL "
                 + "".join(f" OR t.{c} IS DISTINCT FROM e.{c}" for c in SUMMARY.split(", ")))
@@ -279,8 +280,7 @@ def test_postgres_a_tag_added_while_its_episode_is_replaced_copies_the_replaceme
         assert store.record_episode(row(0, complete=False, ended=False, file_path="", file_bytes=0))  # the start only
         for tag_it in (lambda: store.add_tag(eid, "one"), lambda: store.tag_episodes([eid], "many")):
             with psycopg.connect(url) as other:  # an operator's (or a storage's) replacement, not committed yet
-                other.execute("UPDATE episodes SET num_steps = num_steps_or_zero, complete = true FROM "
-                              "(SELECT coalesce(max(num_steps), 0) + 42 AS num_steps_or_zero FROM episodes) n "
+                other.execute("UPDATE episodes SET num_steps = coalesce(num_steps, 0) + 42, complete = true "
                               "WHERE episode_id = %s", (eid,))
                 done = threading.Event()
                 worker = threading.Thread(target=lambda: (tag_it(), done.set()))

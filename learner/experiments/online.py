@@ -58,6 +58,8 @@ THESIS_TABLE = {  # Table 5.1 (RLBench), final training success / iterations to 
     "slide": {"demo": ".78 / 300k", "bc": ".78 / 300k", "sail": ".80 / 300k", "fd": ".80 / 300k", "r2": ".78 / 300k",
               "stir2": ".82 / 300k"},
 }
+
+
 def _cpu_model() -> str | None:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():

@@ -35,6 +35,7 @@ import math
 import numpy as np
 import torch
 
+from learner.online.loop import Rollout, _episode
 from learner.online.r2 import episode_bonuses
 from learner.online.replay import discounted_return_to_go
 
@@ -59,30 +60,23 @@ def check_horizon(horizon: int, gamma: float) -> None:
                          f"the value audit needs a discount below 1, got {gamma}")
 
 
-def _rollout(loop, seed: int, horizon: int) -> dict:
-    learner, task = loop.learner, loop.task
-    env = loop.audit_env
-    env.unwrapped.max_steps = horizon
-    obs, info = env.reset(seed=seed)
-    feats, actions, rewards, entropy = [task.features(obs)], [], [], []
-    terminated = truncated = False
+def _rollout(loop, seed: int, horizon: int) -> tuple[Rollout, np.ndarray]:
+    """One episode of the policy on the audit's env, and each step's -log pi(a_t | s_t) (SAC; empty for DDPG)."""
+    learner, entropy = loop.learner, []
+    loop.audit_env.unwrapped.max_steps = horizon
+
+    def act(_obs, features, _frames):
+        x = learner._act_input(features, None)
+        if learner.sac:
+            action, log_prob = learner.actor.sample(x)
+            entropy.append(-float(log_prob[0]))
+        else:
+            action = learner.actor(x)
+        return action[0].numpy().astype(np.float32)
+
     with torch.no_grad():
-        while not (terminated or truncated):
-            x = learner._act_input(feats[-1], None)
-            if learner.sac:
-                action, log_prob = learner.actor.sample(x)
-                entropy.append(-float(log_prob[0]))
-            else:
-                action = learner.actor(x)
-            action = action[0].numpy().astype(np.float32)
-            obs, reward, terminated, truncated, info = env.step(action)
-            feats.append(task.features(obs))
-            actions.append(action)
-            rewards.append(float(reward))
-    success = bool(info.get("episode_success", info.get("success", False)))
-    return {"feats": np.asarray(feats[:-1], np.float32), "actions": np.asarray(actions, np.float32),
-            "rewards": np.asarray(rewards, np.float32), "entropy": np.asarray(entropy, np.float32),
-            "terminated": bool(terminated), "success": success}
+        ep = _episode(loop.audit_env, act, loop.task.features, seed)
+    return ep, np.asarray(entropy, np.float32)
 
 
 def returns(rewards: np.ndarray, entropy: np.ndarray | None, alpha: float, gamma: float,
@@ -116,19 +110,19 @@ def value_audit(loop, episodes: int = 10, horizon: int = 1000) -> dict:
     with torch.random.fork_rng():
         torch.manual_seed(c.seed * 1_000_000 + AUDIT_SEED_OFFSET)
         for i in range(episodes):
-            ep = _rollout(loop, c.seed * 1_000_000 + AUDIT_SEED_OFFSET + i, horizon)
-            n = len(ep["actions"])
+            ep, entropy = _rollout(loop, c.seed * 1_000_000 + AUDIT_SEED_OFFSET + i, horizon)
+            n = len(ep.actions)
             steps += n
-            successes += ep["success"]
-            q = learner.q_values(ep["feats"], ep["actions"]).astype(np.float64)
-            bonuses = episode_bonuses(n, ep["success"] and c.r2_relabel_online, bonus, c.r2_relabel_steps)
-            g, soft, relabelled = returns(ep["rewards"], ep["entropy"] if learner.sac else None, alpha, gamma, bonuses)
+            successes += ep.success
+            q = learner.q_values(ep.feats[:-1], ep.actions).astype(np.float64)
+            bonuses = episode_bonuses(n, ep.success and c.r2_relabel_online, bonus, c.r2_relabel_steps)
+            g, soft, relabelled = returns(ep.rewards, entropy if learner.sac else None, alpha, gamma, bonuses)
             keep = np.ones(n, bool)
-            if not ep["terminated"]:
+            if not ep.terminated:
                 keep[max(0, n - tail):] = False
             first.append({"q": float(q[0]), "return": float(g[0]), "soft_return": float(soft[0]),
-                          "relabelled_return": float(relabelled[0]), "steps": n, "success": ep["success"], "terminated": ep["terminated"],
-                          "compared": bool(keep[0])})
+                          "relabelled_return": float(relabelled[0]), "steps": n, "success": ep.success,
+                          "terminated": ep.terminated, "compared": bool(keep[0])})
             q_all.append(q[keep])
             g_all.append(g[keep])
             soft_all.append(soft[keep])
@@ -139,7 +133,6 @@ def value_audit(loop, episodes: int = 10, horizon: int = 1000) -> dict:
         "episodes": episodes, "horizon": horizon, "steps": steps, "compared_steps": int(len(q_all)),
         "success_rate": successes / max(1, episodes), "alpha": alpha, "r2_bonus": bonus,
         "q": mean(q_all), "return": mean(g_all), "soft_return": mean(soft_all), "relabelled_return": mean(r2_all),
-        "over_estimation": mean(q_all - r2_all) if len(q_all) else None,
-        "over_estimation_env": mean(q_all - g_all) if len(q_all) else None,
+        "over_estimation": mean(q_all - r2_all), "over_estimation_env": mean(q_all - g_all),
         "first_steps": first,
     }
